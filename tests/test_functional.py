@@ -1,0 +1,203 @@
+"""Property tests of the functional layer against independent truth."""
+
+import math
+
+import hypothesis.strategies as st
+import pytest
+import torch
+from hypothesis import assume, given, settings
+from hypothesis.extra.numpy import arrays
+
+from torchrl_tmpo.objectives import functional as F
+
+settings.register_profile("tmpo", deadline=None, max_examples=60, derandomize=True)
+settings.load_profile("tmpo")
+
+_finite = st.floats(-10.0, 10.0, allow_nan=False, width=32)
+
+
+@st.composite
+def groups(draw, min_k=2, max_k=9, max_groups=4):
+    """(scores, rewards) of shape [G, K], float64."""
+    g = draw(st.integers(1, max_groups))
+    k = draw(st.integers(min_k, max_k))
+    scores = draw(arrays("float64", (g, k), elements=_finite))
+    rewards = draw(arrays("float64", (g, k), elements=_finite))
+    return torch.from_numpy(scores), torch.from_numpy(rewards)
+
+
+def _reference_kl(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """KL(q || p) by torch.distributions, an independent implementation."""
+    return torch.distributions.kl_divergence(
+        torch.distributions.Categorical(probs=q), torch.distributions.Categorical(probs=p)
+    )
+
+
+@given(groups())
+def test_kl_matches_torch_distributions_and_is_nonnegative(data):
+    scores, rewards = data
+    kl, _ = F.trajectory_matching_kl(scores, rewards, beta=1.0)
+    q = F.boltzmann_target(rewards, 1.0)
+    expected = _reference_kl(q, torch.softmax(scores, -1))
+    torch.testing.assert_close(kl, expected, atol=1e-9, rtol=1e-7)
+    assert (kl >= -1e-12).all()
+
+
+@given(groups(), st.floats(0.1, 5.0))
+def test_kl_is_zero_iff_policy_equals_target(data, beta):
+    _, rewards = data
+    # scores = beta * standardized reward + any constant reproduce q exactly.
+    matched = beta * F.group_standardize(rewards) + 3.0
+    kl, _ = F.trajectory_matching_kl(matched, rewards, beta=beta)
+    assert kl.abs().max() < 1e-9
+    # Moving one member's score away from the match makes KL strictly positive.
+    shifted = matched.clone()
+    shifted[..., 0] += 0.5
+    kl_shifted, _ = F.trajectory_matching_kl(shifted, rewards, beta=beta)
+    q = F.boltzmann_target(rewards, beta)
+    has_mass = (q[..., 0] > 1e-6) & (q[..., 0] < 1 - 1e-6)
+    assert (kl_shifted[has_mass] > 1e-9).all()
+
+
+@given(groups(), st.floats(0.1, 10.0), st.floats(-100.0, 100.0))
+def test_target_invariant_to_positive_affine_rewards(data, scale, offset):
+    _, rewards = data
+    informative = F.informative_groups(rewards, reward_eps=1e-2)
+    assume(bool(informative.any()))
+    rewards = rewards[informative]
+    q = F.boltzmann_target(rewards, 1.3)
+    q_affine = F.boltzmann_target(scale * rewards + offset, 1.3)
+    torch.testing.assert_close(q_affine, q, atol=1e-5, rtol=1e-5)
+
+
+@given(groups(), st.floats(-1e3, 1e3))
+def test_loss_invariant_to_per_group_score_constant(data, constant):
+    scores, rewards = data
+    # A different constant for every group.
+    shift = constant * torch.arange(1, scores.shape[0] + 1, dtype=scores.dtype).unsqueeze(-1)
+    base = F.trajectory_matching_loss(scores, rewards)
+    torch.testing.assert_close(F.trajectory_matching_loss(scores + shift, rewards), base)
+
+
+@given(groups(), st.floats(0.0, 20.0))
+def test_gradient_equals_closed_form_credit(data, beta):
+    scores, rewards = data
+    scores = scores.clone().requires_grad_(True)
+    F.trajectory_matching_loss(scores, rewards, beta=beta).backward()
+    informative = F.informative_groups(rewards)
+    p, q = torch.softmax(scores.detach(), -1), F.boltzmann_target(rewards, beta)
+    expected = torch.where(informative.unsqueeze(-1), p - q, torch.zeros_like(p))
+    expected = expected / max(int(informative.sum()), 1)
+    torch.testing.assert_close(scores.grad, expected, atol=1e-12, rtol=1e-9)
+    torch.testing.assert_close(F.trajectory_credit(scores, rewards, beta), expected)
+
+
+@given(
+    st.sampled_from([1e-3, 1.0, 1e2, 1e4]),
+    st.sampled_from([1.0, 1e3, 1e6]),
+    st.integers(2, 30),
+    st.integers(0, 2**31 - 1),
+)
+def test_finite_at_extreme_temperature_and_scores(beta, score_scale, k, seed):
+    generator = torch.Generator().manual_seed(seed)
+    scores = (torch.rand(3, k, generator=generator) * 2 - 1) * score_scale
+    scores.requires_grad_(True)
+    rewards = torch.randn(3, k, generator=generator)
+    loss = F.trajectory_matching_loss(scores, rewards, beta=beta)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(scores.grad).all()
+    assert loss >= -0.1  # KL >= 0 up to float32 rounding of scores near 1e6
+
+
+def test_no_informative_group_gives_exact_zero_and_zero_gradient():
+    scores = torch.randn(3, 5, requires_grad=True)
+    rewards = torch.full((3, 5), 0.7)
+    loss = F.trajectory_matching_loss(scores, rewards)
+    loss.backward()
+    assert loss.item() == 0.0
+    assert scores.grad.abs().max().item() == 0.0
+
+
+def test_informative_mask_threshold():
+    rewards = torch.tensor([[0.0, 1e-7], [0.0, 1e-5]])
+    assert F.informative_groups(rewards, reward_eps=1e-6).tolist() == [False, True]
+
+
+def test_group_standardize_uses_population_std():
+    rewards = torch.tensor([[1.0, 2.0, 3.0, 6.0]])
+    expected = (rewards - rewards.mean()) / rewards.std(correction=0)
+    torch.testing.assert_close(F.group_standardize(rewards), expected)
+
+
+def test_transition_credit_matches_autograd_through_path_scores():
+    generator = torch.Generator().manual_seed(0)
+    log_prob = torch.randn(2, 7, generator=generator, dtype=torch.float64, requires_grad=True)
+    index = torch.randint(0, 7, (2, 4, 3), generator=generator)
+    weight = torch.rand(2, 4, 3, generator=generator, dtype=torch.float64)
+    rewards = torch.randn(2, 4, generator=generator, dtype=torch.float64)
+    scores = F.path_scores(log_prob, index, weight)
+    F.trajectory_matching_loss(scores, rewards).backward()
+    credit = F.transition_credit(F.trajectory_credit(scores, rewards), index, weight, 7)
+    torch.testing.assert_close(log_prob.grad, credit)
+
+
+def test_path_scores_against_loop():
+    log_prob = torch.randn(2, 5)
+    index = torch.randint(0, 5, (2, 3, 4))
+    weight = torch.rand(2, 3, 4)
+    expected = torch.zeros(2, 3)
+    for g in range(2):
+        for i in range(3):
+            for l in range(4):
+                expected[g, i] += weight[g, i, l] * log_prob[g, index[g, i, l]]
+    torch.testing.assert_close(F.path_scores(log_prob, index, weight), expected)
+
+
+def test_gaussian_kl_matches_torch_distributions():
+    generator = torch.Generator().manual_seed(1)
+    mean, ref_mean = torch.randn(2, 10, generator=generator)
+    std, ref_std = torch.rand(2, 10, generator=generator) + 0.1
+    expected = torch.distributions.kl_divergence(
+        torch.distributions.Normal(mean, std), torch.distributions.Normal(ref_mean, ref_std)
+    )
+    torch.testing.assert_close(F.gaussian_kl(mean, std, ref_mean, ref_std), expected)
+    same_std = F.gaussian_kl(mean, std, ref_mean, std)
+    torch.testing.assert_close(same_std, (mean - ref_mean) ** 2 / (2 * std**2))
+
+
+def test_clipped_surrogate_clips_only_beyond_range():
+    log_ratio = torch.log(torch.tensor([0.5, 1.0, 1.5, 1.5]))
+    advantage = torch.tensor([1.0, 1.0, 1.0, -1.0])
+    loss, ratio = F.clipped_surrogate(log_ratio, torch.zeros(4), advantage, 0.2)
+    # ratio 0.5 with A>0: min(0.5, 0.8) = 0.5 (pessimistic, unclipped); ratio 1.5 with A>0 -> 1.2
+    torch.testing.assert_close(loss, torch.tensor([-0.5, -1.0, -1.2, 1.5]))
+    torch.testing.assert_close(ratio, torch.tensor([0.5, 1.0, 1.5, 1.5]))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("where", ["scores", "rewards"])
+def test_non_finite_inputs_raise_naming_the_tensor(bad, where):
+    scores, rewards = torch.zeros(2, 3), torch.rand(2, 3)
+    (scores if where == "scores" else rewards)[1, 2] = bad
+    with pytest.raises(ValueError, match=rf"{where} has 1 non-finite.*\(1, 2\)"):
+        F.trajectory_matching_loss(scores, rewards)
+
+
+def test_group_of_one_raises():
+    with pytest.raises(ValueError, match=r"rewards has shape \(3, 1\).*K >= 2"):
+        F.trajectory_matching_loss(torch.zeros(3, 1), torch.zeros(3, 1))
+
+
+def test_mismatched_shapes_raise():
+    with pytest.raises(ValueError, match=r"scores has shape \(2, 4\) but rewards has shape \(2, 3\)"):
+        F.trajectory_matching_kl(torch.zeros(2, 4), torch.zeros(2, 3))
+
+
+@pytest.mark.parametrize("beta", [-1.0, float("nan"), float("inf")])
+def test_bad_beta_raises(beta):
+    with pytest.raises(ValueError, match="beta must be a finite scalar"):
+        F.trajectory_matching_loss(torch.zeros(1, 2), torch.tensor([[0.0, 1.0]]), beta=beta)
+
+
+def test_entropy_of_uniform_is_log_k():
+    assert math.isclose(F.categorical_entropy(torch.full((6,), -math.log(6))).item(), math.log(6), rel_tol=1e-6)

@@ -1,0 +1,7 @@
+"""torchrl_tmpo: Uni-TMPO trajectory matching for diffusion and flow policies in TorchRL."""
+
+from torchrl_tmpo.objectives import FlowGRPOLoss, TrajectoryMatchingLoss
+
+__version__ = "0.1.0"
+
+__all__ = ["FlowGRPOLoss", "TrajectoryMatchingLoss", "__version__"]

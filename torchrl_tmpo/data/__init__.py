@@ -1,0 +1,10 @@
+"""The trajectory-group TensorDict layout shared by collectors and losses."""
+
+from torchrl_tmpo.data.trajectory_groups import (
+    TrajectoryGroupKeys,
+    check_layout,
+    group_by_id,
+    independent_groups,
+)
+
+__all__ = ["TrajectoryGroupKeys", "check_layout", "group_by_id", "independent_groups"]

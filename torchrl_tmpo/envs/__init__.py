@@ -1,0 +1,5 @@
+"""Environments and reward landscapes."""
+
+from torchrl_tmpo.envs.five_peaks import FivePeakReward
+
+__all__ = ["FivePeakReward"]

@@ -1,0 +1,3 @@
+"""Stochastic flow/diffusion policies (transition kernels, sampler): next release."""
+
+__all__: list[str] = []

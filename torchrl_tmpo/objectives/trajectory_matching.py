@@ -1,0 +1,161 @@
+"""Uni-TMPO's trajectory-matching loss as a TorchRL ``LossModule``."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
+from torchrl_tmpo.objectives.functional import (
+    _check_beta,
+    matching_diagnostics,
+    path_scores,
+    trajectory_credit,
+    trajectory_matching_loss,
+    transition_credit,
+    used_transitions,
+)
+from torchrl_tmpo.objectives.two_pass import two_pass_loss
+
+__all__ = ["TrajectoryMatchingLoss"]
+
+
+class TrajectoryMatchingLoss(TrajectoryGroupLoss):
+    """Forward KL between reward-induced and policy-induced trajectory distributions.
+
+    For each group of K trajectories sharing a context, the target is
+    ``q = softmax(beta * standardized reward)`` and the policy distribution is
+    ``p = softmax(s)`` where ``s_i = sum_l path_weight[i, l] * log_prob[path_index[i, l]]``
+    scores trajectory i from the log-densities of its recorded stochastic
+    transitions, recomputed under the current parameters. ``loss_tm`` is the mean
+    KL(q || p) over informative groups (``max R - min R > reward_eps``); it is exactly
+    zero with a zero gradient when no group is informative.
+
+    Args:
+        actor: module with ``log_prob(transitions) -> Tensor[transitions.batch_size]``.
+
+    Keyword Args:
+        beta: inverse temperature of the target, a schedulable buffer
+            (``loss.beta = 0.5`` updates it in place).
+        reward_eps: informative-group threshold epsilon_R.
+        score_reduction: ``"sum"`` (exact density, the paper) or ``"mean"`` over event dims.
+        reference_actor: frozen reference policy for a separate ``loss_ref_kl`` term.
+        ref_kl_coef: its coefficient (mean per-transition Gaussian KL over used transitions).
+        micro_batch: if set, the two-pass exact gradient: the forward pass builds no
+            graph and ``backward()`` recomputes at most ``micro_batch`` transitions at
+            a time. Same gradient, memory flat in K and U. Gradients then reach only
+            the actor's parameters (not tensors upstream of the input).
+
+    Returns (from ``forward``):
+        TensorDict with ``loss_tm`` (+ ``loss_ref_kl``) and detached diagnostics
+        ``kl``, ``frac_informative``, ``target_entropy``, ``policy_entropy``,
+        ``policy_max_prob``, ``score_std`` (+ ``ref_kl``).
+
+    Examples:
+        >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
+        >>> actor = GaussianStepActor(event_dim=2)
+        >>> loss = TrajectoryMatchingLoss(actor, beta=1.0)
+        >>> td = random_groups(actor, num_groups=4, group_size=8, steps=3)
+        >>> out = loss(td)
+        >>> out["loss_tm"].backward()
+        >>> sorted(out.keys())[:4]
+        ['frac_informative', 'kl', 'loss_tm', 'policy_entropy']
+        >>> loss.set_keys(episode_reward=("trajectories", "reward"))
+        >>> loss.tensor_keys.episode_reward
+        ('trajectories', 'reward')
+    """
+
+    _schedulable_buffers = frozenset({"beta", "ref_kl_coef"})
+
+    def __init__(
+        self,
+        actor: nn.Module,
+        *,
+        beta: float = 1.0,
+        reward_eps: float = 1e-6,
+        score_reduction: str = "sum",
+        reference_actor: nn.Module | None = None,
+        ref_kl_coef: float | None = None,
+        micro_batch: int | None = None,
+    ) -> None:
+        super().__init__(
+            actor,
+            score_reduction=score_reduction,
+            reference_actor=reference_actor,
+            ref_kl_coef=ref_kl_coef,
+        )
+        _check_beta(beta)
+        if micro_batch is not None and (not isinstance(micro_batch, int) or micro_batch < 1):
+            raise ValueError(f"micro_batch must be a positive int or None, got {micro_batch!r}.")
+        self.register_coeff_buffer("beta", beta)
+        self.reward_eps = reward_eps
+        self.micro_batch = micro_batch
+
+    @property
+    def out_keys(self) -> list[str]:
+        keys = ["loss_tm", "kl", "frac_informative", "target_entropy", "policy_entropy",
+                "policy_max_prob", "score_std"]
+        return keys + (["loss_ref_kl", "ref_kl"] if self.reference_actor is not None else [])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        transitions, reward, path_index, path_weight = self._read_groups(tensordict)
+        if self.micro_batch is None:
+            log_prob = self._transition_log_prob(transitions)
+            scores = path_scores(log_prob, path_index, path_weight)
+            self._check_scores(scores, reward)
+            out = {"loss_tm": trajectory_matching_loss(scores, reward, self.beta, self.reward_eps)}
+            out.update(self._reference_kl_terms(transitions, path_index, path_weight))
+        else:
+            out, scores = self._two_pass_forward(transitions, reward, path_index, path_weight)
+        out.update(matching_diagnostics(scores, reward, self.beta.detach(), self.reward_eps))
+        return TensorDict(out, batch_size=[])
+
+    def _two_pass_forward(self, transitions, reward, path_index, path_weight):
+        num_transitions = transitions.batch_size[-1]
+        with torch.no_grad():
+            log_prob = self._transition_log_prob(transitions)
+            scores = path_scores(log_prob, path_index, path_weight)
+            self._check_scores(scores, reward)
+            loss_value = trajectory_matching_loss(scores, reward, self.beta, self.reward_eps)
+            credit = trajectory_credit(scores, reward, self.beta, self.reward_eps)
+            log_prob_coef = transition_credit(credit, path_index, path_weight, num_transitions)
+            values, kl_coef = [loss_value], None
+            if self.reference_actor is not None:
+                used = used_transitions(path_index, path_weight, num_transitions)
+                ref_kl = self._mean_reference_kl(transitions, used)
+                kl_coef = self.ref_kl_coef * used.to(ref_kl.dtype) / used.sum().clamp_min(1)
+                values.append(self.ref_kl_coef * ref_kl)
+        params = [p for p in self.actor_network.parameters() if p.requires_grad]
+
+        def backward_fn(grad_outputs):
+            return self._micro_batched_gradients(
+                transitions, params, log_prob_coef, kl_coef, grad_outputs
+            )
+
+        losses = two_pass_loss(values, params, backward_fn)
+        out = {"loss_tm": losses[0]}
+        if self.reference_actor is not None:
+            out["loss_ref_kl"], out["ref_kl"] = losses[1], ref_kl
+        return out, scores
+
+    def _micro_batched_gradients(self, transitions, params, log_prob_coef, kl_coef, grad_outputs):
+        flat = transitions.reshape(-1)
+        coefficients = [grad_outputs[0] * log_prob_coef.reshape(-1)]
+        if kl_coef is not None:
+            coefficients.append(grad_outputs[1] * kl_coef.reshape(-1))
+        # Transitions whose every coefficient is zero contribute nothing: skip them.
+        active = torch.stack(coefficients).ne(0).any(0).nonzero().squeeze(-1)
+        grads = [torch.zeros_like(p) for p in params]
+        for chunk_index in active.split(self.micro_batch):
+            chunk = flat[chunk_index]
+            with torch.enable_grad():
+                objective = (coefficients[0][chunk_index] * self._transition_log_prob(chunk)).sum()
+                if kl_coef is not None:
+                    kl = self._transition_reference_kl(chunk)
+                    objective = objective + (coefficients[1][chunk_index] * kl).sum()
+                chunk_grads = torch.autograd.grad(objective, params, allow_unused=True)
+            for total, grad in zip(grads, chunk_grads):
+                if grad is not None:
+                    total.add_(grad)
+        return grads

@@ -1,0 +1,193 @@
+"""Small policies that satisfy the loss protocol, for tests and toy examples.
+
+* :class:`GaussianStepActor`: one Gaussian transition ``x_next ~ N(x + f(x, t), std^2)``,
+  chained into multi-step trajectories by :func:`random_groups`. It has the
+  ``transition_moments`` the reference KL needs.
+* :class:`HistogramPolicy`: a one-step 1-D policy with a piecewise-constant density
+  (a categorical over bins, uniform inside a bin). Its score is one exact
+  log-density, and its mode masses are exact: the toy of the five-peak tests.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from torchrl_tmpo.data.trajectory_groups import independent_groups
+
+__all__ = ["GaussianStepActor", "HistogramPolicy", "random_groups"]
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _reduce_event(value: torch.Tensor, reduction: str) -> torch.Tensor:
+    if reduction == "sum":
+        return value.sum(-1)
+    if reduction == "mean":
+        return value.mean(-1)
+    raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}.")
+
+
+class GaussianStepActor(nn.Module):
+    """A Gaussian transition ``x_next ~ N(x + MLP([x, t]), std^2 I)``.
+
+    Args:
+        event_dim: dimension D of the state.
+        hidden: width of the MLP.
+        std: initial (or fixed) standard deviation.
+        learn_std: learn a per-dimension log-std.
+        in_key, time_key, sample_key: keys inside the transitions TensorDict.
+
+    Examples:
+        >>> actor = GaussianStepActor(event_dim=3)
+        >>> step = actor.sample(torch.zeros(5, 3), torch.ones(5))
+        >>> torch.allclose(actor.log_prob(step), step["log_prob"])
+        True
+    """
+
+    def __init__(
+        self,
+        event_dim: int = 2,
+        hidden: int = 32,
+        std: float = 0.5,
+        learn_std: bool = False,
+        *,
+        in_key: str = "x",
+        time_key: str = "t",
+        sample_key: str = "x_next",
+    ) -> None:
+        super().__init__()
+        self.event_dim = event_dim
+        self.net = nn.Sequential(nn.Linear(event_dim + 1, hidden), nn.Tanh(), nn.Linear(hidden, event_dim))
+        log_std = torch.full((event_dim,), math.log(std))
+        self.log_std = nn.Parameter(log_std) if learn_std else nn.Buffer(log_std)
+        self.in_key, self.time_key, self.sample_key = in_key, time_key, sample_key
+
+    def transition_moments(self, transitions: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean ``[*batch, D]`` and std ``[D]`` of each recorded step."""
+        x, t = transitions.get(self.in_key), transitions.get(self.time_key)
+        mean = x + self.net(torch.cat([x, t.unsqueeze(-1)], -1))
+        return mean, self.log_std.exp()
+
+    def log_prob(self, transitions: TensorDictBase, *, reduction: str = "sum") -> torch.Tensor:
+        """Log-density of ``transitions[sample_key]``, summed or averaged over D."""
+        mean, std = self.transition_moments(transitions)
+        z = (transitions.get(self.sample_key) - mean) / std
+        return _reduce_event(-0.5 * z**2 - torch.log(std) - _HALF_LOG_2PI, reduction)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        generator: torch.Generator | None = None,
+        reduction: str = "sum",
+    ) -> TensorDict:
+        """One step from ``x`` (``[*batch, D]``) at time ``t`` (``[*batch]``)."""
+        step = TensorDict({self.in_key: x, self.time_key: t}, batch_size=t.shape)
+        mean, std = self.transition_moments(step)
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        step.set(self.sample_key, mean + std * noise)
+        step.set("log_prob", self.log_prob(step, reduction=reduction))
+        return step
+
+
+def random_groups(
+    actor: GaussianStepActor,
+    num_groups: int,
+    group_size: int,
+    steps: int,
+    *,
+    generator: torch.Generator | None = None,
+    reward_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    reduction: str = "sum",
+) -> TensorDict:
+    """Rolls out ``steps`` chained Gaussian steps per trajectory into the group layout.
+
+    Every trajectory of a group starts from the group's own random state; the
+    reward defaults to the first coordinate of the final state.
+
+    Examples:
+        >>> td = random_groups(GaussianStepActor(), num_groups=2, group_size=4, steps=3)
+        >>> td["transitions"].batch_size, td["trajectories", "path_index"].shape
+        (torch.Size([2, 12]), torch.Size([2, 4, 3]))
+    """
+    start = torch.randn(num_groups, 1, actor.event_dim, generator=generator)
+    x = start.expand(num_groups, group_size, actor.event_dim)
+    records = []
+    for k in range(steps):
+        t = torch.full((num_groups, group_size), 1.0 - k / steps)
+        step = actor.sample(x, t, generator=generator, reduction=reduction)
+        records.append(step)
+        x = step.get(actor.sample_key)
+    reward = (reward_fn or (lambda final: final[..., 0]))(x)
+    return independent_groups(torch.stack(records, dim=-1), reward)
+
+
+class HistogramPolicy(nn.Module):
+    """A one-step policy on ``[low, high]`` with a piecewise-constant density.
+
+    ``x = low + (bin + u) * width`` with ``bin ~ Categorical(softmax(logits))`` and
+    ``u ~ U(0, 1)``; ``log_prob(x) = log_softmax(logits)[bin] - log(width)``.
+    Transitions hold ``sample_key`` ``[*batch, 1]`` and ``"log_prob"``.
+
+    Args:
+        num_bins: number of bins.
+        low, high: support.
+        sample_key: key of the sample inside the transitions.
+
+    Examples:
+        >>> policy = HistogramPolicy(num_bins=4, low=0.0, high=1.0)
+        >>> step = policy.sample(3)
+        >>> step["log_prob"]  # uniform start: density 1 on [0, 1]
+        tensor([0., 0., 0.])
+        >>> policy.interval_mass(0.0, 0.375).item()
+        0.375
+    """
+
+    def __init__(
+        self, num_bins: int = 200, low: float = -1.0, high: float = 1.0, *, sample_key: str = "x_next"
+    ) -> None:
+        super().__init__()
+        if not high > low:
+            raise ValueError(f"HistogramPolicy needs high > low, got low={low}, high={high}.")
+        self.logits = nn.Parameter(torch.zeros(num_bins))
+        self.low, self.high, self.num_bins = low, high, num_bins
+        self.width = (high - low) / num_bins
+        self.sample_key = sample_key
+
+    def _bin_of(self, x: torch.Tensor) -> torch.Tensor:
+        index = torch.floor((x - self.low) / self.width).long()
+        return index.clamp(0, self.num_bins - 1)
+
+    def log_prob(self, transitions: TensorDictBase, *, reduction: str = "sum") -> torch.Tensor:
+        """Exact log-density of each sample (one event dim: reduction is moot)."""
+        x = transitions.get(self.sample_key).squeeze(-1)
+        return torch.log_softmax(self.logits, -1)[self._bin_of(x)] - math.log(self.width)
+
+    @torch.no_grad()
+    def sample(self, num_samples: int, generator: torch.Generator | None = None) -> TensorDict:
+        probs = torch.softmax(self.logits, -1)
+        bins = torch.multinomial(probs, num_samples, replacement=True, generator=generator)
+        jitter = torch.rand(num_samples, generator=generator)
+        x = self.low + (bins + jitter) * self.width
+        step = TensorDict({self.sample_key: x.unsqueeze(-1)}, batch_size=[num_samples])
+        step.set("log_prob", self.log_prob(step))
+        return step
+
+    @torch.no_grad()
+    def interval_mass(self, low: float, high: float) -> torch.Tensor:
+        """Exact probability of ``[low, high]``."""
+        edges = self.low + self.width * torch.arange(self.num_bins + 1, dtype=torch.float64)
+        overlap = (edges[1:].clamp(max=high) - edges[:-1].clamp(min=low)).clamp(min=0) / self.width
+        return (torch.softmax(self.logits.double(), -1) * overlap).sum().to(self.logits.dtype)
+
+    @torch.no_grad()
+    def density(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bin centers and density values, for plots."""
+        centers = self.low + self.width * (torch.arange(self.num_bins) + 0.5)
+        return centers, torch.softmax(self.logits, -1) / self.width
