@@ -21,7 +21,20 @@ from dataclasses import dataclass
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 
-__all__ = ["TrajectoryGroupKeys", "independent_groups", "group_by_id", "check_layout"]
+__all__ = [
+    "MissingEntryError",
+    "TrajectoryGroupKeys",
+    "independent_groups",
+    "group_by_id",
+    "check_layout",
+]
+
+
+class MissingEntryError(KeyError):
+    """A required TensorDict entry is absent. A ``KeyError`` with a readable message."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
 
 
 @dataclass
@@ -180,9 +193,10 @@ def check_layout(
         key = getattr(keys, name)
         value = td.get(key, None)
         if value is None:
-            raise KeyError(
+            present = ", ".join(sorted(map(str, td.keys(True, True))))
+            raise MissingEntryError(
                 f"The trajectory-group TensorDict has no entry {key!r} ({name}); "
-                f"its keys are {sorted(map(str, td.keys(True, True)))}. Rename with set_keys({name}=...)."
+                f"its entries are: {present}. Rename with set_keys({name}=...)."
             )
         entries[name] = value
     transitions, reward, path_index = (entries[n] for n in ("transitions", "episode_reward", "path_index"))

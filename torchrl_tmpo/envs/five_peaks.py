@@ -24,8 +24,8 @@ class FivePeakReward:
 
     Examples:
         >>> reward = FivePeakReward.line()
-        >>> reward(reward.centers).tolist()
-        [1.0, 0.949999988079071, 0.8999999761581543, 0.8500000238418579, 0.800000011920929]
+        >>> [round(r, 4) for r in reward(reward.centers).tolist()]
+        [1.0, 0.95, 0.9, 0.85, 0.8]
         >>> reward.mode_of(torch.tensor([[0.41], [0.6]]), radius=0.1).tolist()
         [3, -1]
     """

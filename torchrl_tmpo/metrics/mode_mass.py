@@ -34,4 +34,4 @@ def normalized_entropy(mass: torch.Tensor) -> torch.Tensor:
         return torch.zeros((), dtype=mass.dtype)
     share = mass / total
     entropy = -torch.xlogy(share, share).sum()
-    return entropy / math.log(mass.numel())
+    return entropy / math.log(mass.numel()) + 0.0  # + 0.0 turns -0.0 into 0.0

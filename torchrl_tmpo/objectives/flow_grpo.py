@@ -6,6 +6,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from torchrl_tmpo.data.trajectory_groups import MissingEntryError
 from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
     clipped_surrogate,
@@ -98,7 +99,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         log_prob_key = self.tensor_keys.sample_log_prob
         sample_log_prob = transitions.get(log_prob_key, None)
         if sample_log_prob is None:
-            raise KeyError(
+            raise MissingEntryError(
                 f"FlowGRPOLoss needs the sampling-time log-density at {log_prob_key!r} inside "
                 f"{self.tensor_keys.transitions!r}; set_keys(sample_log_prob=...) renames it."
             )

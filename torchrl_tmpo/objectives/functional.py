@@ -38,6 +38,7 @@ __all__ = [
     "gaussian_kl",
     "categorical_entropy",
     "matching_diagnostics",
+    "standardized_target_fixed_point",
 ]
 
 
@@ -200,7 +201,7 @@ def trajectory_matching_kl(
         >>> kl, informative = trajectory_matching_kl(
         ...     torch.tensor([[0.0, 0.0]]), torch.tensor([[0.0, 1.0]]), beta=1.0)
         >>> round(kl.item(), 4), informative.tolist()
-        (0.3320, [True])
+        (0.3278, [True])
     """
     check_group_inputs(rewards, scores)
     _check_beta(beta)
@@ -427,3 +428,50 @@ def matching_diagnostics(
     out["kl"] = torch.where(informative, kl, torch.zeros_like(kl)).sum() / informative.sum().clamp_min(1)
     out["frac_informative"] = informative.to(scores.dtype).mean()
     return out
+
+
+def standardized_target_fixed_point(
+    reward_values: Tensor,
+    beta: float,
+    base_weight: Tensor | None = None,
+    iterations: int = 1000,
+) -> tuple[Tensor, float]:
+    """Population fixed point of matching with a *standardized* Boltzmann target.
+
+    With K -> infinity, ``softmax(s)`` matches ``softmax(beta * R~)`` for every group
+    exactly when the policy density is ``pi(x) ∝ exp(beta * R(x) / sigma)`` with
+    ``sigma`` the reward std under ``pi`` itself (the mean cancels in the softmax).
+    This solves ``sigma = std_pi_sigma(R)`` by iterating from the uniform policy,
+    on a grid of points carrying ``base_weight`` (cell volumes; default uniform).
+
+    Standardization makes the effective temperature adapt: as ``pi`` concentrates,
+    ``sigma`` shrinks and ``beta / sigma`` grows. Above a critical beta the only
+    fixed point is a collapsed one (``sigma -> 0``); it is returned as such.
+
+    Args:
+        reward_values: ``[N]`` rewards at the grid points.
+        beta: inverse temperature.
+        base_weight: ``[N]`` base measure of each grid point.
+        iterations: fixed-point iterations.
+
+    Returns:
+        ``(weights, sigma)``: ``[N]`` probabilities of the grid points, and sigma.
+
+    Examples:
+        >>> rewards = torch.linspace(0, 1, 101)   # rewards spread evenly on [0, 1]
+        >>> round(standardized_target_fixed_point(rewards, beta=0.5)[1], 4)
+        0.2679
+        >>> standardized_target_fixed_point(rewards, beta=1.0)[1] < 1e-12  # collapsed
+        True
+    """
+    reward_values = reward_values.double()
+    log_base = torch.zeros_like(reward_values) if base_weight is None else base_weight.double().log()
+    weights = torch.softmax(log_base, 0)
+    sigma = float(torch.sqrt((weights * (reward_values - (weights * reward_values).sum()) ** 2).sum()))
+    for _ in range(iterations):
+        if sigma < 1e-12:
+            break
+        weights = torch.softmax(log_base + beta * reward_values / sigma, 0)
+        mean = (weights * reward_values).sum()
+        sigma = float(torch.sqrt((weights * (reward_values - mean) ** 2).sum()))
+    return weights, sigma

@@ -180,11 +180,45 @@ class HistogramPolicy(nn.Module):
         return step
 
     @torch.no_grad()
+    def sample_groups(
+        self,
+        num_groups: int,
+        group_size: int,
+        reward_fn: Callable[[torch.Tensor], torch.Tensor],
+        generator: torch.Generator | None = None,
+    ) -> TensorDict:
+        """Samples G x K one-step trajectories into the trajectory-group layout.
+
+        ``reward_fn`` maps samples ``[..., 1]`` to rewards ``[...]``.
+
+        Examples:
+            >>> td = HistogramPolicy().sample_groups(3, 4, lambda x: x[..., 0])
+            >>> td["trajectories", "episode_reward"].shape, td["transitions"].batch_size
+            (torch.Size([3, 4]), torch.Size([3, 4]))
+        """
+        transitions = self.sample(num_groups * group_size, generator).reshape(num_groups, group_size, 1)
+        reward = reward_fn(transitions.get(self.sample_key).squeeze(-2))
+        return independent_groups(transitions, reward)
+
+    @torch.no_grad()
     def interval_mass(self, low: float, high: float) -> torch.Tensor:
         """Exact probability of ``[low, high]``."""
         edges = self.low + self.width * torch.arange(self.num_bins + 1, dtype=torch.float64)
         overlap = (edges[1:].clamp(max=high) - edges[:-1].clamp(min=low)).clamp(min=0) / self.width
         return (torch.softmax(self.logits.double(), -1) * overlap).sum().to(self.logits.dtype)
+
+    @torch.no_grad()
+    def expectation(self, fn: Callable[[torch.Tensor], torch.Tensor], points_per_bin: int = 16) -> torch.Tensor:
+        """``E_pi[fn(x)]`` by midpoint quadrature inside each bin (``fn``: ``[..., 1] -> [...]``).
+
+        Examples:
+            >>> round(HistogramPolicy(num_bins=10, low=0.0, high=1.0).expectation(lambda x: x[..., 0]).item(), 4)
+            0.5
+        """
+        offsets = (torch.arange(points_per_bin) + 0.5) / points_per_bin
+        points = self.low + self.width * (torch.arange(self.num_bins).unsqueeze(-1) + offsets)
+        values = fn(points.unsqueeze(-1)).mean(-1)
+        return (torch.softmax(self.logits, -1) * values).sum()
 
     @torch.no_grad()
     def density(self) -> tuple[torch.Tensor, torch.Tensor]:

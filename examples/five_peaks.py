@@ -1,0 +1,159 @@
+"""Five-peak toy: trajectory matching keeps modes, reward maximization collapses.
+
+A one-step policy (a 1-D histogram density, its score one exact log-density) is
+post-trained on a five-peak reward whose peak heights differ (1.0 ... 0.8), from
+the same uniform start and budget, with ``TrajectoryMatchingLoss`` (Uni-TMPO) and
+with ``FlowGRPOLoss`` (reward maximization). The matching result is compared with
+the population fixed point of the standardized Boltzmann target,
+``pi ∝ exp(beta R / sigma_pi)``.
+
+    python examples/five_peaks.py --out runs/five_peaks
+
+Writes ``metrics.json``, ``densities.png``, ``mode_mass.png`` and TorchRL CSV logs to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
+from torchrl_tmpo.metrics import normalized_entropy  # noqa: E402
+from torchrl_tmpo.objectives.functional import standardized_target_fixed_point  # noqa: E402
+from torchrl_tmpo.testing import HistogramPolicy  # noqa: E402
+
+METHODS = {"tmpo": (TrajectoryMatchingLoss, "loss_tm"), "reward_max": (FlowGRPOLoss, "loss_policy")}
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/five_peaks"))
+    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--groups", type=int, default=16)
+    parser.add_argument("--group-size", type=int, default=16)
+    parser.add_argument("--beta", type=float, default=1.0)
+    parser.add_argument("--clip-epsilon", type=float, default=0.2)
+    parser.add_argument("--lr", type=float, default=0.05)
+    parser.add_argument("--bins", type=int, default=200)
+    parser.add_argument("--mode-radius", type=float, default=0.15)
+    parser.add_argument("--eval-every", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args()
+
+
+def mode_masses(policy: HistogramPolicy, reward: FivePeakReward, radius: float) -> list[float]:
+    return [policy.interval_mass(c - radius, c + radius).item() for c in reward.centers.squeeze(-1).tolist()]
+
+
+def train(name: str, args, reward: FivePeakReward, logger: CSVLogger) -> tuple[HistogramPolicy, dict]:
+    loss_cls, loss_key = METHODS[name]
+    kwargs = {"beta": args.beta} if name == "tmpo" else {"clip_epsilon": args.clip_epsilon}
+    policy = HistogramPolicy(num_bins=args.bins)  # uniform start, shared by both methods
+    loss = loss_cls(policy, **kwargs)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
+    generator = torch.Generator().manual_seed(args.seed)
+    history = {"step": [], "mode_mass": [], "expected_reward": [], "mode_entropy": []}
+    for step in tqdm(range(args.steps + 1), desc=name, leave=False):
+        if step % args.eval_every == 0 or step == args.steps:
+            mass = mode_masses(policy, reward, args.mode_radius)
+            history["step"].append(step)
+            history["mode_mass"].append(mass)
+            history["expected_reward"].append(policy.expectation(reward).item())
+            history["mode_entropy"].append(normalized_entropy(torch.tensor(mass)).item())
+            logger.log_scalar(f"{name}/expected_reward", history["expected_reward"][-1], step)
+            logger.log_scalar(f"{name}/mode_entropy", history["mode_entropy"][-1], step)
+        if step == args.steps:
+            break
+        out = loss(policy.sample_groups(args.groups, args.group_size, reward, generator))
+        optimizer.zero_grad()
+        out[loss_key].backward()
+        optimizer.step()
+    return policy, history
+
+
+def plot(args, reward, policies, histories, target_density, grid) -> None:
+    fig, axes = plt.subplots(len(policies), 1, figsize=(8, 2.6 * len(policies)), sharex=True)
+    for ax, (name, policy) in zip(axes, policies.items()):
+        centers, density = policy.density()
+        top = max(density.max().item(), target_density.max().item())
+        ax.fill_between(grid, reward(grid.unsqueeze(-1)) * top, color="0.88", label="reward (scaled)")
+        ax.plot(grid, target_density, "k--", lw=1.2, label=f"target fixed point (beta={args.beta})")
+        ax.step(centers, density, where="mid", lw=1.5, color="C0" if name == "tmpo" else "C3", label=name)
+        ax.set(ylabel="density", title=name)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1].set_xlabel("x")
+    fig.tight_layout()
+    fig.savefig(args.out / "densities.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, len(histories), figsize=(10, 3.5), sharey=True)
+    for ax, (name, history) in zip(axes, histories.items()):
+        mass = torch.tensor(history["mode_mass"])
+        for mode in range(mass.shape[1]):
+            ax.plot(history["step"], mass[:, mode], label=f"peak {mode} (h={reward.heights[mode]:.2f})")
+        ax.set(title=name, xlabel="update", ylabel="mode mass")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out / "mode_mass.png", dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    args = parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(args.seed)
+    reward = FivePeakReward.line()
+    logger = CSVLogger(exp_name="five_peaks", log_dir=str(args.out))
+    policies, histories = {}, {}
+    for name in METHODS:
+        policies[name], histories[name] = train(name, args, reward, logger)
+
+    grid = torch.linspace(-1, 1, 4001)[:-1] + 1 / 4000
+    weights, sigma = standardized_target_fixed_point(reward(grid.unsqueeze(-1)), args.beta)
+    target_density = (weights / (2 / grid.numel())).float()
+    target_mass = [
+        weights[(grid - c).abs() <= args.mode_radius].sum().item() for c in reward.centers.squeeze(-1).tolist()
+    ]
+    plot(args, reward, policies, histories, target_density, grid)
+
+    metrics = {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "peak_heights": reward.heights.tolist(),
+        "target_fixed_point": {"mode_mass": target_mass, "sigma": sigma},
+    }
+    for name, history in histories.items():
+        mass = history["mode_mass"][-1]
+        metrics[name] = {
+            "mode_mass": mass,
+            "top_mode_mass": mass[0],
+            "min_mode_mass": min(mass),
+            "modes_kept": sum(m >= 0.08 for m in mass),
+            "mode_entropy": history["mode_entropy"][-1],
+            "expected_reward": history["expected_reward"][-1],
+            "history": history,
+        }
+    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+
+    print(f"five peaks, heights {[round(h, 2) for h in reward.heights.tolist()]}, {args.steps} updates")
+    print(f"  target fixed point    mode mass {[round(m, 3) for m in target_mass]}")
+    for name in METHODS:
+        m = metrics[name]
+        print(
+            f"  {name:<12} mode mass {[round(v, 3) for v in m['mode_mass']]}  kept {m['modes_kept']}/5  "
+            f"entropy {m['mode_entropy']:.2f}  E[R] {m['expected_reward']:.3f}"
+        )
+    print(f"  wrote {args.out}/metrics.json, densities.png, mode_mass.png")
+
+
+if __name__ == "__main__":
+    main()
