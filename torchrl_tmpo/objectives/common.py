@@ -11,7 +11,12 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_tmpo.data.trajectory_groups import TrajectoryGroupKeys, check_layout, group_by_id
-from torchrl_tmpo.objectives.functional import check_group_inputs, gaussian_kl, used_transitions
+from torchrl_tmpo.objectives.functional import (
+    check_group_inputs,
+    gaussian_kl,
+    masked_mean,
+    used_transitions,
+)
 
 __all__ = ["TrajectoryGroupLoss"]
 
@@ -156,17 +161,12 @@ class TrajectoryGroupLoss(LossModule):
             return kl
         return kl.sum(event_dims) if self.score_reduction == "sum" else kl.mean(event_dims)
 
-    def _mean_reference_kl(self, transitions: TensorDictBase, used: torch.Tensor) -> torch.Tensor:
-        """Mean per-transition reference KL over the ``used`` transitions (0 if none)."""
-        kl = self._transition_reference_kl(transitions)
-        return torch.where(used, kl, torch.zeros_like(kl)).sum() / used.sum().clamp_min(1)
-
     def _reference_kl_terms(self, transitions, path_index, path_weight) -> dict[str, torch.Tensor]:
         """``loss_ref_kl`` and the detached ``ref_kl`` diagnostic (empty without a reference)."""
         if self.reference_actor is None:
             return {}
         used = used_transitions(path_index, path_weight, transitions.batch_size[-1])
-        ref_kl = self._mean_reference_kl(transitions, used)
+        ref_kl = masked_mean(self._transition_reference_kl(transitions), used)
         return {"loss_ref_kl": self.ref_kl_coef * ref_kl, "ref_kl": ref_kl.detach()}
 
     def _check_scores(self, scores: torch.Tensor, reward: torch.Tensor) -> None:

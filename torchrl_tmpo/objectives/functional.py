@@ -34,6 +34,7 @@ __all__ = [
     "path_scores",
     "gather_path",
     "used_transitions",
+    "masked_mean",
     "clipped_surrogate",
     "gaussian_kl",
     "categorical_entropy",
@@ -230,8 +231,7 @@ def trajectory_matching_loss(
         (0.0, 0.0)
     """
     kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps)
-    num_informative = informative.sum().clamp_min(1)
-    return torch.where(informative, kl, torch.zeros_like(kl)).sum() / num_informative
+    return masked_mean(kl, informative)
 
 
 def trajectory_credit(
@@ -345,6 +345,16 @@ def used_transitions(path_index: Tensor, path_weight: Tensor, num_transitions: i
     return referenced > 0
 
 
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean of ``values`` where ``mask`` is true; 0 (with a zero gradient) if it never is.
+
+    Examples:
+        >>> masked_mean(torch.tensor([1.0, 2.0, float("nan")]), torch.tensor([True, True, False]))
+        tensor(1.5000)
+    """
+    return torch.where(mask, values, torch.zeros_like(values)).sum() / mask.sum().clamp_min(1)
+
+
 def clipped_surrogate(
     log_prob: Tensor, old_log_prob: Tensor, advantage: Tensor, clip_epsilon: float
 ) -> tuple[Tensor, Tensor]:
@@ -425,7 +435,7 @@ def matching_diagnostics(
         "score_std": scores.std(-1, correction=0),
     }
     out = {name: value[selected].mean() for name, value in per_group.items()}
-    out["kl"] = torch.where(informative, kl, torch.zeros_like(kl)).sum() / informative.sum().clamp_min(1)
+    out["kl"] = masked_mean(kl, informative)
     out["frac_informative"] = informative.to(scores.dtype).mean()
     return out
 

@@ -9,6 +9,7 @@ from torch import nn
 from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
     _check_beta,
+    masked_mean,
     matching_diagnostics,
     path_scores,
     trajectory_credit,
@@ -114,7 +115,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
     def _two_pass_forward(self, transitions, reward, path_index, path_weight):
         num_transitions = transitions.batch_size[-1]
         with torch.no_grad():
-            log_prob = self._transition_log_prob(transitions)
+            log_prob = self._chunked(self._transition_log_prob, transitions)
             scores = path_scores(log_prob, path_index, path_weight)
             self._check_scores(scores, reward)
             loss_value = trajectory_matching_loss(scores, reward, self.beta, self.reward_eps)
@@ -123,7 +124,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             values, kl_coef = [loss_value], None
             if self.reference_actor is not None:
                 used = used_transitions(path_index, path_weight, num_transitions)
-                ref_kl = self._mean_reference_kl(transitions, used)
+                kl = self._chunked(self._transition_reference_kl, transitions)
+                ref_kl = masked_mean(kl, used)
                 kl_coef = self.ref_kl_coef * used.to(ref_kl.dtype) / used.sum().clamp_min(1)
                 values.append(self.ref_kl_coef * ref_kl)
         params = [p for p in self.actor_network.parameters() if p.requires_grad]
@@ -138,6 +140,13 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         if self.reference_actor is not None:
             out["loss_ref_kl"], out["ref_kl"] = losses[1], ref_kl
         return out, scores
+
+    def _chunked(self, per_transition_fn, transitions: TensorDictBase) -> torch.Tensor:
+        """``per_transition_fn`` over at most ``micro_batch`` transitions at a time."""
+        flat = transitions.reshape(-1)
+        pieces = [per_transition_fn(flat[start : start + self.micro_batch])
+                  for start in range(0, flat.batch_size[0], self.micro_batch)]
+        return torch.cat(pieces).reshape(transitions.batch_size)
 
     def _micro_batched_gradients(self, transitions, params, log_prob_coef, kl_coef, grad_outputs):
         flat = transitions.reshape(-1)

@@ -1,0 +1,31 @@
+"""Examples run end to end and write their metrics and plots (numbers not asserted here)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_five_peaks_example_writes_metrics_and_plots(tmp_path):
+    command = [sys.executable, str(ROOT / "examples" / "five_peaks.py"), "--out", str(tmp_path), "--steps", "20"]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "tmpo" in result.stdout and "reward_max" in result.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for method in ("tmpo", "reward_max"):
+        mass = metrics[method]["mode_mass"]
+        assert len(mass) == 5 and all(0.0 <= m <= 1.0 for m in mass) and sum(mass) <= 1.0 + 1e-6
+        assert 0.0 <= metrics[method]["mode_entropy"] <= 1.0
+    assert abs(sum(metrics["target_fixed_point"]["mode_mass"]) - 1.0) < 0.2
+    for name in ("densities.png", "mode_mass.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_readme_quickstart_runs_and_keeps_the_modes_it_claims():
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("## Quickstart") :]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    masses = json.loads(result.stdout.strip().splitlines()[-1].split(":", 1)[1])
+    assert len(masses) == 5 and min(masses) >= 0.08, result.stdout
