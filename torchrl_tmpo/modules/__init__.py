@@ -1,3 +1,30 @@
-"""Stochastic flow/diffusion policies (transition kernels, sampler): next release."""
+"""Stochastic flow/diffusion policies: transition kernels, sampler, velocity networks."""
 
-__all__: list[str] = []
+from torchrl_tmpo.modules.flow_sampler import FlowSampler, time_grid
+from torchrl_tmpo.modules.transition_kernels import (
+    DDIM,
+    EulerODE,
+    FlowNoise,
+    FlowSDE,
+    NoiseHead,
+    TransitionKernel,
+    gaussian_log_prob,
+    vp_alpha_bar,
+)
+from torchrl_tmpo.modules.velocity_nets import ChunkVelocity, MLPVelocity, sinusoidal_time_embedding
+
+__all__ = [
+    "ChunkVelocity",
+    "DDIM",
+    "EulerODE",
+    "FlowNoise",
+    "FlowSDE",
+    "FlowSampler",
+    "MLPVelocity",
+    "NoiseHead",
+    "TransitionKernel",
+    "gaussian_log_prob",
+    "sinusoidal_time_embedding",
+    "time_grid",
+    "vp_alpha_bar",
+]

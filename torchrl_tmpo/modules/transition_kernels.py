@@ -1,0 +1,241 @@
+"""Gaussian transition kernels of stochastic flow and diffusion samplers.
+
+A kernel turns the network output at ``(x, t)`` into the law of the next state
+``x_next ~ N(mean, std^2 I)`` at ``t_next``. Every kernel has one interface::
+
+    mean, std = kernel.moments(x, t, t_next, model_output, cond)
+    log_prob  = gaussian_log_prob(x_next, mean, std, event_ndim, reduction)
+
+Times follow the rectified-flow convention: ``x_t = (1 - t) x_data + t noise``,
+sampling goes from ``t = 1`` (noise) to ``t = 0`` (data), so ``dt = t_next - t < 0``.
+Flow kernels read a velocity ``v = noise - x_data``; :class:`DDIM` reads an
+epsilon prediction and a schedule ``alpha_bar(t)``.
+
+Deterministic kernels (:class:`EulerODE`, ``DDIM(eta=0)``) have ``stochastic = False``
+and ``std = 0``; samplers record no log-density for their steps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "TransitionKernel",
+    "FlowSDE",
+    "FlowNoise",
+    "DDIM",
+    "EulerODE",
+    "gaussian_log_prob",
+    "vp_alpha_bar",
+    "NoiseHead",
+]
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _per_sample(value: Tensor, like: Tensor) -> Tensor:
+    """Reshapes a ``[B]`` time to broadcast against ``[B, *event]``."""
+    return value.reshape(value.shape + (1,) * (like.ndim - value.ndim))
+
+
+def gaussian_log_prob(
+    x_next: Tensor, mean: Tensor, std: Tensor, event_ndim: int, reduction: str = "sum"
+) -> Tensor:
+    """Log-density of ``N(mean, std^2)`` at ``x_next``, reduced over the last ``event_ndim`` dims.
+
+    Args:
+        x_next: ``[*batch, *event]``.
+        mean: same shape.
+        std: broadcastable to ``mean``, > 0.
+        event_ndim: number of trailing event dimensions.
+        reduction: ``"sum"`` (the exact density of the step) or ``"mean"`` (per element).
+
+    Examples:
+        >>> gaussian_log_prob(torch.zeros(2, 3), torch.zeros(2, 3), torch.ones(()), 1).shape
+        torch.Size([2])
+    """
+    z = (x_next - mean) / std
+    elementwise = -0.5 * z**2 - torch.log(std).expand_as(z) - _HALF_LOG_2PI
+    dims = tuple(range(elementwise.ndim - event_ndim, elementwise.ndim))
+    if reduction == "sum":
+        return elementwise.sum(dims)
+    if reduction == "mean":
+        return elementwise.mean(dims)
+    raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}.")
+
+
+class TransitionKernel(nn.Module):
+    """Base class: ``moments(x, t, t_next, model_output, cond) -> (mean, std)``."""
+
+    stochastic: bool = True
+
+    def moments(
+        self, x: Tensor, t: Tensor, t_next: Tensor, model_output: Tensor, cond=None
+    ) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+
+class EulerODE(TransitionKernel):
+    """The deterministic probability-flow step ``x + v dt`` (std 0).
+
+    Examples:
+        >>> mean, std = EulerODE().moments(torch.ones(1, 2), torch.tensor([1.0]), torch.tensor([0.5]), torch.ones(1, 2))
+        >>> mean, std
+        (tensor([[0.5000, 0.5000]]), tensor(0.))
+    """
+
+    stochastic = False
+
+    def moments(self, x, t, t_next, model_output, cond=None):
+        dt = _per_sample(t_next - t, x)
+        return x + model_output * dt, x.new_zeros(())
+
+
+class FlowSDE(TransitionKernel):
+    """Flow-GRPO's SDE step (algebraically pi_RL's Flow-SDE), noise level ``a``.
+
+    With ``s_t = a * sqrt(t / (1 - t))`` and ``dt = t_next - t < 0``::
+
+        mean = x (1 + s_t^2 dt / (2 t)) + v (1 + s_t^2 (1 - t) / (2 t)) dt
+        std  = s_t sqrt(-dt)
+
+    ``s_t`` is singular at ``t = 1``: as in Flow-GRPO, ``1 - t`` in its denominator
+    is then replaced by ``1 - t_next`` (the next grid point). As ``a -> 0`` the mean
+    tends to the Euler ODE mean ``x + v dt``.
+
+    Args:
+        noise_level: ``a`` (Flow-GRPO uses 0.7 for SD3).
+
+    Examples:
+        >>> kernel = FlowSDE(noise_level=0.7)
+        >>> x, v = torch.zeros(1, 2), torch.ones(1, 2)
+        >>> mean, std = kernel.moments(x, torch.tensor([0.5]), torch.tensor([0.4]), v)
+        >>> mean.shape, std.shape
+        (torch.Size([1, 2]), torch.Size([1, 1]))
+    """
+
+    def __init__(self, noise_level: float = 0.7) -> None:
+        super().__init__()
+        if not noise_level > 0:
+            raise ValueError(f"FlowSDE needs noise_level > 0, got {noise_level!r}.")
+        self.noise_level = noise_level
+
+    def moments(self, x, t, t_next, model_output, cond=None):
+        if (t_next >= t).any():
+            raise ValueError("FlowSDE steps go from noise to data: t_next must be < t.")
+        one_minus_t = torch.where(t >= 1.0, 1.0 - t_next, 1.0 - t)
+        noise_scale = self.noise_level * torch.sqrt(t / one_minus_t)
+        t_, dt, s2 = (_per_sample(value, x) for value in (t, t_next - t, noise_scale**2))
+        mean = x * (1 + s2 * dt / (2 * t_)) + model_output * (1 + s2 * (1 - t_) / (2 * t_)) * dt
+        return mean, torch.sqrt(s2) * torch.sqrt(-dt)
+
+
+class NoiseHead(nn.Module):
+    """A small MLP ``[x, t] -> raw`` per event element, the default FlowNoise std head.
+
+    Args:
+        event_shape: shape of one state.
+        hidden: width.
+        cond_dim: width of a flat tensor condition appended to the input (0: none).
+    """
+
+    def __init__(self, event_shape: tuple[int, ...], hidden: int = 64, cond_dim: int = 0) -> None:
+        super().__init__()
+        self.event_shape = tuple(event_shape)
+        size = math.prod(self.event_shape)
+        self.cond_dim = cond_dim
+        self.net = nn.Sequential(nn.Linear(size + 1 + cond_dim, hidden), nn.SiLU(), nn.Linear(hidden, size))
+
+    def forward(self, x: Tensor, t: Tensor, cond=None) -> Tensor:
+        batch_shape = x.shape[: x.ndim - len(self.event_shape)]
+        inputs = [x.reshape(*batch_shape, -1), t.reshape(*batch_shape, 1)]
+        if self.cond_dim:
+            inputs.append(cond.reshape(*batch_shape, -1))
+        return self.net(torch.cat(inputs, -1)).reshape(x.shape)
+
+
+class FlowNoise(TransitionKernel):
+    """pi_RL's Flow-Noise step: the Euler ODE mean plus a learned, bounded std.
+
+    ``log std = log sigma_min + (log sigma_max - log sigma_min) * sigmoid(head(x, t, cond))``,
+    so ``std`` stays inside ``[sigma_min, sigma_max]``.
+
+    Args:
+        noise_head: module ``(x, t, cond) -> raw`` shaped like ``x`` (e.g. :class:`NoiseHead`).
+        sigma_min, sigma_max: bounds of the std.
+
+    Examples:
+        >>> kernel = FlowNoise(NoiseHead((2,)), sigma_min=0.05, sigma_max=0.5)
+        >>> _, std = kernel.moments(torch.zeros(4, 2), torch.ones(4), torch.full((4,), 0.9), torch.zeros(4, 2))
+        >>> bool(((std >= 0.05) & (std <= 0.5)).all())
+        True
+    """
+
+    def __init__(self, noise_head: nn.Module, sigma_min: float = 0.05, sigma_max: float = 0.5) -> None:
+        super().__init__()
+        if not 0 < sigma_min < sigma_max:
+            raise ValueError(f"FlowNoise needs 0 < sigma_min < sigma_max, got {sigma_min}, {sigma_max}.")
+        self.noise_head = noise_head
+        self.log_sigma_min, self.log_sigma_max = math.log(sigma_min), math.log(sigma_max)
+
+    def moments(self, x, t, t_next, model_output, cond=None):
+        mean = x + model_output * _per_sample(t_next - t, x)
+        raw = self.noise_head(x, t, cond)
+        log_std = self.log_sigma_min + (self.log_sigma_max - self.log_sigma_min) * torch.sigmoid(raw)
+        return mean, log_std.exp()
+
+
+def vp_alpha_bar(t: Tensor, beta_min: float = 0.1, beta_max: float = 20.0) -> Tensor:
+    """The variance-preserving (DDPM linear-beta) schedule in continuous time.
+
+    ``alpha_bar(t) = exp(-(beta_min t + (beta_max - beta_min) t^2 / 2))``: 1 at ``t = 0``,
+    about 4e-5 at ``t = 1``.
+
+    Examples:
+        >>> vp_alpha_bar(torch.tensor([0.0, 1.0]))
+        tensor([1.0000e+00, 4.3186e-05])
+    """
+    return torch.exp(-(beta_min * t + 0.5 * (beta_max - beta_min) * t**2))
+
+
+class DDIM(TransitionKernel):
+    """DDIM step for epsilon-prediction diffusion, with DDPO's stochastic ``eta > 0``.
+
+    With ``a = alpha_bar(t)``, ``a' = alpha_bar(t_next)``::
+
+        x0   = (x - sqrt(1 - a) eps) / sqrt(a)
+        std  = eta * sqrt((1 - a') / (1 - a) * (1 - a / a'))
+        mean = sqrt(a') x0 + sqrt(1 - a' - std^2) eps
+
+    ``eta = 0`` is the deterministic DDIM step (``stochastic = False``).
+
+    Args:
+        eta: stochasticity (DDPO uses 1.0).
+        alpha_bar: schedule ``t -> alpha_bar(t)`` (default :func:`vp_alpha_bar`).
+
+    Examples:
+        >>> kernel = DDIM(eta=1.0)
+        >>> mean, std = kernel.moments(torch.zeros(1, 2), torch.tensor([0.5]), torch.tensor([0.4]), torch.zeros(1, 2))
+        >>> float(std.squeeze()) > 0
+        True
+    """
+
+    def __init__(self, eta: float = 1.0, alpha_bar: Callable[[Tensor], Tensor] = vp_alpha_bar) -> None:
+        super().__init__()
+        if eta < 0:
+            raise ValueError(f"DDIM needs eta >= 0, got {eta!r}.")
+        self.eta = eta
+        self.alpha_bar = alpha_bar
+        self.stochastic = eta > 0
+
+    def moments(self, x, t, t_next, model_output, cond=None):
+        a, a_next = (_per_sample(self.alpha_bar(time), x) for time in (t, t_next))
+        x0 = (x - torch.sqrt(1 - a) * model_output) / torch.sqrt(a)
+        variance = (1 - a_next) / (1 - a) * (1 - a / a_next)
+        std = self.eta * torch.sqrt(variance.clamp_min(0))
+        direction = torch.sqrt((1 - a_next - std**2).clamp_min(0)) * model_output
+        return torch.sqrt(a_next) * x0 + direction, std

@@ -1,0 +1,130 @@
+"""Velocity networks ``v(x, t, cond)`` for the flow sampler.
+
+Every network here maps ``x [N, *event]``, ``t [N]`` and an optional condition to a
+tensor shaped like ``x``. :class:`~torchrl_tmpo.modules.DiffusersVelocity` adapts
+diffusers' image transformers to the same call.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from torch import Tensor, nn
+
+__all__ = ["sinusoidal_time_embedding", "MLPVelocity", "ChunkVelocity"]
+
+
+def sinusoidal_time_embedding(t: Tensor, dim: int, max_period: float = 1000.0) -> Tensor:
+    """Sinusoidal features of a time in [0, 1]: ``[N] -> [N, dim]`` (dim even).
+
+    Examples:
+        >>> sinusoidal_time_embedding(torch.tensor([0.0, 1.0]), 4).shape
+        torch.Size([2, 4])
+    """
+    if dim % 2:
+        raise ValueError(f"the time embedding dim must be even, got {dim}.")
+    frequencies = torch.exp(-math.log(max_period) * torch.arange(dim // 2, device=t.device) / (dim // 2))
+    angles = (t.float() * 1000.0).unsqueeze(-1) * frequencies
+    return torch.cat([angles.sin(), angles.cos()], -1)
+
+
+class MLPVelocity(nn.Module):
+    """The paper's toy velocity network: a three-layer MLP on ``[x, time embedding, cond]``.
+
+    Args:
+        event_dim: size of the (flat) state.
+        hidden: width of the two hidden layers.
+        time_dim: size of the sinusoidal time embedding.
+        cond_dim: size of a flat tensor condition (0: unconditional).
+
+    Examples:
+        >>> net = MLPVelocity(event_dim=2, cond_dim=3)
+        >>> net(torch.zeros(5, 2), torch.rand(5), torch.zeros(5, 3)).shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(self, event_dim: int, hidden: int = 128, time_dim: int = 32, cond_dim: int = 0) -> None:
+        super().__init__()
+        self.time_dim, self.cond_dim = time_dim, cond_dim
+        self.net = nn.Sequential(
+            nn.Linear(event_dim + time_dim + cond_dim, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, event_dim),
+        )
+
+    def forward(self, x: Tensor, t: Tensor, cond: Tensor | None = None) -> Tensor:
+        inputs = [x, sinusoidal_time_embedding(t, self.time_dim).to(x.dtype)]
+        if self.cond_dim:
+            if cond is None:
+                raise ValueError(f"MLPVelocity was built with cond_dim={self.cond_dim} but got cond=None.")
+            inputs.append(cond)
+        return self.net(torch.cat(inputs, -1))
+
+
+class ChunkVelocity(nn.Module):
+    """A small action expert: velocity of an action chunk ``[N, H, A]``.
+
+    Conditioned on observation features and (optionally) an instruction embedding,
+    read from a TensorDict condition (batch ``[N]``). The chunk is flattened, joined
+    with the time embedding and the condition features, and passed through a
+    residual MLP; every action of the chunk sees every other (like the attention
+    of a transformer action expert, at toy scale).
+
+    Args:
+        horizon: H, actions per chunk.
+        action_dim: A.
+        observation_dim: size of the observation features.
+        instruction_dim: size of the instruction embedding (0: none).
+        hidden: width; num_blocks: residual blocks; time_dim: time embedding size.
+        observation_key, instruction_key: keys inside the condition TensorDict.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> net = ChunkVelocity(horizon=4, action_dim=2, observation_dim=6, instruction_dim=3)
+        >>> cond = TensorDict({"observation": torch.zeros(5, 6), "instruction": torch.zeros(5, 3)}, [5])
+        >>> net(torch.zeros(5, 4, 2), torch.rand(5), cond).shape
+        torch.Size([5, 4, 2])
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        action_dim: int,
+        observation_dim: int,
+        instruction_dim: int = 0,
+        hidden: int = 256,
+        num_blocks: int = 2,
+        time_dim: int = 32,
+        *,
+        observation_key: NestedKey = "observation",
+        instruction_key: NestedKey = "instruction",
+    ) -> None:
+        super().__init__()
+        self.horizon, self.action_dim, self.time_dim = horizon, action_dim, time_dim
+        self.instruction_dim = instruction_dim
+        self.observation_key, self.instruction_key = observation_key, instruction_key
+        cond_size = observation_dim + instruction_dim + time_dim
+        self.input = nn.Linear(horizon * action_dim + cond_size, hidden)
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+            for _ in range(num_blocks)
+        )
+        self.output = nn.Linear(hidden, horizon * action_dim)
+
+    def forward(self, x: Tensor, t: Tensor, cond: TensorDictBase) -> Tensor:
+        if x.shape[-2:] != (self.horizon, self.action_dim):
+            raise ValueError(
+                f"ChunkVelocity expects chunks [N, {self.horizon}, {self.action_dim}], got {tuple(x.shape)}."
+            )
+        features = [x.flatten(-2), sinusoidal_time_embedding(t, self.time_dim).to(x.dtype),
+                    cond.get(self.observation_key)]
+        if self.instruction_dim:
+            features.append(cond.get(self.instruction_key))
+        hidden = self.input(torch.cat(features, -1))
+        for block in self.blocks:
+            hidden = hidden + block(hidden)
+        return self.output(hidden).unflatten(-1, (self.horizon, self.action_dim))
