@@ -40,7 +40,7 @@ class TrajectoryGroupLoss(LossModule):
         reference_actor: a frozen copy of the initial policy (optional). It is
             frozen in place (``requires_grad_(False)``) and not returned by
             :meth:`parameters`.
-        ref_kl_coef: coefficient of ``loss_ref_kl``; required with a reference actor.
+        ref_kl_coef: coefficient of ``loss_ref_kl`` (None: no KL term).
     """
 
     @dataclass
@@ -95,8 +95,6 @@ class TrajectoryGroupLoss(LossModule):
             self.reference_actor = None
             self.ref_kl_coef = None
             return
-        if ref_kl_coef is None:
-            raise ValueError("reference_actor needs ref_kl_coef (e.g. 0.01).")
         if reference_actor is actor or {id(p) for p in actor.parameters()} & {
             id(p) for p in reference_actor.parameters()
         }:
@@ -104,13 +102,16 @@ class TrajectoryGroupLoss(LossModule):
                 "reference_actor shares parameters with the actor; pass a frozen copy "
                 "(copy.deepcopy(actor))."
             )
+        self.reference_actor = reference_actor.requires_grad_(False)
+        if ref_kl_coef is None:  # a reference used only by a subclass (e.g. an anchored target)
+            self.ref_kl_coef = None
+            return
         for module in (actor, reference_actor):
             if not callable(getattr(module, "transition_moments", None)):
                 raise TypeError(
                     "The reference KL needs transition_moments(transitions) -> (mean, std) on "
                     f"both actors; {type(module).__name__} has none."
                 )
-        self.reference_actor = reference_actor.requires_grad_(False)
         self.register_coeff_buffer("ref_kl_coef", ref_kl_coef)
 
     @property
@@ -162,8 +163,8 @@ class TrajectoryGroupLoss(LossModule):
         return kl.sum(event_dims) if self.score_reduction == "sum" else kl.mean(event_dims)
 
     def _reference_kl_terms(self, transitions, path_index, path_weight) -> dict[str, torch.Tensor]:
-        """``loss_ref_kl`` and the detached ``ref_kl`` diagnostic (empty without a reference)."""
-        if self.reference_actor is None:
+        """``loss_ref_kl`` and the detached ``ref_kl`` diagnostic (empty without a KL term)."""
+        if self.ref_kl_coef is None:
             return {}
         used = used_transitions(path_index, path_weight, transitions.batch_size[-1])
         ref_kl = masked_mean(self._transition_reference_kl(transitions), used)

@@ -92,7 +92,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
     def out_keys(self) -> list[str]:
         keys = ["loss_policy", "ratio_mean", "clip_fraction", "approx_kl",
                 "advantage_abs_mean", "frac_informative"]
-        return keys + (["loss_ref_kl", "ref_kl"] if self.reference_actor is not None else [])
+        return keys + (["loss_ref_kl", "ref_kl"] if self.ref_kl_coef is not None else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         transitions, reward, path_index, path_weight = self._read_groups(tensordict)

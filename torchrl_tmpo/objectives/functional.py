@@ -96,6 +96,16 @@ def check_group_inputs(
         _check_finite(scores, score_name)
 
 
+def _check_prior(log_prior: Tensor | None, rewards: Tensor) -> None:
+    if log_prior is None:
+        return
+    if log_prior.shape != rewards.shape:
+        raise ValueError(
+            f"target_log_prior has shape {tuple(log_prior.shape)} but rewards has shape {tuple(rewards.shape)}."
+        )
+    _check_finite(log_prior, "target_log_prior")
+
+
 def _check_beta(beta: float | Tensor) -> None:
     beta_tensor = torch.as_tensor(beta)
     if beta_tensor.numel() != 1 or not torch.isfinite(beta_tensor) or beta_tensor < 0:
@@ -143,17 +153,22 @@ def informative_groups(rewards: Tensor, reward_eps: float = 1e-6) -> Tensor:
 
 
 def boltzmann_log_target(
-    rewards: Tensor, beta: float | Tensor, eps: float = 1e-8
+    rewards: Tensor, beta: float | Tensor, eps: float = 1e-8, log_prior: Tensor | None = None
 ) -> Tensor:
-    """Log of the reward-induced target, ``log_softmax(beta * group_standardize(R))``.
+    """Log of the reward-induced target, ``log_softmax(beta * group_standardize(R) [+ log_prior])``.
 
-    Detached: rewards never carry gradients into the objective.
+    Detached: rewards never carry gradients into the objective. ``log_prior``
+    (``[*groups, K]``, optional) tilts the target, e.g. ``s_ref - s_old`` for a
+    target anchored to a reference policy.
 
     Examples:
         >>> boltzmann_log_target(torch.tensor([0.0, 0.0]), beta=3.0).exp()
         tensor([0.5000, 0.5000])
     """
-    return torch.log_softmax(beta * group_standardize(rewards.detach(), eps), dim=-1)
+    logits = beta * group_standardize(rewards.detach(), eps)
+    if log_prior is not None:
+        logits = logits + log_prior.detach()
+    return torch.log_softmax(logits, dim=-1)
 
 
 def boltzmann_target(rewards: Tensor, beta: float | Tensor, eps: float = 1e-8) -> Tensor:
@@ -180,6 +195,7 @@ def trajectory_matching_kl(
     rewards: Tensor,
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
+    target_log_prior: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Per-group forward KL(q || softmax(scores)) and the informative mask.
 
@@ -191,6 +207,7 @@ def trajectory_matching_kl(
         rewards: episode rewards, same shape (detached inside).
         beta: inverse temperature of the target.
         reward_eps: informative-group threshold.
+        target_log_prior: optional ``[*groups, K]`` added to the target's logits.
 
     Returns:
         ``(kl, informative)``, both of shape ``[*groups]``.
@@ -205,8 +222,9 @@ def trajectory_matching_kl(
         (0.3278, [True])
     """
     check_group_inputs(rewards, scores)
+    _check_prior(target_log_prior, rewards)
     _check_beta(beta)
-    log_target = boltzmann_log_target(rewards, beta)
+    log_target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior)
     log_policy = torch.log_softmax(scores, dim=-1)
     # exp(log_target) underflows to exactly 0 at extreme beta; 0 * finite stays 0.
     kl = (log_target.exp() * (log_target - log_policy)).sum(-1)
@@ -218,6 +236,7 @@ def trajectory_matching_loss(
     rewards: Tensor,
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
+    target_log_prior: Tensor | None = None,
 ) -> Tensor:
     """Mean KL(q || p) over the informative groups (the paper's L_TM).
 
@@ -230,7 +249,7 @@ def trajectory_matching_loss(
         >>> loss.item(), scores.grad.abs().sum().item()
         (0.0, 0.0)
     """
-    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps)
+    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior)
     return masked_mean(kl, informative)
 
 
@@ -239,6 +258,7 @@ def trajectory_credit(
     rewards: Tensor,
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
+    target_log_prior: Tensor | None = None,
 ) -> Tensor:
     """Closed-form gradient of :func:`trajectory_matching_loss` w.r.t. the scores.
 
@@ -249,10 +269,12 @@ def trajectory_credit(
         tensor([[ 0.3808, -0.3808]])
     """
     check_group_inputs(rewards, scores)
+    _check_prior(target_log_prior, rewards)
     _check_beta(beta)
     scores = scores.detach()
     informative = informative_groups(rewards, reward_eps)
-    difference = torch.softmax(scores, -1) - boltzmann_target(rewards, beta)
+    target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior).exp()
+    difference = torch.softmax(scores, -1) - target
     difference = torch.where(
         informative.unsqueeze(-1), difference, torch.zeros_like(difference)
     )
@@ -408,6 +430,7 @@ def matching_diagnostics(
     rewards: Tensor,
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
+    target_log_prior: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """Detached summaries of how the policy distribution p compares to the target q.
 
@@ -425,11 +448,11 @@ def matching_diagnostics(
         (True, 1.0)
     """
     scores, rewards = scores.detach(), rewards.detach()
-    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps)
+    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior)
     selected = informative if bool(informative.any()) else torch.ones_like(informative)
     log_policy = torch.log_softmax(scores, -1)
     per_group = {
-        "target_entropy": categorical_entropy(boltzmann_log_target(rewards, beta)),
+        "target_entropy": categorical_entropy(boltzmann_log_target(rewards, beta, log_prior=target_log_prior)),
         "policy_entropy": categorical_entropy(log_policy),
         "policy_max_prob": log_policy.amax(-1).exp(),
         "score_std": scores.std(-1, correction=0),

@@ -6,6 +6,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from torchrl_tmpo.data.trajectory_groups import MissingEntryError
 from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
     _check_beta,
@@ -20,6 +21,8 @@ from torchrl_tmpo.objectives.functional import (
 from torchrl_tmpo.objectives.two_pass import two_pass_loss
 
 __all__ = ["TrajectoryMatchingLoss"]
+
+_TARGETS = ("paper", "anchored")
 
 
 class TrajectoryMatchingLoss(TrajectoryGroupLoss):
@@ -43,6 +46,12 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         score_reduction: ``"sum"`` (exact density, the paper) or ``"mean"`` over event dims.
         reference_actor: frozen reference policy for a separate ``loss_ref_kl`` term.
         ref_kl_coef: its coefficient (mean per-transition Gaussian KL over used transitions).
+        target: ``"paper"`` (default): ``q = softmax(beta R~)``, ``p = softmax(s)``.
+            ``"anchored"``: match ``pi_ref * exp(beta R~)`` through importance weights
+            against the sampling policy, ``q ∝ exp(beta R~ + s_ref - s_old)`` and
+            ``p ∝ exp(s - s_old)`` (needs ``reference_actor`` and the recorded
+            ``sample_log_prob``). Its fixed point is the KL-regularized optimum
+            ``pi ∝ pi_ref exp(beta R~)``; see ``docs/architecture.md``.
         micro_batch: if set, the two-pass exact gradient: the forward pass builds no
             graph and ``backward()`` recomputes at most ``micro_batch`` transitions at
             a time. Same gradient, memory flat in K and U. Gradients then reach only
@@ -79,6 +88,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         reference_actor: nn.Module | None = None,
         ref_kl_coef: float | None = None,
         micro_batch: int | None = None,
+        target: str = "paper",
     ) -> None:
         super().__init__(
             actor,
@@ -87,45 +97,77 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             ref_kl_coef=ref_kl_coef,
         )
         _check_beta(beta)
+        if target not in _TARGETS:
+            raise ValueError(f"target must be one of {_TARGETS}, got {target!r}.")
+        if target == "anchored" and reference_actor is None:
+            raise ValueError("target='anchored' needs a reference_actor (the policy to anchor to).")
+        if target == "paper" and reference_actor is not None and ref_kl_coef is None:
+            raise ValueError("reference_actor is unused: give ref_kl_coef or target='anchored'.")
         if micro_batch is not None and (not isinstance(micro_batch, int) or micro_batch < 1):
             raise ValueError(f"micro_batch must be a positive int or None, got {micro_batch!r}.")
         self.register_coeff_buffer("beta", beta)
         self.reward_eps = reward_eps
         self.micro_batch = micro_batch
+        self.target = target
 
     @property
     def out_keys(self) -> list[str]:
         keys = ["loss_tm", "kl", "frac_informative", "target_entropy", "policy_entropy",
                 "policy_max_prob", "score_std"]
-        return keys + (["loss_ref_kl", "ref_kl"] if self.reference_actor is not None else [])
+        return keys + (["loss_ref_kl", "ref_kl"] if self.ref_kl_coef is not None else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         transitions, reward, path_index, path_weight = self._read_groups(tensordict)
         if self.micro_batch is None:
-            log_prob = self._transition_log_prob(transitions)
-            scores = path_scores(log_prob, path_index, path_weight)
+            scores = path_scores(self._transition_log_prob(transitions), path_index, path_weight)
             self._check_scores(scores, reward)
-            out = {"loss_tm": trajectory_matching_loss(scores, reward, self.beta, self.reward_eps)}
+            scores, prior = self._anchor(scores, transitions, path_index, path_weight)
+            loss = trajectory_matching_loss(scores, reward, self.beta, self.reward_eps, prior)
+            out = {"loss_tm": loss}
             out.update(self._reference_kl_terms(transitions, path_index, path_weight))
         else:
-            out, scores = self._two_pass_forward(transitions, reward, path_index, path_weight)
-        out.update(matching_diagnostics(scores, reward, self.beta.detach(), self.reward_eps))
+            out, scores, prior = self._two_pass_forward(transitions, reward, path_index, path_weight)
+        out.update(matching_diagnostics(scores, reward, self.beta.detach(), self.reward_eps, prior))
         return TensorDict(out, batch_size=[])
+
+    def _anchor(self, scores, transitions, path_index, path_weight):
+        """``(policy scores, target log-prior)``: unchanged for the paper's target.
+
+        The anchored target matches ``pi_ref * exp(beta R~)`` with importance weights
+        against the sampling policy: ``log q = beta R~ + s_ref - s_old + c`` and
+        ``log p = s - s_old + c``.
+        """
+        if self.target == "paper":
+            return scores, None
+        sample_log_prob = transitions.get(self.tensor_keys.sample_log_prob, None)
+        if sample_log_prob is None:
+            raise MissingEntryError(
+                f"target='anchored' needs the sampling-time log-density at {self.tensor_keys.sample_log_prob!r} "
+                f"inside {self.tensor_keys.transitions!r}."
+            )
+        with torch.no_grad():
+            reference_log_prob = self._maybe_chunked(self._reference_log_prob, transitions)
+        old_scores = path_scores(sample_log_prob, path_index, path_weight)
+        reference_scores = path_scores(reference_log_prob, path_index, path_weight)
+        return scores - old_scores, reference_scores - old_scores
+
+    def _reference_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
+        return self.reference_actor.log_prob(transitions, **self._log_prob_kwargs)
 
     def _two_pass_forward(self, transitions, reward, path_index, path_weight):
         num_transitions = transitions.batch_size[-1]
         with torch.no_grad():
-            log_prob = self._chunked(self._transition_log_prob, transitions)
+            log_prob = self._maybe_chunked(self._transition_log_prob, transitions)
             scores = path_scores(log_prob, path_index, path_weight)
             self._check_scores(scores, reward)
-            loss_value = trajectory_matching_loss(scores, reward, self.beta, self.reward_eps)
-            credit = trajectory_credit(scores, reward, self.beta, self.reward_eps)
+            scores, prior = self._anchor(scores, transitions, path_index, path_weight)
+            loss_value = trajectory_matching_loss(scores, reward, self.beta, self.reward_eps, prior)
+            credit = trajectory_credit(scores, reward, self.beta, self.reward_eps, prior)
             log_prob_coef = transition_credit(credit, path_index, path_weight, num_transitions)
             values, kl_coef = [loss_value], None
-            if self.reference_actor is not None:
+            if self.ref_kl_coef is not None:
                 used = used_transitions(path_index, path_weight, num_transitions)
-                kl = self._chunked(self._transition_reference_kl, transitions)
-                ref_kl = masked_mean(kl, used)
+                ref_kl = masked_mean(self._maybe_chunked(self._transition_reference_kl, transitions), used)
                 kl_coef = self.ref_kl_coef * used.to(ref_kl.dtype) / used.sum().clamp_min(1)
                 values.append(self.ref_kl_coef * ref_kl)
         params = [p for p in self.actor_network.parameters() if p.requires_grad]
@@ -137,12 +179,14 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
 
         losses = two_pass_loss(values, params, backward_fn)
         out = {"loss_tm": losses[0]}
-        if self.reference_actor is not None:
+        if self.ref_kl_coef is not None:
             out["loss_ref_kl"], out["ref_kl"] = losses[1], ref_kl
-        return out, scores
+        return out, scores, prior
 
-    def _chunked(self, per_transition_fn, transitions: TensorDictBase) -> torch.Tensor:
-        """``per_transition_fn`` over at most ``micro_batch`` transitions at a time."""
+    def _maybe_chunked(self, per_transition_fn, transitions: TensorDictBase) -> torch.Tensor:
+        """``per_transition_fn`` over at most ``micro_batch`` transitions at a time (if set)."""
+        if self.micro_batch is None:
+            return per_transition_fn(transitions)
         flat = transitions.reshape(-1)
         pieces = [per_transition_fn(flat[start : start + self.micro_batch])
                   for start in range(0, flat.batch_size[0], self.micro_batch)]

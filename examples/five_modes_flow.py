@@ -1,0 +1,251 @@
+"""Five-mode toy with a 2-D flow policy (the paper's Fig. "Five-mode distribution matching").
+
+A three-layer MLP velocity network is pre-trained by flow-matching BC on a broad
+Gaussian, then post-trained on a five-peak reward (peaks on a circle, heights
+1.0 ... 0.8) from the same start and budget with:
+
+* ``tmpo``: ``TrajectoryMatchingLoss``, paper-faithful (Flow-SDE, beta=1, exact sum scores);
+* ``tmpo_anchored``: the same loss with ``target="anchored"`` (q ∝ pi_ref exp(beta R~) / pi_old);
+* ``reward_max``: ``FlowGRPOLoss`` (group-standardized advantage, clipped ratio).
+
+    python examples/five_modes_flow.py --out runs/five_modes            # the comparison (make demo)
+    python examples/five_modes_flow.py --sweep --out runs/five_modes_sweep
+
+Writes ``metrics.json`` (``sweep.json`` with ``--sweep``), ``samples.png``,
+``mode_mass.png`` and ``reward_vs_entropy.png`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import itertools
+import json
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
+from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
+from torchrl_tmpo.modules import FlowNoise, FlowSampler, FlowSDE, MLPVelocity, NoiseHead  # noqa: E402
+from torchrl_tmpo.objectives import FlowMatchingBCLoss  # noqa: E402
+
+MODE_RADIUS = 0.35
+METHODS = {
+    "tmpo": {"loss": "tmpo"},
+    "tmpo_anchored": {"loss": "tmpo", "target": "anchored"},
+    "reward_max": {"loss": "reward_max"},
+}
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/five_modes"))
+    parser.add_argument("--updates", type=int, default=300)
+    parser.add_argument("--groups", type=int, default=8)
+    parser.add_argument("--group-size", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=10, help="denoising steps (all stochastic)")
+    parser.add_argument("--beta", type=float, default=1.0)
+    parser.add_argument("--noise-level", type=float, default=0.7, help="Flow-SDE a")
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--pretrain-updates", type=int, default=1500)
+    parser.add_argument("--broad-std", type=float, default=0.8, help="std of the pre-training Gaussian")
+    parser.add_argument("--eval-samples", type=int, default=4000)
+    parser.add_argument("--eval-every", type=int, default=25)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sweep", action="store_true", help="run the setting sweep instead")
+    return parser.parse_args()
+
+
+def pretrain(args) -> MLPVelocity:
+    """Flow-matching BC on N(0, broad_std^2 I): the shared starting policy."""
+    torch.manual_seed(args.seed)
+    net = MLPVelocity(event_dim=2, hidden=128)
+    loss = FlowMatchingBCLoss(net)
+    optimizer = torch.optim.Adam(net.parameters(), lr=2e-3)
+    for _ in tqdm(range(args.pretrain_updates), desc="pretrain", leave=False, disable=None):
+        data = args.broad_std * torch.randn(512, 2)
+        out = loss(TensorDict({"x": data}, [512]))
+        optimizer.zero_grad()
+        out["loss_bc"].backward()
+        optimizer.step()
+    return net
+
+
+def make_sampler(net: MLPVelocity, kernel: str, args, reduction: str) -> FlowSampler:
+    if kernel == "flow_sde":
+        transition = FlowSDE(args.noise_level)
+    else:
+        transition = FlowNoise(NoiseHead((2,), hidden=32), sigma_min=0.02, sigma_max=0.3)
+    return FlowSampler(copy.deepcopy(net), transition, event_shape=(2,), num_steps=args.steps, reduction=reduction)
+
+
+def make_loss(setting: dict, sampler: FlowSampler, args):
+    reduction = setting.get("score_reduction", "sum")
+    reference = copy.deepcopy(sampler)
+    ref_kl_coef = setting.get("ref_kl_coef") or None
+    if setting["loss"] == "reward_max":
+        return FlowGRPOLoss(sampler, clip_epsilon=0.2, score_reduction=reduction,
+                            reference_actor=reference if ref_kl_coef else None, ref_kl_coef=ref_kl_coef), "loss_policy"
+    target = setting.get("target", "paper")
+    use_reference = ref_kl_coef is not None or target == "anchored"
+    return TrajectoryMatchingLoss(
+        sampler, beta=setting.get("beta", args.beta), score_reduction=reduction, target=target,
+        reference_actor=reference if use_reference else None, ref_kl_coef=ref_kl_coef,
+    ), "loss_tm"
+
+
+@torch.no_grad()
+def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator) -> dict:
+    samples, _ = sampler.sample(batch_size=args.eval_samples, generator=generator)
+    mass = mode_mass(reward.mode_of(samples, MODE_RADIUS), reward.num_modes)
+    return {
+        "mode_mass": mass.tolist(),
+        "mode_entropy": normalized_entropy(mass).item(),
+        "reward": reward(samples).mean().item(),
+        "modes_kept": int((mass >= 0.08).sum()),
+        "samples": samples[:600].tolist(),
+    }
+
+
+def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, progress: str = "") -> dict:
+    torch.manual_seed(args.seed + 1)
+    sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, setting.get("score_reduction", "sum"))
+    loss, loss_key = make_loss(setting, sampler, args)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
+    generator = torch.Generator().manual_seed(args.seed + 2)
+    eval_generator = torch.Generator().manual_seed(args.seed + 3)
+    group_size = setting.get("group_size", args.group_size)
+    num_groups = max(1, args.groups * args.group_size // group_size)  # same samples per update
+    history = {"update": [], "mode_mass": [], "reward": [], "mode_entropy": []}
+    snapshots = {}
+    start = time.perf_counter()
+    for update in tqdm(range(args.updates + 1), desc=progress, leave=False, disable=None):
+        if update % args.eval_every == 0 or update == args.updates:
+            result = evaluate(sampler, reward, args, eval_generator)
+            history["update"].append(update)
+            for key in ("mode_mass", "reward", "mode_entropy"):
+                history[key].append(result[key])
+            if update in (0, args.updates // 3, args.updates):
+                snapshots[update] = result["samples"]
+        if update == args.updates:
+            break
+        batch = sampler.sample_groups(num_groups=num_groups, group_size=group_size, reward_fn=reward,
+                                      generator=generator)
+        out = loss(batch)
+        optimizer.zero_grad()
+        out[loss_key].backward()
+        optimizer.step()
+    final = {key: value for key, value in result.items() if key != "samples"}
+    return {"setting": setting, **final, "seconds": time.perf_counter() - start,
+            "history": history, "snapshots": snapshots}
+
+
+def plot_comparison(results: dict, reward: FivePeakReward, out: Path) -> None:
+    names = list(results)
+    updates = sorted(results[names[0]]["snapshots"])
+    fig, axes = plt.subplots(len(names), len(updates), figsize=(3 * len(updates), 3 * len(names)))
+    for row, name in enumerate(names):
+        for col, update in enumerate(updates):
+            ax = axes[row][col]
+            points = torch.tensor(results[name]["snapshots"][update])
+            ax.scatter(reward.centers[:, 0], reward.centers[:, 1], s=400 * reward.heights, c="0.85")
+            ax.scatter(points[:, 0], points[:, 1], s=2, alpha=0.5)
+            ax.set(xlim=(-2, 2), ylim=(-2, 2), xticks=[], yticks=[], title=f"{name}, update {update}")
+            ax.set_aspect("equal")
+    fig.tight_layout()
+    fig.savefig(out / "samples.png", dpi=100)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2), sharey=True)
+    for ax, name in zip(axes, names):
+        history = results[name]["history"]
+        mass = torch.tensor(history["mode_mass"])
+        for mode in range(mass.shape[1]):
+            ax.plot(history["update"], mass[:, mode], label=f"h={reward.heights[mode]:.2f}")
+        ax.axhline(0.08, color="k", lw=0.5, ls=":")
+        ax.set(title=name, xlabel="update", ylabel="mode mass")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "mode_mass.png", dpi=100)
+    plt.close(fig)
+
+
+def plot_reward_vs_entropy(rows: list[dict], out: Path, label_key) -> None:
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for row in rows:
+        kept = row["modes_kept"] == 5
+        ax.scatter(row["mode_entropy"], row["reward"], marker="o" if kept else "x", s=30)
+        ax.annotate(label_key(row), (row["mode_entropy"], row["reward"]), fontsize=5)
+    ax.set(xlabel="normalized mode entropy", ylabel="mean reward",
+           title="reward vs mode entropy (o: all 5 modes >= 0.08)")
+    fig.tight_layout()
+    fig.savefig(out / "reward_vs_entropy.png", dpi=120)
+    plt.close(fig)
+
+
+def sweep_settings() -> list[dict]:
+    settings = [{"loss": "reward_max", "kernel": kernel} for kernel in ("flow_sde", "flow_noise")]
+    grid = itertools.product(("paper", "anchored"), (0.3, 1.0, 3.0), ("flow_sde", "flow_noise"),
+                             ("sum", "mean"), (0.0, 0.1), (8, 32))
+    for target, beta, kernel, reduction, ref_kl_coef, group_size in grid:
+        settings.append({"loss": "tmpo", "target": target, "beta": beta, "kernel": kernel,
+                         "score_reduction": reduction, "ref_kl_coef": ref_kl_coef, "group_size": group_size})
+    return settings
+
+
+def describe(setting: dict) -> str:
+    return ",".join(f"{k}={v}" for k, v in setting.items() if k != "loss") or setting["loss"]
+
+
+def main() -> None:
+    args = parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    reward = FivePeakReward.ring()
+    net = pretrain(args)
+    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    if args.sweep:
+        rows = []
+        for index, setting in enumerate(sweep_settings()):
+            result = post_train(setting, net, reward, args, progress=f"sweep {index}")
+            result.pop("snapshots")
+            rows.append(result)
+            print(f"{setting['loss']:<10} {describe(setting):<90} kept {result['modes_kept']}  "
+                  f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}", flush=True)
+        best_reward_max = max(r["reward"] for r in rows if r["setting"]["loss"] == "reward_max")
+        for row in rows:
+            row["keeps_modes_at_90pct_reward"] = row["modes_kept"] == 5 and row["reward"] >= 0.9 * best_reward_max
+        (args.out / "sweep.json").write_text(json.dumps({"config": config, "rows": rows}, indent=1))
+        plot_reward_vs_entropy(rows, args.out, lambda row: describe(row["setting"]))
+        winners = [describe(r["setting"]) for r in rows if r["keeps_modes_at_90pct_reward"]]
+        print(f"reward-max best reward {best_reward_max:.3f}; settings keeping all 5 modes at >= 90% of it: "
+              f"{len(winners)}")
+        for winner in winners:
+            print("  ", winner)
+        return
+
+    results = {name: post_train(setting, net, reward, args, progress=name) for name, setting in METHODS.items()}
+    plot_comparison(results, reward, args.out)
+    plot_reward_vs_entropy(list(results.values()), args.out, lambda row: row["setting"].get("target", row["setting"]["loss"]))
+    metrics = {"config": config, "peak_heights": reward.heights.tolist(), "mode_radius": MODE_RADIUS}
+    for name, result in results.items():
+        metrics[name] = {k: v for k, v in result.items() if k != "snapshots"}
+    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    print(f"five modes on a ring, heights {reward.heights.tolist()}, {args.updates} updates, "
+          f"groups {args.groups} x {args.group_size}")
+    for name, result in results.items():
+        print(f"  {name:<14} mode mass {[round(m, 3) for m in result['mode_mass']]}  kept {result['modes_kept']}/5  "
+              f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}  ({result['seconds']:.0f} s)")
+    print(f"  wrote {args.out}/metrics.json, samples.png, mode_mass.png, reward_vs_entropy.png")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,215 @@
+"""Transition kernels, FlowSampler, velocity nets and flow-matching BC."""
+
+import copy
+import math
+
+import hypothesis.strategies as st
+import pytest
+import torch
+from hypothesis import given, settings
+from tensordict import TensorDict
+
+from torchrl_tmpo import TrajectoryMatchingLoss
+from torchrl_tmpo.modules import (
+    DDIM,
+    EulerODE,
+    FlowNoise,
+    FlowSampler,
+    FlowSDE,
+    MLPVelocity,
+    NoiseHead,
+    gaussian_log_prob,
+    time_grid,
+)
+from torchrl_tmpo.objectives import FlowMatchingBCLoss
+
+
+def _kernel(name, num_steps):
+    if name == "flow_sde":
+        return FlowSDE(noise_level=0.7), EulerODE(), None
+    if name == "flow_noise":
+        return FlowNoise(NoiseHead((2,), hidden=16), sigma_min=0.05, sigma_max=0.6), EulerODE(), None
+    # DDIM's last step (to alpha_bar = 1) has zero variance: keep it deterministic.
+    return DDIM(eta=1.0), DDIM(eta=0.0), list(range(num_steps - 1))
+
+
+def _sampler(name, num_steps=8, seed=0, **kwargs):
+    torch.manual_seed(seed)
+    kernel, solver, steps = _kernel(name, num_steps)
+    return FlowSampler(MLPVelocity(2, hidden=32), kernel, solver=solver, stochastic_steps=steps,
+                       event_shape=(2,), num_steps=num_steps, **kwargs)
+
+
+KERNELS = ["flow_sde", "flow_noise", "ddim"]
+
+
+@pytest.mark.parametrize("name", KERNELS)
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_recomputed_log_prob_equals_sampling_time(name, reduction):
+    sampler = _sampler(name, reduction=reduction)
+    _, transitions = sampler.sample(batch_size=64, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(sampler.log_prob(transitions), transitions["log_prob"], atol=1e-5, rtol=0)
+    # The on-policy importance ratio is exactly 1.
+    ratio = torch.exp(sampler.log_prob(transitions) - transitions["log_prob"])
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("name", KERNELS)
+def test_log_density_equals_torch_distributions_normal(name):
+    sampler = _sampler(name)
+    _, transitions = sampler.sample(batch_size=16, generator=torch.Generator().manual_seed(2))
+    mean, std = sampler.transition_moments(transitions)
+    expected = torch.distributions.Normal(mean, std).log_prob(transitions["x_next"]).sum(-1)
+    torch.testing.assert_close(sampler.log_prob(transitions), expected, atol=1e-5, rtol=1e-5)
+    expected_mean = torch.distributions.Normal(mean, std).log_prob(transitions["x_next"]).mean(-1)
+    torch.testing.assert_close(sampler.log_prob(transitions, reduction="mean"), expected_mean, atol=1e-5, rtol=1e-5)
+
+
+def test_flow_sde_mean_tends_to_euler_as_noise_level_vanishes():
+    generator = torch.Generator().manual_seed(0)
+    x, v = torch.randn(32, 2, generator=generator), torch.randn(32, 2, generator=generator)
+    t, t_next = torch.full((32,), 0.6), torch.full((32,), 0.5)
+    euler, _ = EulerODE().moments(x, t, t_next, v)
+    gaps = []
+    for a in (1.0, 0.1, 0.01, 0.001):
+        mean, std = FlowSDE(a).moments(x, t, t_next, v)
+        gaps.append((mean - euler).abs().max().item())
+        # std = a sqrt(t / (1 - t)) sqrt(-dt), closed form
+        torch.testing.assert_close(std.squeeze(-1), torch.full((32,), a * math.sqrt(0.6 / 0.4) * math.sqrt(0.1)))
+    assert all(later < earlier / 50 for earlier, later in zip(gaps, gaps[1:])), gaps  # O(a^2)
+    assert gaps[-1] < 1e-6
+
+
+def test_flow_sde_first_step_uses_next_grid_point():
+    mean, std = FlowSDE(0.7).moments(torch.zeros(1, 2), torch.tensor([1.0]), torch.tensor([0.9]), torch.ones(1, 2))
+    torch.testing.assert_close(std.squeeze(), torch.tensor(0.7 * math.sqrt(1.0 / 0.1) * math.sqrt(0.1)))
+    assert torch.isfinite(mean).all()
+
+
+@pytest.mark.parametrize("name", KERNELS)
+def test_sampled_step_matches_its_mean_and_variance(name):
+    """10^5 draws of the first step from one fixed state: mean within 5 standard errors."""
+    sampler = _sampler(name, num_steps=4)
+    n = 100_000
+    start = torch.tensor([[0.3, -0.5]]).expand(n, 2).contiguous()
+    _, transitions = sampler.sample(batch_size=n, noise=start, generator=torch.Generator().manual_seed(3))
+    first = transitions[:, 0]
+    mean, std = sampler.transition_moments(first[:1])
+    samples = first["x_next"]
+    standard_error = std[0] / math.sqrt(n)
+    assert ((samples.mean(0) - mean[0]).abs() < 5 * standard_error).all()
+    # Sample variance: relative standard error sqrt(2 / n) ~ 0.0045; allow 5 of them.
+    relative = samples.var(0) / std[0] ** 2 - 1
+    assert (relative.abs() < 5 * math.sqrt(2 / n)).all(), relative
+
+
+@settings(deadline=None, max_examples=40, derandomize=True)
+@given(st.floats(-1e3, 1e3), st.floats(0.0, 1.0), st.integers(0, 1000))
+def test_flow_noise_std_stays_inside_its_bounds(scale, t, seed):
+    torch.manual_seed(seed)
+    kernel = FlowNoise(NoiseHead((3,), hidden=8), sigma_min=0.02, sigma_max=0.3)
+    x = scale * torch.randn(16, 3)
+    _, std = kernel.moments(x, torch.full((16,), t), torch.full((16,), t - 0.1), torch.zeros(16, 3))
+    assert ((std >= 0.02 * (1 - 1e-6)) & (std <= 0.3 * (1 + 1e-6))).all()
+
+
+@pytest.mark.parametrize("name", ["flow_sde", "flow_noise"])
+def test_reference_kl_of_the_loss_matches_the_closed_form(name):
+    sampler = _sampler(name)
+    reference = copy.deepcopy(sampler)
+    with torch.no_grad():
+        for p in sampler.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    td = sampler.sample_groups(num_groups=3, group_size=4, reward_fn=lambda x: x[..., 0],
+                               generator=torch.Generator().manual_seed(4))
+    out = TrajectoryMatchingLoss(sampler, reference_actor=reference, ref_kl_coef=1.0)(td)
+    transitions = td["transitions"]
+    mean, std = sampler.transition_moments(transitions)
+    ref_mean, ref_std = reference.transition_moments(transitions)
+    if name == "flow_sde":  # equal stds: |mu - mu_ref|^2 / (2 std^2)
+        torch.testing.assert_close(std, ref_std)
+        expected = ((mean - ref_mean) ** 2 / (2 * std**2)).sum(-1).mean()
+    else:
+        expected = torch.distributions.kl_divergence(
+            torch.distributions.Normal(mean, std), torch.distributions.Normal(ref_mean, ref_std)
+        ).sum(-1).mean()
+    torch.testing.assert_close(out["ref_kl"], expected.detach(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", KERNELS)
+def test_gradient_reaches_the_velocity_net_through_log_prob(name):
+    sampler = _sampler(name)
+    td = sampler.sample_groups(num_groups=2, group_size=6, reward_fn=lambda x: -x.norm(dim=-1),
+                               generator=torch.Generator().manual_seed(5))
+    TrajectoryMatchingLoss(sampler, beta=1.0)(td)["loss_tm"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sampler.velocity_net.parameters())
+
+
+def test_sampling_is_deterministic_under_a_generator():
+    sampler = _sampler("flow_sde")
+    first = sampler.sample(batch_size=8, generator=torch.Generator().manual_seed(7))
+    second = sampler.sample(batch_size=8, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(first[0], second[0]) and (first[1] == second[1]).all()
+
+
+def test_conditional_sampling_records_the_condition_and_regroups():
+    torch.manual_seed(0)
+    sampler = FlowSampler(MLPVelocity(2, hidden=16, cond_dim=3), FlowSDE(0.5), event_shape=(2,), num_steps=3)
+    cond = torch.randn(4, 3)
+    td = sampler.sample_groups(cond, group_size=5, reward_fn=lambda x: x[..., 1])
+    assert td["transitions"].batch_size == (4, 15)
+    # Every transition of group g carries context g.
+    torch.testing.assert_close(td["transitions", "cond"], cond.unsqueeze(1).expand(4, 15, 3))
+    torch.testing.assert_close(sampler.log_prob(td["transitions"]), td["transitions", "log_prob"], atol=1e-5, rtol=0)
+
+
+def test_only_listed_steps_are_stochastic():
+    sampler = FlowSampler(MLPVelocity(2, hidden=16), FlowSDE(0.7), event_shape=(2,), num_steps=6,
+                          stochastic_steps=[1, 4])
+    _, transitions = sampler.sample(batch_size=3)
+    assert transitions.batch_size == (3, 2) and transitions["step"][0].tolist() == [1, 4]
+    torch.testing.assert_close(transitions["t"][0], sampler.times[[1, 4]])
+
+
+def test_time_grids():
+    shifted = time_grid(10, "shifted", shift=3.0)
+    assert shifted[0] == 1 and shifted[-1] == 0 and (shifted[1:] < shifted[:-1]).all()
+    assert (shifted[1:-1] > time_grid(10)[1:-1]).all()  # more time spent at high noise
+
+
+def test_bad_configurations_raise():
+    with pytest.raises(ValueError, match="kernel must be stochastic"):
+        FlowSampler(MLPVelocity(2), EulerODE(), event_shape=(2,))
+    with pytest.raises(ValueError, match="solver must be deterministic"):
+        FlowSampler(MLPVelocity(2), FlowSDE(), solver=FlowSDE(), event_shape=(2,))
+    sampler = FlowSampler(MLPVelocity(2), DDIM(1.0), solver=DDIM(0.0), event_shape=(2,), num_steps=3)
+    with pytest.raises(ValueError, match=r"step 2 .* zero std"):
+        sampler.sample(batch_size=2)
+    with pytest.raises(ValueError, match=r"noise has shape \(2, 3\), expected \(2, 2\)"):
+        sampler.sample(batch_size=2, noise=torch.zeros(2, 3))
+
+
+def test_gaussian_log_prob_rejects_unknown_reduction():
+    with pytest.raises(ValueError, match="reduction must be"):
+        gaussian_log_prob(torch.zeros(1, 2), torch.zeros(1, 2), torch.ones(()), 1, "max")
+
+
+def test_flow_matching_bc_recovers_both_modes_of_a_two_mode_data_set():
+    torch.manual_seed(0)
+    centers = torch.tensor([[-1.0, 0.0], [1.0, 0.0]])
+    net = MLPVelocity(2, hidden=64)
+    loss = FlowMatchingBCLoss(net)
+    optimizer = torch.optim.Adam(net.parameters(), lr=5e-3)
+    for _ in range(1000):
+        data = centers[torch.randint(0, 2, (256,))] + 0.1 * torch.randn(256, 2)
+        out = loss(TensorDict({"x": data}, [256]))
+        optimizer.zero_grad()
+        out["loss_bc"].backward()
+        optimizer.step()
+    # Deterministic ODE sampling (no stochastic steps) from fresh noise.
+    sampler = FlowSampler(net, FlowSDE(0.7), event_shape=(2,), num_steps=20, stochastic_steps=[])
+    samples, _ = sampler.sample(batch_size=2000, generator=torch.Generator().manual_seed(1))
+    near = (samples.unsqueeze(1) - centers).norm(dim=-1) < 0.3
+    share = near.float().mean(0)
+    assert (share > 0.35).all(), share
+    assert share.sum() > 0.85, share
