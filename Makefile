@@ -26,7 +26,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -q -n $(JOBS) -m slow tests
 
 demo: $(STAMP)
-	$(PY) examples/five_peaks.py --out $(OUT)/five_peaks
+	$(PY) examples/five_modes_flow.py --out $(OUT)/five_modes
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_loss.py

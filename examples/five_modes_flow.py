@@ -94,13 +94,14 @@ def make_loss(setting: dict, sampler: FlowSampler, args):
     ref_kl_coef = setting.get("ref_kl_coef") or None
     if setting["loss"] == "reward_max":
         return FlowGRPOLoss(sampler, clip_epsilon=0.2, score_reduction=reduction,
-                            reference_actor=reference if ref_kl_coef else None, ref_kl_coef=ref_kl_coef), "loss_policy"
+                            reference_actor=reference if ref_kl_coef else None, ref_kl_coef=ref_kl_coef)
     target = setting.get("target", "paper")
     use_reference = ref_kl_coef is not None or target == "anchored"
     return TrajectoryMatchingLoss(
         sampler, beta=setting.get("beta", args.beta), score_reduction=reduction, target=target,
+        standardize_rewards=setting.get("standardize", True),
         reference_actor=reference if use_reference else None, ref_kl_coef=ref_kl_coef,
-    ), "loss_tm"
+    )
 
 
 @torch.no_grad()
@@ -119,7 +120,7 @@ def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator) -> d
 def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, progress: str = "") -> dict:
     torch.manual_seed(args.seed + 1)
     sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, setting.get("score_reduction", "sum"))
-    loss, loss_key = make_loss(setting, sampler, args)
+    loss = make_loss(setting, sampler, args)
     optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
     generator = torch.Generator().manual_seed(args.seed + 2)
     eval_generator = torch.Generator().manual_seed(args.seed + 3)
@@ -142,7 +143,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, pr
                                       generator=generator)
         out = loss(batch)
         optimizer.zero_grad()
-        out[loss_key].backward()
+        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimizer.step()
     final = {key: value for key, value in result.items() if key != "samples"}
     return {"setting": setting, **final, "seconds": time.perf_counter() - start,
@@ -195,7 +196,7 @@ def plot_reward_vs_entropy(rows: list[dict], out: Path, label_key) -> None:
 def sweep_settings() -> list[dict]:
     settings = [{"loss": "reward_max", "kernel": kernel} for kernel in ("flow_sde", "flow_noise")]
     grid = itertools.product(("paper", "anchored"), (0.3, 1.0, 3.0), ("flow_sde", "flow_noise"),
-                             ("sum", "mean"), (0.0, 0.1), (8, 32))
+                             ("sum", "mean"), (0.0, 1.0), (8, 32))
     for target, beta, kernel, reduction, ref_kl_coef, group_size in grid:
         settings.append({"loss": "tmpo", "target": target, "beta": beta, "kernel": kernel,
                          "score_reduction": reduction, "ref_kl_coef": ref_kl_coef, "group_size": group_size})
@@ -220,13 +221,16 @@ def main() -> None:
             rows.append(result)
             print(f"{setting['loss']:<10} {describe(setting):<90} kept {result['modes_kept']}  "
                   f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}", flush=True)
-        best_reward_max = max(r["reward"] for r in rows if r["setting"]["loss"] == "reward_max")
+        # "Within 10% of reward-max": against reward-max with the same kernel (the kernel's
+        # noise sets how tightly samples sit on a peak, so rewards differ across kernels).
+        best_reward_max = {r["setting"]["kernel"]: r["reward"] for r in rows if r["setting"]["loss"] == "reward_max"}
         for row in rows:
-            row["keeps_modes_at_90pct_reward"] = row["modes_kept"] == 5 and row["reward"] >= 0.9 * best_reward_max
+            reference = best_reward_max[row["setting"]["kernel"]]
+            row["keeps_modes_at_90pct_reward"] = row["modes_kept"] == 5 and row["reward"] >= 0.9 * reference
         (args.out / "sweep.json").write_text(json.dumps({"config": config, "rows": rows}, indent=1))
         plot_reward_vs_entropy(rows, args.out, lambda row: describe(row["setting"]))
         winners = [describe(r["setting"]) for r in rows if r["keeps_modes_at_90pct_reward"]]
-        print(f"reward-max best reward {best_reward_max:.3f}; settings keeping all 5 modes at >= 90% of it: "
+        print(f"reward-max reward per kernel {best_reward_max}; settings keeping all 5 modes at >= 90% of it: "
               f"{len(winners)}")
         for winner in winners:
             print("  ", winner)
@@ -239,7 +243,7 @@ def main() -> None:
     for name, result in results.items():
         metrics[name] = {k: v for k, v in result.items() if k != "snapshots"}
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    print(f"five modes on a ring, heights {reward.heights.tolist()}, {args.updates} updates, "
+    print(f"five modes on a ring, heights {[round(h, 2) for h in reward.heights.tolist()]}, {args.updates} updates, "
           f"groups {args.groups} x {args.group_size}")
     for name, result in results.items():
         print(f"  {name:<14} mode mass {[round(m, 3) for m in result['mode_mass']]}  kept {result['modes_kept']}/5  "

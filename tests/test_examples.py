@@ -29,3 +29,17 @@ def test_readme_quickstart_runs_and_keeps_the_modes_it_claims():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     masses = json.loads(result.stdout.strip().splitlines()[-1].split(":", 1)[1])
     assert len(masses) == 5 and min(masses) >= 0.08, result.stdout
+
+
+def test_five_modes_flow_example_writes_metrics_and_plots(tmp_path):
+    command = [sys.executable, str(ROOT / "examples" / "five_modes_flow.py"), "--out", str(tmp_path),
+               "--updates", "6", "--pretrain-updates", "20", "--eval-samples", "200", "--eval-every", "3"]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "reward_max" in result.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for method in ("tmpo", "tmpo_anchored", "reward_max"):
+        assert len(metrics[method]["mode_mass"]) == 5
+        assert 0.0 <= metrics[method]["mode_entropy"] <= 1.0
+        assert metrics[method]["history"]["update"][-1] == 6
+    for name in ("samples.png", "mode_mass.png", "reward_vs_entropy.png"):
+        assert (tmp_path / name).stat().st_size > 1000

@@ -43,3 +43,25 @@ def test_trajectory_matching_keeps_all_five_modes_ordered_by_height(seed):
 def test_reward_maximization_collapses_onto_the_top_mode(seed):
     mass, _ = _train(FlowGRPOLoss, "loss_policy", steps=300, seed=seed, clip_epsilon=0.2)
     assert mass[0] >= 0.8, mass
+
+
+def test_anchored_target_reaches_the_same_fixed_point_from_a_uniform_reference():
+    """pi* ∝ pi_ref exp(beta R~) equals the paper's fixed point when pi_ref is uniform."""
+    import copy
+
+    reward = FivePeakReward.line()
+    policy = HistogramPolicy(num_bins=200)
+    loss = TrajectoryMatchingLoss(policy, beta=1.0, target="anchored", reference_actor=copy.deepcopy(policy))
+    optimizer = torch.optim.Adam(policy.parameters(), lr=0.05)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(400):
+        out = loss(policy.sample_groups(16, 16, lambda x: reward(x), generator))
+        optimizer.zero_grad()
+        out["loss_tm"].backward()
+        optimizer.step()
+    centers = reward.centers.squeeze(-1)
+    mass = torch.stack([policy.interval_mass(c - RADIUS, c + RADIUS) for c in centers.tolist()])
+    grid = torch.linspace(-1, 1, 20001)[:-1] + 1 / 20000
+    weights, _ = standardized_target_fixed_point(reward(grid.unsqueeze(-1)), beta=1.0)
+    expected = torch.stack([weights[(grid - c).abs() <= RADIUS].sum() for c in centers])
+    torch.testing.assert_close(mass, expected.float(), atol=0.03, rtol=0)

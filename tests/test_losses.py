@@ -301,3 +301,76 @@ def test_path_weight_defaults_to_ones():
 def test_independent_groups_validates_shapes():
     with pytest.raises(ValueError, match=r"episode_reward has shape \(2, 4\), expected \[G, K\] = \(2, 3\)"):
         independent_groups(TensorDict({}, [2, 3, 1]), torch.zeros(2, 4))
+
+
+# ----------------------------------------------------------------------------- target variants
+
+
+def test_anchored_target_on_policy_is_reward_weighted_regression(float64):
+    actor = _actor()
+    td = _groups(actor, num_groups=3, group_size=6)
+    loss = TrajectoryMatchingLoss(actor, beta=1.5, target="anchored", reference_actor=copy.deepcopy(actor))
+    loss(td)["loss_tm"].backward()
+    got = _grads(actor)
+    actor.zero_grad()
+    # Reference = sampling policy = actor: q = softmax(beta R~), p = uniform, so the gradient is
+    # -sum_i (q_i - 1/K) grad s_i / |valid| (all groups informative here).
+    reward = td["trajectories", "episode_reward"]
+    q = F.boltzmann_target(reward, 1.5)
+    scores = F.path_scores(actor.log_prob(td["transitions"]), td["trajectories", "path_index"],
+                           td["trajectories", "path_weight"])
+    (-((q - 1 / 6) * scores).sum() / 3).backward()
+    for g, want in zip(got, _grads(actor)):
+        torch.testing.assert_close(g, want)
+
+
+def test_anchored_target_micro_batch_matches_one_pass(float64):
+    actor = _actor()
+    reference = _perturbed_copy(actor, scale=0.05)
+    td = _groups(actor, num_groups=2, group_size=5)
+    expected_loss = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=reference)
+    expected_loss(td)["loss_tm"].backward()
+    expected = _grads(actor)
+    actor.zero_grad()
+    micro = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=copy.deepcopy(reference), micro_batch=4)
+    micro(td)["loss_tm"].backward()
+    for g, want in zip(_grads(actor), expected):
+        torch.testing.assert_close(g, want, atol=1e-10, rtol=1e-8)
+
+
+def test_anchored_target_tilts_toward_the_reference():
+    actor = _actor()
+    reference = _perturbed_copy(actor, scale=0.3)
+    td = _groups(actor)
+    paper = TrajectoryMatchingLoss(actor, beta=1.0)(td)
+    anchored = TrajectoryMatchingLoss(actor, beta=1.0, target="anchored", reference_actor=reference)(td)
+    reward = td["trajectories", "episode_reward"]
+    index, weight = td["trajectories", "path_index"], td["trajectories", "path_weight"]
+    old = F.path_scores(td["transitions", "log_prob"], index, weight)
+    ref = F.path_scores(reference.log_prob(td["transitions"]), index, weight)
+    log_q = F.boltzmann_log_target(reward, 1.0, log_prior=ref - old)
+    torch.testing.assert_close(anchored["target_entropy"], F.categorical_entropy(log_q).mean())
+    assert not torch.isclose(anchored["target_entropy"], paper["target_entropy"])
+
+
+def test_raw_reward_target_uses_an_explicit_temperature():
+    actor = _actor()
+    td = _groups(actor)
+    reward = td["trajectories", "episode_reward"]
+    out = TrajectoryMatchingLoss(actor, beta=2.0, standardize_rewards=False)(td)
+    log_q = torch.log_softmax(2.0 * reward, -1)
+    torch.testing.assert_close(out["target_entropy"], F.categorical_entropy(log_q).mean())
+    # Scaling raw rewards changes the target (standardized targets would not move).
+    td["trajectories", "episode_reward"] = 10 * reward
+    assert not torch.isclose(TrajectoryMatchingLoss(actor, beta=2.0, standardize_rewards=False)(td)["target_entropy"],
+                             out["target_entropy"])
+
+
+def test_target_options_validate():
+    actor = _actor()
+    with pytest.raises(ValueError, match="target='anchored' needs a reference_actor"):
+        TrajectoryMatchingLoss(actor, target="anchored")
+    with pytest.raises(ValueError, match="reference_actor is unused"):
+        TrajectoryMatchingLoss(actor, reference_actor=_perturbed_copy(actor))
+    with pytest.raises(ValueError, match="target must be one of"):
+        TrajectoryMatchingLoss(actor, target="tilted")

@@ -1,5 +1,7 @@
 """Stochastic flow/diffusion policies: transition kernels, sampler, velocity networks."""
 
+from torchrl_tmpo.modules.action_chunk_policy import ActionChunkPolicy
+from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity, latent_image_ids, pack_latents, unpack_latents
 from torchrl_tmpo.modules.flow_sampler import FlowSampler, time_grid
 from torchrl_tmpo.modules.transition_kernels import (
     DDIM,
@@ -14,7 +16,9 @@ from torchrl_tmpo.modules.transition_kernels import (
 from torchrl_tmpo.modules.velocity_nets import ChunkVelocity, MLPVelocity, sinusoidal_time_embedding
 
 __all__ = [
+    "ActionChunkPolicy",
     "ChunkVelocity",
+    "DiffusersVelocity",
     "DDIM",
     "EulerODE",
     "FlowNoise",
@@ -24,7 +28,10 @@ __all__ = [
     "NoiseHead",
     "TransitionKernel",
     "gaussian_log_prob",
+    "latent_image_ids",
+    "pack_latents",
     "sinusoidal_time_embedding",
     "time_grid",
+    "unpack_latents",
     "vp_alpha_bar",
 ]

@@ -153,19 +153,25 @@ def informative_groups(rewards: Tensor, reward_eps: float = 1e-6) -> Tensor:
 
 
 def boltzmann_log_target(
-    rewards: Tensor, beta: float | Tensor, eps: float = 1e-8, log_prior: Tensor | None = None
+    rewards: Tensor,
+    beta: float | Tensor,
+    eps: float = 1e-8,
+    log_prior: Tensor | None = None,
+    standardize: bool = True,
 ) -> Tensor:
     """Log of the reward-induced target, ``log_softmax(beta * group_standardize(R) [+ log_prior])``.
 
     Detached: rewards never carry gradients into the objective. ``log_prior``
     (``[*groups, K]``, optional) tilts the target, e.g. ``s_ref - s_old`` for a
-    target anchored to a reference policy.
+    target anchored to a reference policy. ``standardize=False`` uses the raw
+    rewards, ``softmax(beta * R)``: beta is then an explicit inverse temperature in
+    reward units instead of one relative to the group's spread.
 
     Examples:
         >>> boltzmann_log_target(torch.tensor([0.0, 0.0]), beta=3.0).exp()
         tensor([0.5000, 0.5000])
     """
-    logits = beta * group_standardize(rewards.detach(), eps)
+    logits = beta * (group_standardize(rewards.detach(), eps) if standardize else rewards.detach())
     if log_prior is not None:
         logits = logits + log_prior.detach()
     return torch.log_softmax(logits, dim=-1)
@@ -196,6 +202,7 @@ def trajectory_matching_kl(
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
+    standardize: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """Per-group forward KL(q || softmax(scores)) and the informative mask.
 
@@ -208,6 +215,7 @@ def trajectory_matching_kl(
         beta: inverse temperature of the target.
         reward_eps: informative-group threshold.
         target_log_prior: optional ``[*groups, K]`` added to the target's logits.
+        standardize: standardize rewards within groups (the paper) or use them raw.
 
     Returns:
         ``(kl, informative)``, both of shape ``[*groups]``.
@@ -224,7 +232,7 @@ def trajectory_matching_kl(
     check_group_inputs(rewards, scores)
     _check_prior(target_log_prior, rewards)
     _check_beta(beta)
-    log_target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior)
+    log_target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior, standardize=standardize)
     log_policy = torch.log_softmax(scores, dim=-1)
     # exp(log_target) underflows to exactly 0 at extreme beta; 0 * finite stays 0.
     kl = (log_target.exp() * (log_target - log_policy)).sum(-1)
@@ -237,6 +245,7 @@ def trajectory_matching_loss(
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
+    standardize: bool = True,
 ) -> Tensor:
     """Mean KL(q || p) over the informative groups (the paper's L_TM).
 
@@ -249,7 +258,7 @@ def trajectory_matching_loss(
         >>> loss.item(), scores.grad.abs().sum().item()
         (0.0, 0.0)
     """
-    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior)
+    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior, standardize)
     return masked_mean(kl, informative)
 
 
@@ -259,6 +268,7 @@ def trajectory_credit(
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
+    standardize: bool = True,
 ) -> Tensor:
     """Closed-form gradient of :func:`trajectory_matching_loss` w.r.t. the scores.
 
@@ -273,7 +283,7 @@ def trajectory_credit(
     _check_beta(beta)
     scores = scores.detach()
     informative = informative_groups(rewards, reward_eps)
-    target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior).exp()
+    target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior, standardize=standardize).exp()
     difference = torch.softmax(scores, -1) - target
     difference = torch.where(
         informative.unsqueeze(-1), difference, torch.zeros_like(difference)
@@ -431,6 +441,7 @@ def matching_diagnostics(
     beta: float | Tensor = 1.0,
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
+    standardize: bool = True,
 ) -> dict[str, Tensor]:
     """Detached summaries of how the policy distribution p compares to the target q.
 
@@ -448,11 +459,13 @@ def matching_diagnostics(
         (True, 1.0)
     """
     scores, rewards = scores.detach(), rewards.detach()
-    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior)
+    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior, standardize)
     selected = informative if bool(informative.any()) else torch.ones_like(informative)
     log_policy = torch.log_softmax(scores, -1)
     per_group = {
-        "target_entropy": categorical_entropy(boltzmann_log_target(rewards, beta, log_prior=target_log_prior)),
+        "target_entropy": categorical_entropy(
+            boltzmann_log_target(rewards, beta, log_prior=target_log_prior, standardize=standardize)
+        ),
         "policy_entropy": categorical_entropy(log_policy),
         "policy_max_prob": log_policy.amax(-1).exp(),
         "score_std": scores.std(-1, correction=0),

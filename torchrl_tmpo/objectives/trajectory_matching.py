@@ -52,6 +52,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             ``p ∝ exp(s - s_old)`` (needs ``reference_actor`` and the recorded
             ``sample_log_prob``). Its fixed point is the KL-regularized optimum
             ``pi ∝ pi_ref exp(beta R~)``; see ``docs/architecture.md``.
+        standardize_rewards: ``True`` (the paper) standardizes rewards within each group;
+            ``False`` uses ``q ∝ exp(beta R)`` with beta an explicit inverse temperature.
         micro_batch: if set, the two-pass exact gradient: the forward pass builds no
             graph and ``backward()`` recomputes at most ``micro_batch`` transitions at
             a time. Same gradient, memory flat in K and U. Gradients then reach only
@@ -89,6 +91,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         ref_kl_coef: float | None = None,
         micro_batch: int | None = None,
         target: str = "paper",
+        standardize_rewards: bool = True,
     ) -> None:
         super().__init__(
             actor,
@@ -109,6 +112,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         self.reward_eps = reward_eps
         self.micro_batch = micro_batch
         self.target = target
+        self.standardize_rewards = standardize_rewards
 
     @property
     def out_keys(self) -> list[str]:
@@ -122,13 +126,16 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             scores = path_scores(self._transition_log_prob(transitions), path_index, path_weight)
             self._check_scores(scores, reward)
             scores, prior = self._anchor(scores, transitions, path_index, path_weight)
-            loss = trajectory_matching_loss(scores, reward, self.beta, self.reward_eps, prior)
+            loss = trajectory_matching_loss(scores, reward, *self._target_args(prior))
             out = {"loss_tm": loss}
             out.update(self._reference_kl_terms(transitions, path_index, path_weight))
         else:
             out, scores, prior = self._two_pass_forward(transitions, reward, path_index, path_weight)
-        out.update(matching_diagnostics(scores, reward, self.beta.detach(), self.reward_eps, prior))
+        out.update(matching_diagnostics(scores, reward, *self._target_args(prior)))
         return TensorDict(out, batch_size=[])
+
+    def _target_args(self, prior):
+        return self.beta.detach(), self.reward_eps, prior, self.standardize_rewards
 
     def _anchor(self, scores, transitions, path_index, path_weight):
         """``(policy scores, target log-prior)``: unchanged for the paper's target.
@@ -161,8 +168,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             scores = path_scores(log_prob, path_index, path_weight)
             self._check_scores(scores, reward)
             scores, prior = self._anchor(scores, transitions, path_index, path_weight)
-            loss_value = trajectory_matching_loss(scores, reward, self.beta, self.reward_eps, prior)
-            credit = trajectory_credit(scores, reward, self.beta, self.reward_eps, prior)
+            loss_value = trajectory_matching_loss(scores, reward, *self._target_args(prior))
+            credit = trajectory_credit(scores, reward, *self._target_args(prior))
             log_prob_coef = transition_credit(credit, path_index, path_weight, num_transitions)
             values, kl_coef = [loss_value], None
             if self.ref_kl_coef is not None:

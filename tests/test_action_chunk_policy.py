@@ -1,0 +1,64 @@
+"""ActionChunkPolicy in a TorchRL env, and as an actor for the losses."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import GymEnv, TransformedEnv
+from torchrl.envs.transforms import MultiAction
+
+from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.data import independent_groups
+from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowNoise, FlowSampler, FlowSDE, NoiseHead
+
+
+def _policy(horizon=4, execute=2, observation_dim=3, action_dim=1, instruction_dim=0, kernel=None, seed=0):
+    torch.manual_seed(seed)
+    net = ChunkVelocity(horizon, action_dim, observation_dim, instruction_dim, hidden=32, num_blocks=1)
+    sampler = FlowSampler(net, kernel or FlowSDE(0.5), event_shape=(horizon, action_dim), num_steps=3)
+    return ActionChunkPolicy(sampler, execute_horizon=execute,
+                             instruction_key="instruction" if instruction_dim else None)
+
+
+def test_rollout_through_multi_action_keeps_chunks_and_transitions():
+    env = TransformedEnv(GymEnv("Pendulum-v1"), MultiAction())
+    env.set_seed(0)
+    policy = _policy()
+    rollout = env.rollout(3, policy)
+    assert rollout["action"].shape == (3, 2, 1)
+    assert rollout["vla_action", "chunk"].shape == (3, 4, 1)
+    torch.testing.assert_close(rollout["action"], rollout["vla_action", "chunk"][:, :2])
+    transitions = rollout["chunk_transitions"]
+    assert transitions.batch_size == (3, 3)
+    # The stored transitions rescore exactly: on-policy ratio 1.
+    torch.testing.assert_close(policy.log_prob(transitions), transitions["log_prob"], atol=1e-5, rtol=0)
+
+
+def test_instruction_conditions_the_chunk():
+    policy = _policy(instruction_dim=2)
+    obs = torch.zeros(4, 3)
+    generator_seed = 3
+    chunks = []
+    for instruction in (torch.zeros(4, 2), torch.ones(4, 2)):
+        policy.generator = torch.Generator().manual_seed(generator_seed)
+        td = policy(TensorDict({"observation": obs, "instruction": instruction}, [4]))
+        chunks.append(td["vla_action", "chunk"])
+    assert not torch.allclose(chunks[0], chunks[1])
+
+
+@pytest.mark.parametrize("loss_cls", [TrajectoryMatchingLoss, FlowGRPOLoss])
+def test_gradient_reaches_the_action_expert_through_both_losses(loss_cls):
+    policy = _policy(kernel=FlowNoise(NoiseHead((4, 1), hidden=8)))
+    obs = torch.randn(3, 1, 3).expand(3, 5, 3).reshape(15, 3)  # 3 groups x 5 slots, shared observation
+    td = policy(TensorDict({"observation": obs}, [15]))
+    reward = -td["vla_action", "chunk"].pow(2).sum((-1, -2)).reshape(3, 5)
+    groups = independent_groups(td["chunk_transitions"].reshape(3, 5, -1), reward)
+    out = loss_cls(policy)(groups)
+    next(value for key, value in out.items() if key.startswith("loss_")).backward()
+    velocity = policy.sampler.velocity_net
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in velocity.parameters())
+    assert any(p.grad is not None for p in policy.sampler.kernel.parameters())
+
+
+def test_chunk_shorter_than_executed_prefix_raises():
+    with pytest.raises(ValueError, match=r"execute_horizon=5 must lie in \[1, H=4\]"):
+        _policy(horizon=4, execute=5)

@@ -1,0 +1,102 @@
+"""ActionChunkPolicy: a flow policy that acts in TorchRL envs with action chunks."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
+from torchrl.data.vla.schema import ACTION_CHUNK_KEY
+
+from torchrl_tmpo.modules.flow_sampler import FlowSampler
+
+__all__ = ["ActionChunkPolicy"]
+
+
+class ActionChunkPolicy(TensorDictModuleBase):
+    """Observation (+ instruction) -> a chunk of H actions through a :class:`FlowSampler`.
+
+    Writes the full chunk ``[*B, H, A]`` at ``chunk_key`` (TorchRL's
+    ``("vla_action", "chunk")``), its executed prefix ``[*B, H', A]`` at
+    ``action_key`` (the layout TorchRL's ``MultiAction`` transform steps through),
+    and the sampler's stochastic transitions (batch ``[*B, n_stochastic]``) at
+    ``transitions_key`` so that a collector can store them. It is also an actor for
+    the losses: ``log_prob`` and ``transition_moments`` delegate to the sampler.
+
+    The velocity network receives a TensorDict condition with ``"observation"``
+    (and ``"instruction"`` when ``instruction_key`` is set), e.g. a
+    :class:`~torchrl_tmpo.modules.ChunkVelocity`.
+
+    Args:
+        sampler: a FlowSampler whose ``event_shape`` is ``(H, A)``.
+
+    Keyword Args:
+        execute_horizon: H', the number of actions executed per query (<= H).
+        observation_key, instruction_key: inputs (``instruction_key=None``: none).
+        action_key, chunk_key, transitions_key: outputs.
+        generator: optional ``torch.Generator`` for reproducible action noise.
+
+    Examples:
+        >>> from torchrl_tmpo.modules import ChunkVelocity, FlowSampler, FlowSDE
+        >>> sampler = FlowSampler(ChunkVelocity(horizon=4, action_dim=2, observation_dim=3),
+        ...                       FlowSDE(0.5), event_shape=(4, 2), num_steps=3)
+        >>> policy = ActionChunkPolicy(sampler, execute_horizon=2)
+        >>> td = policy(TensorDict({"observation": torch.zeros(5, 3)}, [5]))
+        >>> td["action"].shape, td["vla_action", "chunk"].shape, td["chunk_transitions"].batch_size
+        (torch.Size([5, 2, 2]), torch.Size([5, 4, 2]), torch.Size([5, 3]))
+    """
+
+    def __init__(
+        self,
+        sampler: FlowSampler,
+        *,
+        execute_horizon: int,
+        observation_key: NestedKey = "observation",
+        instruction_key: NestedKey | None = None,
+        action_key: NestedKey = "action",
+        chunk_key: NestedKey = ACTION_CHUNK_KEY,
+        transitions_key: NestedKey = "chunk_transitions",
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if len(sampler.event_shape) != 2:
+            raise ValueError(
+                f"ActionChunkPolicy needs a sampler with event_shape (H, A), got {sampler.event_shape}."
+            )
+        horizon = sampler.event_shape[0]
+        if not 1 <= execute_horizon <= horizon:
+            raise ValueError(
+                f"execute_horizon={execute_horizon} must lie in [1, H={horizon}]: the policy's chunk "
+                "cannot be shorter than the executed prefix."
+            )
+        self.sampler = sampler
+        self.horizon, self.execute_horizon = horizon, execute_horizon
+        self.observation_key, self.instruction_key = observation_key, instruction_key
+        self.action_key, self.chunk_key, self.transitions_key = action_key, chunk_key, transitions_key
+        self.generator = generator
+        self.in_keys = [observation_key] + ([instruction_key] if instruction_key is not None else [])
+        self.out_keys = [action_key, chunk_key, transitions_key]
+
+    def condition(self, tensordict: TensorDictBase) -> TensorDict:
+        """The velocity network's condition, flattened to batch ``[N]``."""
+        entries = {"observation": tensordict.get(self.observation_key)}
+        if self.instruction_key is not None:
+            entries["instruction"] = tensordict.get(self.instruction_key)
+        return TensorDict(entries, batch_size=tensordict.batch_size).reshape(-1)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch_size = tensordict.batch_size
+        cond = self.condition(tensordict)
+        chunk, transitions = self.sampler.sample(cond, generator=self.generator)
+        chunk = chunk.reshape(*batch_size, *chunk.shape[1:])
+        tensordict.set(self.chunk_key, chunk)
+        tensordict.set(self.action_key, chunk[..., : self.execute_horizon, :])
+        tensordict.set(self.transitions_key, transitions.reshape(*batch_size, transitions.batch_size[-1]))
+        return tensordict
+
+    def log_prob(self, transitions: TensorDictBase, *, reduction: str | None = None) -> Tensor:
+        """Log-density of recorded chunk transitions under the current parameters."""
+        return self.sampler.log_prob(transitions, reduction=reduction)
+
+    def transition_moments(self, transitions: TensorDictBase) -> tuple[Tensor, Tensor]:
+        return self.sampler.transition_moments(transitions)
