@@ -35,7 +35,14 @@ from tqdm import tqdm  # noqa: E402
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
-from torchrl_tmpo.modules import FlowNoise, FlowSampler, FlowSDE, MLPVelocity, NoiseHead  # noqa: E402
+from torchrl_tmpo.modules import (  # noqa: E402
+    FlowNoise,
+    FlowSampler,
+    FlowSDE,
+    MLPVelocity,
+    NoiseHead,
+    OutcomeDensityFlow,
+)
 from torchrl_tmpo.objectives import FlowMatchingBCLoss  # noqa: E402
 
 MODE_RADIUS = 0.35
@@ -80,7 +87,9 @@ def pretrain(args) -> MLPVelocity:
     return net
 
 
-def make_sampler(net: MLPVelocity, kernel: str, args, reduction: str) -> FlowSampler:
+def make_sampler(net: MLPVelocity, kernel: str, args, reduction: str):
+    if kernel == "outcome_density":  # scored by the exact density of the final sample
+        return OutcomeDensityFlow(copy.deepcopy(net), event_dim=2, num_steps=args.steps)
     if kernel == "flow_sde":
         transition = FlowSDE(args.noise_level)
     else:

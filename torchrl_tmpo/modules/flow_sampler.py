@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from torchrl_tmpo.data.trajectory_groups import independent_groups
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
-__all__ = ["FlowSampler", "time_grid"]
+__all__ = ["FlowSampler", "sample_independent_groups", "time_grid"]
 
 
 def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tensor:
@@ -192,7 +192,6 @@ class FlowSampler(nn.Module):
             transitions["x_next"], mean, std, len(self.event_shape), reduction or self.reduction
         )
 
-    @torch.no_grad()
     def sample_groups(
         self,
         cond=None,
@@ -202,27 +201,59 @@ class FlowSampler(nn.Module):
         num_groups: int | None = None,
         generator: torch.Generator | None = None,
     ) -> TensorDict:
-        """Samples K independent trajectories per context into the trajectory-group layout.
+        """K independent trajectories per context in the layout (:func:`sample_independent_groups`)."""
+        return sample_independent_groups(self, cond, group_size=group_size, reward_fn=reward_fn,
+                                         num_groups=num_groups, generator=generator)
 
-        Args:
-            cond: ``[G, ...]`` contexts (or None with ``num_groups``).
-            group_size: K.
-            reward_fn: final samples ``[G, K, *event]`` -> rewards ``[G, K]``.
-            num_groups: G when there is no condition.
-            generator: for reproducible sampling.
 
-        Returns:
-            TensorDict of batch ``[G]`` (see :mod:`torchrl_tmpo.data`) with the final
-            samples at ``("trajectories", "sample")``.
-        """
-        num_groups = self._check_cond(cond, num_groups)
+@torch.no_grad()
+def sample_independent_groups(
+    policy: nn.Module,
+    cond=None,
+    *,
+    group_size: int,
+    reward_fn: Callable[[Tensor], Tensor],
+    num_groups: int | None = None,
+    generator: torch.Generator | None = None,
+) -> TensorDict:
+    """Samples K independent trajectories per context into the trajectory-group layout.
+
+    Works with any policy whose ``sample(cond, batch_size=, generator=)`` returns
+    ``(outcome [B, *event], transitions [B, n])`` and that has ``event_shape``.
+
+    Args:
+        policy: e.g. a :class:`FlowSampler`.
+        cond: ``[G, ...]`` contexts, a tensor or a TensorDict (or None with ``num_groups``).
+        group_size: K.
+        reward_fn: final samples ``[G, K, *event]`` -> rewards ``[G, K]``.
+        num_groups: G when there is no condition.
+        generator: for reproducible sampling.
+
+    Returns:
+        TensorDict of batch ``[G]`` (see :mod:`torchrl_tmpo.data`) with the final
+        samples at ``("trajectories", "sample")``.
+
+    Examples:
+        >>> from torchrl_tmpo.modules import FlowSDE, MLPVelocity
+        >>> sampler = FlowSampler(MLPVelocity(2, hidden=8), FlowSDE(0.7), event_shape=(2,), num_steps=3)
+        >>> td = sample_independent_groups(sampler, group_size=4, reward_fn=lambda x: x[..., 0], num_groups=2)
+        >>> td["trajectories", "sample"].shape, td["transitions"].batch_size
+        (torch.Size([2, 4, 2]), torch.Size([2, 12]))
+    """
+    if cond is None:
+        if num_groups is None:
+            raise ValueError("sample_groups() needs num_groups when there is no condition.")
         repeated = None
-        if cond is not None:
-            repeated = cond.unsqueeze(1).expand(num_groups, group_size, *cond.shape[1:])
-            repeated = repeated.reshape(num_groups * group_size, *cond.shape[1:])
-        x, transitions = self.sample(repeated, batch_size=num_groups * group_size, generator=generator)
-        x = x.reshape(num_groups, group_size, *self.event_shape)
-        transitions = transitions.reshape(num_groups, group_size, -1)
-        td = independent_groups(transitions, reward_fn(x))
-        td.set(("trajectories", "sample"), x)
-        return td
+    else:
+        size = cond.batch_size[0] if isinstance(cond, TensorDictBase) else cond.shape[0]
+        if num_groups is not None and num_groups != size:
+            raise ValueError(f"num_groups={num_groups} but the condition has leading size {size}.")
+        num_groups = size
+        repeated = cond.unsqueeze(1).expand(num_groups, group_size, *cond.shape[1:])
+        repeated = repeated.reshape(num_groups * group_size, *cond.shape[1:])
+    outcome, transitions = policy.sample(repeated, batch_size=num_groups * group_size, generator=generator)
+    outcome = outcome.reshape(num_groups, group_size, *policy.event_shape)
+    transitions = transitions.reshape(num_groups, group_size, -1)
+    td = independent_groups(transitions, reward_fn(outcome))
+    td.set(("trajectories", "sample"), outcome)
+    return td

@@ -1,0 +1,175 @@
+"""OutcomeDensityFlow: a flow policy scored by the exact density of its outcome.
+
+A Gaussian *path* score says nothing about where a sample landed (on-policy it is a
+function of the noise magnitudes only; ``docs/findings.md``), so trajectory matching
+cannot push mass back from over-represented modes. This policy instead scores each
+trajectory by ``log pi_theta(x)`` of its final sample: the velocity network defines
+an invertible map from data to noise by explicit Euler steps in reverse time,
+
+    x_S = x,   x_k = x_{k+1} + (t_k - t_{k+1}) v(x_{k+1}, t_{k+1}, c),   z = x_0
+    log pi(x) = log N(z; 0, I) + sum_k log |det(I + (t_k - t_{k+1}) dv/dx(x_{k+1}))|
+
+which is explicit and differentiable (the score), and samples by inverting each step
+with fixed-point iterations (no graph needed). The recorded and recomputed
+log-densities are the same function, so the on-policy ratio is exactly 1.
+The Jacobian is computed exactly, which suits low-dimensional outcomes
+(2-D toys, action chunks of tens of dims), not images.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor, nn
+
+from torchrl_tmpo.modules.flow_sampler import sample_independent_groups, time_grid
+
+__all__ = ["OutcomeDensityFlow"]
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+class OutcomeDensityFlow(nn.Module):
+    """A deterministic flow policy whose score is the exact log-density of the outcome.
+
+    Transitions hold one entry per trajectory (``U = K``, ``L = 1``): ``"x_next"`` the
+    outcome ``[B, D]``, ``"cond"`` (if any) and ``"log_prob"``.
+
+    Args:
+        velocity_net: ``(x [N, D], t [N], cond) -> [N, D]``, e.g. a BC-trained :class:`MLPVelocity`.
+        event_dim: D.
+        num_steps: Euler steps of the map (more steps: smaller ``h * Lip(v)``, safer inversion).
+        fixed_point_iterations: iterations per inverted step when sampling.
+        tolerance: largest accepted fixed-point residual; sampling raises beyond it.
+
+    Examples:
+        >>> from torchrl_tmpo.modules import MLPVelocity
+        >>> policy = OutcomeDensityFlow(MLPVelocity(2, hidden=16), event_dim=2, num_steps=8)
+        >>> x, transitions = policy.sample(batch_size=4, generator=torch.Generator().manual_seed(0))
+        >>> torch.allclose(policy.log_prob(transitions), transitions["log_prob"])
+        True
+    """
+
+    def __init__(
+        self,
+        velocity_net: nn.Module,
+        event_dim: int,
+        num_steps: int = 32,
+        fixed_point_iterations: int = 30,
+        tolerance: float = 1e-4,
+    ) -> None:
+        super().__init__()
+        self.velocity_net = velocity_net
+        self.event_dim = event_dim
+        self.event_shape = (event_dim,)
+        self.num_steps = num_steps
+        self.fixed_point_iterations = fixed_point_iterations
+        self.tolerance = tolerance
+        self.register_buffer("times", time_grid(num_steps))
+
+    def _velocity_and_log_det(self, x: Tensor, t: Tensor, h: float, cond) -> tuple[Tensor, Tensor]:
+        """``v(x, t)`` and ``log |det(I + h dv/dx)|`` per sample, differentiable in the parameters."""
+
+        # One vector-Jacobian product per output dim: row j of dv/dx for every sample at once
+        # (samples are independent), kept in the graph so the log-det is differentiable.
+        differentiable = torch.is_grad_enabled()
+        with torch.enable_grad():
+            x = x if x.requires_grad else x.detach().requires_grad_(True)
+            velocity = self.velocity_net(x, t, cond)
+            rows = [
+                torch.autograd.grad(velocity[:, j].sum(), x, create_graph=differentiable, retain_graph=True)[0]
+                for j in range(self.event_dim)
+            ]
+        if not differentiable:
+            velocity = velocity.detach()
+        jacobian = torch.stack(rows, dim=1)
+        identity = torch.eye(self.event_dim, dtype=x.dtype, device=x.device)
+        _, log_det = torch.linalg.slogdet(identity + h * jacobian)
+        return velocity, log_det
+
+    def encode(self, x: Tensor, cond=None) -> tuple[Tensor, Tensor]:
+        """Data -> noise: ``(z, sum of log-determinants)``, both differentiable."""
+        total_log_det = x.new_zeros(x.shape[0])
+        for k in reversed(range(self.num_steps)):
+            h = float(self.times[k] - self.times[k + 1])
+            t = self.times[k + 1].expand(x.shape[0])
+            velocity, log_det = self._velocity_and_log_det(x, t, h, cond)
+            x = x + h * velocity
+            total_log_det = total_log_det + log_det
+        return x, total_log_det
+
+    def outcome_log_prob(self, x: Tensor, cond=None) -> Tensor:
+        """Exact ``log pi(x | cond)``, ``[N]``."""
+        z, log_det = self.encode(x, cond)
+        return (-0.5 * z**2 - _HALF_LOG_2PI).sum(-1) + log_det
+
+    def log_prob(self, transitions: TensorDictBase, *, reduction: str = "sum") -> Tensor:
+        """``log pi(x_next | cond)`` of each recorded outcome; ``"mean"`` divides by D."""
+        flat = transitions.reshape(-1)
+        log_prob = self.outcome_log_prob(flat["x_next"], flat.get("cond", None))
+        if reduction == "mean":
+            log_prob = log_prob / self.event_dim
+        elif reduction != "sum":
+            raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}.")
+        return log_prob.reshape(transitions.batch_size)
+
+    @torch.no_grad()
+    def decode(self, z: Tensor, cond=None) -> tuple[Tensor, float]:
+        """Noise -> data by inverting each Euler step; returns the sample and the worst residual."""
+        x, worst = z, 0.0
+        for k in range(self.num_steps):
+            h = float(self.times[k] - self.times[k + 1])
+            t = self.times[k + 1].expand(z.shape[0])
+            target = x
+            guess = target - h * self.velocity_net(target, t, cond)  # explicit predictor
+            for _ in range(self.fixed_point_iterations):
+                guess = target - h * self.velocity_net(guess, t, cond)
+            residual = (guess + h * self.velocity_net(guess, t, cond) - target).abs().max().item()
+            worst = max(worst, residual)
+            x = guess
+        return x, worst
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cond=None,
+        *,
+        batch_size: int | None = None,
+        noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, TensorDict]:
+        """Samples ``[B, D]`` outcomes; transitions of batch ``[B, 1]``."""
+        if cond is not None:
+            size = cond.batch_size[0] if isinstance(cond, TensorDictBase) else cond.shape[0]
+        elif batch_size is None:
+            raise ValueError("sample() needs batch_size when there is no condition.")
+        else:
+            size = batch_size
+        z = noise if noise is not None else torch.randn(size, self.event_dim, generator=generator,
+                                                         device=self.times.device)
+        x, residual = self.decode(z, cond)
+        if not residual <= self.tolerance:
+            raise RuntimeError(
+                f"OutcomeDensityFlow could not invert its Euler map (fixed-point residual {residual:.2e} > "
+                f"tolerance {self.tolerance:.0e}); raise num_steps or fixed_point_iterations."
+            )
+        record = {"x_next": x, "log_prob": self.outcome_log_prob(x, cond)}
+        if cond is not None:
+            record["cond"] = cond
+        return x, TensorDict(record, batch_size=[size]).unsqueeze(1)
+
+    def sample_groups(
+        self,
+        cond=None,
+        *,
+        group_size: int,
+        reward_fn: Callable[[Tensor], Tensor],
+        num_groups: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> TensorDict:
+        """K independent outcomes per context in the trajectory-group layout (see FlowSampler)."""
+        return sample_independent_groups(self, cond, group_size=group_size, reward_fn=reward_fn,
+                                         num_groups=num_groups, generator=generator)
