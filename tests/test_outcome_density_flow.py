@@ -33,7 +33,7 @@ def test_log_density_equals_the_closed_form_of_a_linear_flow():
 
 def test_density_integrates_to_one_and_sampling_inverts_the_map():
     torch.manual_seed(0)
-    policy = OutcomeDensityFlow(MLPVelocity(2, hidden=16), event_dim=2, num_steps=16)
+    policy = OutcomeDensityFlow(MLPVelocity(2, hidden=16), event_dim=2, num_steps=16, tolerance=1e-5)
     grid = torch.linspace(-6, 6, 241)
     points = torch.stack(torch.meshgrid(grid, grid, indexing="ij"), -1).reshape(-1, 2)
     with torch.no_grad():
@@ -41,7 +41,7 @@ def test_density_integrates_to_one_and_sampling_inverts_the_map():
     assert abs(mass.item() - 1.0) < 0.01
     z = torch.randn(64, 2, generator=torch.Generator().manual_seed(1))
     x, residual = policy.decode(z)
-    assert residual < 1e-5
+    assert residual <= 1e-5
     with torch.no_grad():
         torch.testing.assert_close(policy.encode(x)[0], z, atol=1e-4, rtol=0)
 
@@ -58,7 +58,7 @@ def test_recorded_log_prob_is_recomputed_exactly_and_gradients_flow():
 
 
 def test_failed_inversion_raises():
-    policy = OutcomeDensityFlow(LinearVelocity(torch.eye(2) * 40.0), event_dim=2, num_steps=2,
-                                fixed_point_iterations=3)
+    # I + h A is singular for A = -2 I, h = 1/2: the encoder step is not invertible.
+    policy = OutcomeDensityFlow(LinearVelocity(-2.0 * torch.eye(2)), event_dim=2, num_steps=2)
     with pytest.raises(RuntimeError, match="could not invert its Euler map"):
         policy.sample(batch_size=4)

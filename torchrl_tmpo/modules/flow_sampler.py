@@ -11,7 +11,24 @@ from torch import Tensor, nn
 from torchrl_tmpo.data.trajectory_groups import independent_groups
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
-__all__ = ["FlowSampler", "sample_independent_groups", "time_grid"]
+__all__ = ["FlowSampler", "condition_batch_size", "sample_independent_groups", "time_grid"]
+
+
+def condition_batch_size(cond, batch_size: int | None) -> int:
+    """The batch size B given by a condition (tensor or TensorDict) or, without one, by ``batch_size``.
+
+    Examples:
+        >>> condition_batch_size(torch.zeros(3, 2), None), condition_batch_size(None, 5)
+        (3, 5)
+    """
+    if cond is None:
+        if batch_size is None:
+            raise ValueError("sampling needs batch_size (or num_groups) when there is no condition.")
+        return batch_size
+    size = cond.batch_size[0] if isinstance(cond, TensorDictBase) else cond.shape[0]
+    if batch_size is not None and batch_size != size:
+        raise ValueError(f"batch_size={batch_size} but the condition has leading size {size}.")
+    return size
 
 
 def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tensor:
@@ -114,16 +131,6 @@ class FlowSampler(nn.Module):
         kernel = self.kernel if stochastic else self.solver
         return kernel.moments(x, t, t_next, self.velocity_net(x, t, cond), cond)
 
-    def _check_cond(self, cond, batch_size: int | None) -> int:
-        if cond is None:
-            if batch_size is None:
-                raise ValueError("sample() needs batch_size when there is no condition.")
-            return batch_size
-        size = cond.batch_size[0] if isinstance(cond, TensorDictBase) else cond.shape[0]
-        if batch_size is not None and batch_size != size:
-            raise ValueError(f"batch_size={batch_size} but the condition has leading size {size}.")
-        return size
-
     @torch.no_grad()
     def sample(
         self,
@@ -144,7 +151,7 @@ class FlowSampler(nn.Module):
         Returns:
             ``(x_final, transitions)`` with transitions of batch ``[B, n_stochastic]``.
         """
-        size = self._check_cond(cond, batch_size)
+        size = condition_batch_size(cond, batch_size)
         device = self.times.device
         shape = (size, *self.event_shape)
         x = noise if noise is not None else torch.randn(shape, generator=generator, device=device)
@@ -240,15 +247,9 @@ def sample_independent_groups(
         >>> td["trajectories", "sample"].shape, td["transitions"].batch_size
         (torch.Size([2, 4, 2]), torch.Size([2, 12]))
     """
-    if cond is None:
-        if num_groups is None:
-            raise ValueError("sample_groups() needs num_groups when there is no condition.")
-        repeated = None
-    else:
-        size = cond.batch_size[0] if isinstance(cond, TensorDictBase) else cond.shape[0]
-        if num_groups is not None and num_groups != size:
-            raise ValueError(f"num_groups={num_groups} but the condition has leading size {size}.")
-        num_groups = size
+    num_groups = condition_batch_size(cond, num_groups)
+    repeated = None
+    if cond is not None:
         repeated = cond.unsqueeze(1).expand(num_groups, group_size, *cond.shape[1:])
         repeated = repeated.reshape(num_groups * group_size, *cond.shape[1:])
     outcome, transitions = policy.sample(repeated, batch_size=num_groups * group_size, generator=generator)

@@ -10,10 +10,13 @@ an invertible map from data to noise by explicit Euler steps in reverse time,
     log pi(x) = log N(z; 0, I) + sum_k log |det(I + (t_k - t_{k+1}) dv/dx(x_{k+1}))|
 
 which is explicit and differentiable (the score), and samples by inverting each step
-with fixed-point iterations (no graph needed). The recorded and recomputed
+with Newton iterations (no graph needed). The recorded and recomputed
 log-densities are the same function, so the on-policy ratio is exactly 1.
 The Jacobian is computed exactly, which suits low-dimensional outcomes
-(2-D toys, action chunks of tens of dims), not images.
+(2-D toys, action chunks of tens of dims), not images. The density is exact as long as
+the encoder stays invertible (``det(I + h dv/dx) > 0`` along the way); sampling checks
+that each step was inverted, not global injectivity, so keep ``h * Lip(v)`` small
+(enough ``num_steps``).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_tmpo.modules.flow_sampler import sample_independent_groups, time_grid
+from torchrl_tmpo.modules.flow_sampler import condition_batch_size, sample_independent_groups, time_grid
 
 __all__ = ["OutcomeDensityFlow"]
 
@@ -42,8 +45,11 @@ class OutcomeDensityFlow(nn.Module):
         velocity_net: ``(x [N, D], t [N], cond) -> [N, D]``, e.g. a BC-trained :class:`MLPVelocity`.
         event_dim: D.
         num_steps: Euler steps of the map (more steps: smaller ``h * Lip(v)``, safer inversion).
-        fixed_point_iterations: iterations per inverted step when sampling.
-        tolerance: largest accepted fixed-point residual; sampling raises beyond it.
+        newton_iterations: most Newton iterations per inverted step when sampling (stops
+            early once converged).
+        tolerance: largest accepted inversion residual; sampling raises beyond it. The recorded
+            log-density is exact for the returned sample whatever the residual; the residual only
+            bounds how far the sample is from the exact pushforward of its noise.
 
     Examples:
         >>> from torchrl_tmpo.modules import MLPVelocity
@@ -58,23 +64,24 @@ class OutcomeDensityFlow(nn.Module):
         velocity_net: nn.Module,
         event_dim: int,
         num_steps: int = 32,
-        fixed_point_iterations: int = 30,
-        tolerance: float = 1e-4,
+        newton_iterations: int = 20,
+        tolerance: float = 1e-3,
     ) -> None:
         super().__init__()
         self.velocity_net = velocity_net
         self.event_dim = event_dim
         self.event_shape = (event_dim,)
         self.num_steps = num_steps
-        self.fixed_point_iterations = fixed_point_iterations
+        self.newton_iterations = newton_iterations
         self.tolerance = tolerance
         self.register_buffer("times", time_grid(num_steps))
 
-    def _velocity_and_log_det(self, x: Tensor, t: Tensor, h: float, cond) -> tuple[Tensor, Tensor]:
-        """``v(x, t)`` and ``log |det(I + h dv/dx)|`` per sample, differentiable in the parameters."""
+    def _velocity_and_jacobian(self, x: Tensor, t: Tensor, cond) -> tuple[Tensor, Tensor]:
+        """``v(x, t)`` ``[N, D]`` and ``dv/dx`` ``[N, D, D]``, differentiable when grad is enabled.
 
-        # One vector-Jacobian product per output dim: row j of dv/dx for every sample at once
-        # (samples are independent), kept in the graph so the log-det is differentiable.
+        One vector-Jacobian product per output dim gives row j of ``dv/dx`` for every
+        sample at once (samples are independent).
+        """
         differentiable = torch.is_grad_enabled()
         with torch.enable_grad():
             x = x if x.requires_grad else x.detach().requires_grad_(True)
@@ -85,10 +92,11 @@ class OutcomeDensityFlow(nn.Module):
             ]
         if not differentiable:
             velocity = velocity.detach()
-        jacobian = torch.stack(rows, dim=1)
-        identity = torch.eye(self.event_dim, dtype=x.dtype, device=x.device)
-        _, log_det = torch.linalg.slogdet(identity + h * jacobian)
-        return velocity, log_det
+        return velocity, torch.stack(rows, dim=1)
+
+    def _step_matrix(self, jacobian: Tensor, h: float) -> Tensor:
+        """``I + h dv/dx``: the Jacobian of one encoder step."""
+        return torch.eye(self.event_dim, dtype=jacobian.dtype, device=jacobian.device) + h * jacobian
 
     def encode(self, x: Tensor, cond=None) -> tuple[Tensor, Tensor]:
         """Data -> noise: ``(z, sum of log-determinants)``, both differentiable."""
@@ -96,9 +104,9 @@ class OutcomeDensityFlow(nn.Module):
         for k in reversed(range(self.num_steps)):
             h = float(self.times[k] - self.times[k + 1])
             t = self.times[k + 1].expand(x.shape[0])
-            velocity, log_det = self._velocity_and_log_det(x, t, h, cond)
+            velocity, jacobian = self._velocity_and_jacobian(x, t, cond)
             x = x + h * velocity
-            total_log_det = total_log_det + log_det
+            total_log_det = total_log_det + torch.linalg.slogdet(self._step_matrix(jacobian, h))[1]
         return x, total_log_det
 
     def outcome_log_prob(self, x: Tensor, cond=None) -> Tensor:
@@ -124,9 +132,19 @@ class OutcomeDensityFlow(nn.Module):
             h = float(self.times[k] - self.times[k + 1])
             t = self.times[k + 1].expand(z.shape[0])
             target = x
-            guess = target - h * self.velocity_net(target, t, cond)  # explicit predictor
-            for _ in range(self.fixed_point_iterations):
-                guess = target - h * self.velocity_net(guess, t, cond)
+            # Solve guess + h v(guess) = target: explicit predictor, then Newton (fast, and it
+            # converges where plain fixed-point iteration does not once h * Lip(v) >= 1).
+            guess = target - h * self.velocity_net(target, t, cond)
+            for _ in range(self.newton_iterations):
+                velocity, jacobian = self._velocity_and_jacobian(guess, t, cond)
+                error = guess + h * velocity - target
+                residual = error.abs().max().item()
+                if residual <= 0.1 * self.tolerance:
+                    break
+                correction, info = torch.linalg.solve_ex(self._step_matrix(jacobian, h), error.unsqueeze(-1))
+                if info.any():  # a singular step: the map is not invertible here
+                    break
+                guess = guess - correction.squeeze(-1)
             residual = (guess + h * self.velocity_net(guess, t, cond) - target).abs().max().item()
             worst = max(worst, residual)
             x = guess
@@ -142,19 +160,14 @@ class OutcomeDensityFlow(nn.Module):
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, TensorDict]:
         """Samples ``[B, D]`` outcomes; transitions of batch ``[B, 1]``."""
-        if cond is not None:
-            size = cond.batch_size[0] if isinstance(cond, TensorDictBase) else cond.shape[0]
-        elif batch_size is None:
-            raise ValueError("sample() needs batch_size when there is no condition.")
-        else:
-            size = batch_size
+        size = condition_batch_size(cond, batch_size)
         z = noise if noise is not None else torch.randn(size, self.event_dim, generator=generator,
                                                          device=self.times.device)
         x, residual = self.decode(z, cond)
         if not residual <= self.tolerance:
             raise RuntimeError(
-                f"OutcomeDensityFlow could not invert its Euler map (fixed-point residual {residual:.2e} > "
-                f"tolerance {self.tolerance:.0e}); raise num_steps or fixed_point_iterations."
+                f"OutcomeDensityFlow could not invert its Euler map (Newton residual {residual:.2e} > "
+                f"tolerance {self.tolerance:.0e}); raise num_steps or newton_iterations."
             )
         record = {"x_next": x, "log_prob": self.outcome_log_prob(x, cond)}
         if cond is not None:
