@@ -10,8 +10,9 @@ Gaussian, then post-trained on a five-peak reward (peaks on a circle, heights
 
     python examples/five_modes_flow.py --out runs/five_modes            # the comparison (make demo)
     python examples/five_modes_flow.py --sweep --out runs/five_modes_sweep
+    python examples/five_modes_flow.py --settings '[{"loss": "reward_max", "kernel": "outcome_density"}]'
 
-Writes ``metrics.json`` (``sweep.json`` with ``--sweep``), ``samples.png``,
+Writes ``metrics.json`` (``sweep.json`` with ``--sweep`` or ``--settings``), ``samples.png``,
 ``mode_mass.png`` and ``reward_vs_entropy.png`` to ``--out``.
 """
 
@@ -69,6 +70,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--eval-every", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sweep", action="store_true", help="run the setting sweep instead")
+    parser.add_argument("--settings", type=str, default=None,
+                        help='run these settings instead, a JSON list such as \'[{"loss": "tmpo", '
+                             '"target": "anchored", "kernel": "outcome_density"}]\'')
     return parser.parse_args()
 
 
@@ -213,6 +217,7 @@ def sweep_settings() -> list[dict]:
 
 
 def describe(setting: dict) -> str:
+    """A compact label of a setting."""
     return ",".join(f"{k}={v}" for k, v in setting.items() if k != "loss") or setting["loss"]
 
 
@@ -222,9 +227,10 @@ def main() -> None:
     reward = FivePeakReward.ring()
     net = pretrain(args)
     config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
-    if args.sweep:
+    if args.sweep or args.settings:
+        settings = json.loads(args.settings) if args.settings else sweep_settings()
         rows = []
-        for index, setting in enumerate(sweep_settings()):
+        for index, setting in enumerate(settings):
             result = post_train(setting, net, reward, args, progress=f"sweep {index}")
             result.pop("snapshots")
             rows.append(result)
@@ -232,9 +238,10 @@ def main() -> None:
                   f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}", flush=True)
         # "Within 10% of reward-max": against reward-max with the same kernel (the kernel's
         # noise sets how tightly samples sit on a peak, so rewards differ across kernels).
-        best_reward_max = {r["setting"]["kernel"]: r["reward"] for r in rows if r["setting"]["loss"] == "reward_max"}
+        best_reward_max = {r["setting"].get("kernel", "flow_sde"): r["reward"]
+                           for r in rows if r["setting"]["loss"] == "reward_max"}
         for row in rows:
-            reference = best_reward_max[row["setting"]["kernel"]]
+            reference = best_reward_max.get(row["setting"].get("kernel", "flow_sde"), float("nan"))
             row["keeps_modes_at_90pct_reward"] = row["modes_kept"] == 5 and row["reward"] >= 0.9 * reference
         (args.out / "sweep.json").write_text(json.dumps({"config": config, "rows": rows}, indent=1))
         plot_reward_vs_entropy(rows, args.out, lambda row: describe(row["setting"]))

@@ -43,3 +43,14 @@ def test_five_modes_flow_example_writes_metrics_and_plots(tmp_path):
         assert metrics[method]["history"]["update"][-1] == 6
     for name in ("samples.png", "mode_mass.png", "reward_vs_entropy.png"):
         assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_five_modes_flow_runs_given_settings_including_the_outcome_density_policy(tmp_path):
+    settings = '[{"loss": "tmpo", "target": "anchored", "kernel": "outcome_density"}, {"loss": "reward_max"}]'
+    command = [sys.executable, str(ROOT / "examples" / "five_modes_flow.py"), "--out", str(tmp_path),
+               "--settings", settings, "--updates", "2", "--pretrain-updates", "10", "--steps", "4",
+               "--eval-samples", "100", "--eval-every", "1"]
+    subprocess.run(command, capture_output=True, text=True, check=True)
+    rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
+    assert [row["setting"]["loss"] for row in rows] == ["tmpo", "reward_max"]
+    assert all(len(row["mode_mass"]) == 5 for row in rows)
