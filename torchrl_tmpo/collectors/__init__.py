@@ -1,5 +1,24 @@
-"""Collectors that emit trajectory groups (tree and grouped collectors land in later releases)."""
+"""Collectors that emit trajectory groups: the T2I tree collector and its branch schedulers."""
 
+from torchrl_tmpo.collectors.schedulers import (
+    BranchScheduler,
+    CoarseToFineScheduler,
+    FixedScheduler,
+    RandomWindowScheduler,
+    SlidingWindowScheduler,
+    truncated_geometric_pmf,
+)
+from torchrl_tmpo.collectors.tree_collector import TreeCollector, tree_nfe
 from torchrl_tmpo.data.trajectory_groups import independent_groups
 
-__all__ = ["independent_groups"]
+__all__ = [
+    "BranchScheduler",
+    "CoarseToFineScheduler",
+    "FixedScheduler",
+    "RandomWindowScheduler",
+    "SlidingWindowScheduler",
+    "TreeCollector",
+    "independent_groups",
+    "tree_nfe",
+    "truncated_geometric_pmf",
+]

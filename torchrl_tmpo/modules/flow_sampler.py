@@ -139,6 +139,7 @@ class FlowSampler(nn.Module):
         batch_size: int | None = None,
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        step_noise: Sequence[Tensor] | None = None,
     ) -> tuple[Tensor, TensorDict]:
         """Samples ``[B, *event]`` and records its stochastic transitions.
 
@@ -147,6 +148,8 @@ class FlowSampler(nn.Module):
             batch_size: B when there is no condition.
             noise: the initial noise ``[B, *event]`` (default: drawn from ``generator``).
             generator: makes the whole trajectory deterministic.
+            step_noise: the standard-normal noise of each stochastic step, in order
+                (default: drawn from ``generator``); replays a given path.
 
         Returns:
             ``(x_final, transitions)`` with transitions of batch ``[B, n_stochastic]``.
@@ -159,6 +162,10 @@ class FlowSampler(nn.Module):
             raise ValueError(f"noise has shape {tuple(x.shape)}, expected {shape}.")
         records = []
         stochastic = set(self.stochastic_steps)
+        if step_noise is not None and len(step_noise) != len(self.stochastic_steps):
+            raise ValueError(
+                f"step_noise has {len(step_noise)} entries for {len(self.stochastic_steps)} stochastic steps."
+            )
         for k in range(self.num_steps):
             t = self.times[k].expand(size)
             t_next = self.times[k + 1].expand(size)
@@ -171,7 +178,9 @@ class FlowSampler(nn.Module):
                     f"step {k} (t={self.times[k]:.4f} -> {self.times[k + 1]:.4f}) has a zero std under "
                     f"{type(self.kernel).__name__}; leave it out of stochastic_steps."
                 )
-            x_next = mean + std * torch.randn(mean.shape, generator=generator, device=device)
+            eps = (step_noise[len(records)] if step_noise is not None
+                   else torch.randn(mean.shape, generator=generator, device=device))
+            x_next = mean + std * eps
             step = {"x": x, "x_next": x_next, "t": t, "t_next": t_next,
                     "step": torch.full((size,), k, dtype=torch.long, device=device),
                     "log_prob": gaussian_log_prob(x_next, mean, std, len(self.event_shape), self.reduction)}
