@@ -30,6 +30,7 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_loss.py
+	$(PY) benchmarks/bench_tree.py
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .hypothesis

@@ -30,7 +30,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
@@ -44,7 +43,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     NoiseHead,
     OutcomeDensityFlow,
 )
-from torchrl_tmpo.objectives import FlowMatchingBCLoss  # noqa: E402
+from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 
 MODE_RADIUS = 0.35
 METHODS = {
@@ -80,14 +79,8 @@ def pretrain(args) -> MLPVelocity:
     """Flow-matching BC on N(0, broad_std^2 I): the shared starting policy."""
     torch.manual_seed(args.seed)
     net = MLPVelocity(event_dim=2, hidden=128)
-    loss = FlowMatchingBCLoss(net)
-    optimizer = torch.optim.Adam(net.parameters(), lr=2e-3)
-    for _ in tqdm(range(args.pretrain_updates), desc="pretrain", leave=False, disable=None):
-        data = args.broad_std * torch.randn(512, 2)
-        out = loss(TensorDict({"x": data}, [512]))
-        optimizer.zero_grad()
-        out["loss_bc"].backward()
-        optimizer.step()
+    fit_flow_matching(net, lambda n: args.broad_std * torch.randn(n, 2), updates=args.pretrain_updates,
+                      progress=True)
     return net
 
 

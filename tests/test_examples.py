@@ -54,3 +54,17 @@ def test_five_modes_flow_runs_given_settings_including_the_outcome_density_polic
     rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
     assert [row["setting"]["loss"] for row in rows] == ["tmpo", "reward_max"]
     assert all(len(row["mode_mass"]) == 5 for row in rows)
+
+
+def test_tree_toy_example_writes_metrics_and_branch_plot(tmp_path):
+    command = [sys.executable, str(ROOT / "examples" / "tree_toy.py"), "--out", str(tmp_path), "--iterations", "4",
+               "--pretrain-updates", "10", "--eval-every", "2", "--eval-samples", "100"]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "coarse_to_fine" in result.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for name in ("coarse_to_fine", "random_window"):
+        history = metrics[name]["history"]
+        assert len(history["branch_levels"]) == 4 and all(len(levels) == 3 for levels in history["branch_levels"])
+        assert metrics[name]["mean_nfe_per_iteration"] <= metrics[name]["independent_nfe_per_iteration"]
+    for name in ("branch_levels.png", "curves.png"):
+        assert (tmp_path / name).stat().st_size > 1000

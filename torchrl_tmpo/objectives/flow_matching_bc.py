@@ -8,10 +8,11 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
+from tqdm import tqdm
 
 from torchrl_tmpo.data.trajectory_groups import MissingEntryError
 
-__all__ = ["FlowMatchingBCLoss"]
+__all__ = ["FlowMatchingBCLoss", "fit_flow_matching"]
 
 
 class FlowMatchingBCLoss(LossModule):
@@ -95,3 +96,38 @@ class FlowMatchingBCLoss(LossModule):
         noisy = (1 - t_) * data + t_ * noise
         error = self.velocity_net(noisy, t, cond) - (noise - data)
         return TensorDict({"loss_bc": error.pow(2).mean()}, batch_size=[])
+
+
+def fit_flow_matching(
+    velocity_net: nn.Module,
+    data_fn,
+    *,
+    updates: int,
+    batch_size: int = 512,
+    lr: float = 2e-3,
+    progress: bool = False,
+) -> list[float]:
+    """Pre-trains ``velocity_net`` by flow-matching BC on batches from ``data_fn(batch_size)``.
+
+    ``data_fn`` returns demonstrations ``[B, *event]`` (or a TensorDict with
+    ``"x"`` and optionally ``"cond"``). Returns the loss curve.
+
+    Examples:
+        >>> from torchrl_tmpo.modules import MLPVelocity
+        >>> curve = fit_flow_matching(MLPVelocity(2, hidden=16), lambda n: torch.randn(n, 2), updates=3)
+        >>> len(curve)
+        3
+    """
+    loss = FlowMatchingBCLoss(velocity_net)
+    optimizer = torch.optim.Adam(velocity_net.parameters(), lr=lr)
+    curve = []
+    for _ in tqdm(range(updates), desc="flow-matching BC", disable=not progress or None, leave=False):
+        batch = data_fn(batch_size)
+        if not isinstance(batch, TensorDictBase):
+            batch = TensorDict({"x": batch}, batch_size=batch.shape[:1])
+        out = loss(batch)
+        optimizer.zero_grad()
+        out["loss_bc"].backward()
+        optimizer.step()
+        curve.append(out["loss_bc"].item())
+    return curve

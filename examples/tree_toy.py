@@ -1,0 +1,146 @@
+"""Tree collection + trajectory matching on the five-mode toy: coarse-to-fine vs random window.
+
+The 2-D flow policy of ``five_modes_flow.py`` (MLP velocity net, flow-matching BC on a broad
+Gaussian) is post-trained with ``TrajectoryMatchingLoss`` on groups collected by
+``TreeCollector`` (b = 3, 3 branch levels, K = 27 leaves per tree), once with the paper's
+progress-conditioned ``CoarseToFineScheduler`` and once with TreeGRPO's
+``RandomWindowScheduler``, from the same start and budget.
+
+    python examples/tree_toy.py --out runs/tree_toy
+
+Writes ``metrics.json``, ``branch_levels.png`` (where branches were placed over training)
+and ``curves.png`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from torchrl_tmpo import TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.collectors import CoarseToFineScheduler, RandomWindowScheduler, TreeCollector  # noqa: E402
+from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
+from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
+from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity  # noqa: E402
+from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
+
+MODE_RADIUS = 0.35
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/tree_toy"))
+    parser.add_argument("--iterations", type=int, default=150)
+    parser.add_argument("--trees", type=int, default=4, help="contexts (trees) per iteration")
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--branch-factor", type=int, default=3)
+    parser.add_argument("--levels", type=int, default=3)
+    parser.add_argument("--beta", type=float, default=1.0)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--pretrain-updates", type=int, default=1500)
+    parser.add_argument("--eval-every", type=int, default=25)
+    parser.add_argument("--eval-samples", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args()
+
+
+def schedulers(args) -> dict:
+    return {
+        "coarse_to_fine": CoarseToFineScheduler(args.steps, args.levels, seed=args.seed),
+        "random_window": RandomWindowScheduler(args.steps, args.levels, success=0.3, seed=args.seed),
+    }
+
+
+@torch.no_grad()
+def evaluate(sampler: FlowSampler, reward: FivePeakReward, args) -> dict:
+    samples, _ = sampler.sample(batch_size=args.eval_samples, generator=torch.Generator().manual_seed(args.seed + 9))
+    mass = mode_mass(reward.mode_of(samples, MODE_RADIUS), reward.num_modes)
+    return {"mode_mass": mass.tolist(), "mode_entropy": normalized_entropy(mass).item(),
+            "reward": reward(samples).mean().item()}
+
+
+def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args) -> dict:
+    sampler = FlowSampler(copy.deepcopy(net), FlowSDE(0.7), event_shape=(2,), num_steps=args.steps)
+    collector = TreeCollector(sampler, None, reward_fn=reward, branch_factor=args.branch_factor, scheduler=scheduler,
+                              contexts_per_batch=args.trees, total_iterations=args.iterations,
+                              generator=torch.Generator().manual_seed(args.seed + 1))
+    loss = TrajectoryMatchingLoss(sampler, beta=args.beta)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
+    history = {"iteration": [], "branch_levels": [], "nfe": [], "eval_iteration": [], "mode_mass": [],
+               "mode_entropy": [], "reward": []}
+    for iteration, groups in enumerate(tqdm(collector, desc=name, leave=False, disable=None)):
+        if iteration % args.eval_every == 0:
+            result = evaluate(sampler, reward, args)
+            history["eval_iteration"].append(iteration)
+            for key, value in result.items():
+                history[key].append(value)
+        history["iteration"].append(iteration)
+        history["branch_levels"].append(groups["branch_levels"][0].tolist())
+        history["nfe"].append(int(groups["nfe"].sum()))
+        out = loss(groups)
+        optimizer.zero_grad()
+        out["loss_tm"].backward()
+        optimizer.step()
+    final = evaluate(sampler, reward, args)
+    for key, value in final.items():
+        history[key].append(value)
+    history["eval_iteration"].append(args.iterations)
+    independent_nfe = args.trees * args.branch_factor**args.levels * args.steps
+    return {**final, "modes_kept": sum(m >= 0.08 for m in final["mode_mass"]),
+            "mean_nfe_per_iteration": sum(history["nfe"]) / len(history["nfe"]),
+            "independent_nfe_per_iteration": independent_nfe, "history": history}
+
+
+def plot(results: dict, args) -> None:
+    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.5), sharey=True)
+    for ax, (name, result) in zip(axes, results.items()):
+        history = result["history"]
+        for iteration, levels in zip(history["iteration"], history["branch_levels"]):
+            ax.scatter([iteration] * len(levels), levels, s=4, c="C0")
+        ax.set(title=f"{name}: branch levels", xlabel="iteration", ylabel="denoising step (0 = noise)")
+    fig.tight_layout()
+    fig.savefig(args.out / "branch_levels.png", dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    for name, result in results.items():
+        history = result["history"]
+        axes[0].plot(history["eval_iteration"], history["reward"], label=name)
+        axes[1].plot(history["eval_iteration"], history["mode_entropy"], label=name)
+    axes[0].set(xlabel="iteration", ylabel="mean reward")
+    axes[1].set(xlabel="iteration", ylabel="normalized mode entropy")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(args.out / "curves.png", dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    args = parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    reward = FivePeakReward.ring()
+    torch.manual_seed(args.seed)
+    net = MLPVelocity(event_dim=2, hidden=128)
+    fit_flow_matching(net, lambda n: 0.8 * torch.randn(n, 2), updates=args.pretrain_updates, progress=True)
+    results = {name: train(name, scheduler, net, reward, args) for name, scheduler in schedulers(args).items()}
+    plot(results, args)
+    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    (args.out / "metrics.json").write_text(json.dumps({"config": config, **results}, indent=1))
+    print(f"tree toy: {args.trees} trees x {args.branch_factor}^{args.levels} leaves, {args.iterations} iterations")
+    for name, result in results.items():
+        print(f"  {name:<15} mode mass {[round(m, 3) for m in result['mode_mass']]}  kept {result['modes_kept']}/5  "
+              f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}  "
+              f"NFE/iter {result['mean_nfe_per_iteration']:.0f} (independent: {result['independent_nfe_per_iteration']})")
+    print(f"  wrote {args.out}/metrics.json, branch_levels.png, curves.png")
+
+
+if __name__ == "__main__":
+    main()
