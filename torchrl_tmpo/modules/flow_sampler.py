@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from torchrl_tmpo.data.trajectory_groups import independent_groups
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
-__all__ = ["FlowSampler", "condition_batch_size", "sample_independent_groups", "time_grid"]
+__all__ = ["FlowSampler", "GroupSampling", "condition_batch_size", "sample_independent_groups", "time_grid"]
 
 
 def condition_batch_size(cond, batch_size: int | None) -> int:
@@ -53,7 +53,24 @@ def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tens
     raise ValueError(f"time grid kind must be 'uniform' or 'shifted', got {kind!r}.")
 
 
-class FlowSampler(nn.Module):
+class GroupSampling:
+    """Mixin: ``sample_groups(...)`` for policies with ``sample`` and ``event_shape``."""
+
+    def sample_groups(
+        self,
+        cond=None,
+        *,
+        group_size: int,
+        reward_fn: Callable[[Tensor], Tensor],
+        num_groups: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> TensorDict:
+        """K independent trajectories per context in the layout (:func:`sample_independent_groups`)."""
+        return sample_independent_groups(self, cond, group_size=group_size, reward_fn=reward_fn,
+                                         num_groups=num_groups, generator=generator)
+
+
+class FlowSampler(GroupSampling, nn.Module):
     """A stochastic flow/diffusion policy: velocity network + transition kernels + time grid.
 
     ``sample`` integrates from Gaussian noise at ``t = 1`` to a sample at ``t = 0``;
@@ -207,20 +224,6 @@ class FlowSampler(nn.Module):
         return gaussian_log_prob(
             transitions["x_next"], mean, std, len(self.event_shape), reduction or self.reduction
         )
-
-    def sample_groups(
-        self,
-        cond=None,
-        *,
-        group_size: int,
-        reward_fn: Callable[[Tensor], Tensor],
-        num_groups: int | None = None,
-        generator: torch.Generator | None = None,
-    ) -> TensorDict:
-        """K independent trajectories per context in the layout (:func:`sample_independent_groups`)."""
-        return sample_independent_groups(self, cond, group_size=group_size, reward_fn=reward_fn,
-                                         num_groups=num_groups, generator=generator)
-
 
 @torch.no_grad()
 def sample_independent_groups(

@@ -22,20 +22,18 @@ that each step was inverted, not global injectivity, so keep ``h * Lip(v)`` smal
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_tmpo.modules.flow_sampler import condition_batch_size, sample_independent_groups, time_grid
+from torchrl_tmpo.modules.flow_sampler import GroupSampling, condition_batch_size, time_grid
 
 __all__ = ["OutcomeDensityFlow"]
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
-class OutcomeDensityFlow(nn.Module):
+class OutcomeDensityFlow(GroupSampling, nn.Module):
     """A deterministic flow policy whose score is the exact log-density of the outcome.
 
     Transitions hold one entry per trajectory (``U = K``, ``L = 1``): ``"x_next"`` the
@@ -173,16 +171,3 @@ class OutcomeDensityFlow(nn.Module):
         if cond is not None:
             record["cond"] = cond
         return x, TensorDict(record, batch_size=[size]).unsqueeze(1)
-
-    def sample_groups(
-        self,
-        cond=None,
-        *,
-        group_size: int,
-        reward_fn: Callable[[Tensor], Tensor],
-        num_groups: int | None = None,
-        generator: torch.Generator | None = None,
-    ) -> TensorDict:
-        """K independent outcomes per context in the trajectory-group layout (see FlowSampler)."""
-        return sample_independent_groups(self, cond, group_size=group_size, reward_fn=reward_fn,
-                                         num_groups=num_groups, generator=generator)
