@@ -374,3 +374,13 @@ def test_target_options_validate():
         TrajectoryMatchingLoss(actor, reference_actor=_perturbed_copy(actor))
     with pytest.raises(ValueError, match="target must be one of"):
         TrajectoryMatchingLoss(actor, target="tilted")
+
+
+def test_grouped_output_of_group_by_id_is_not_regrouped_again():
+    from torchrl_tmpo.data import group_by_id
+
+    actor = _actor()
+    td = _groups(actor, num_groups=2, group_size=4)
+    flat = _flat_from_groups(td, torch.arange(8))
+    loss = TrajectoryMatchingLoss(actor)
+    torch.testing.assert_close(loss(group_by_id(flat))["loss_tm"], loss(flat)["loss_tm"])

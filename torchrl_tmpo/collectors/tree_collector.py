@@ -138,7 +138,7 @@ class TreeCollector:
                 x[rows], t[rows], t_next[rows], None if cond is None else cond[rows], stochastic=stochastic
             )
             means.append(mean)
-            stds.append(std.expand_as(mean) if std.ndim else std.expand(mean.shape))
+            stds.append(std.expand_as(mean))
         return torch.cat(means), torch.cat(stds)
 
     @torch.no_grad()
@@ -148,7 +148,9 @@ class TreeCollector:
         levels = sorted(set(branch_levels))
         if not levels or levels[0] < 0 or levels[-1] >= policy.num_steps:
             raise ValueError(f"branch levels must be non-empty and lie in [0, {policy.num_steps}), got {levels}.")
-        num_groups = condition_batch_size(cond, num_groups or (None if cond is not None else self.contexts_per_batch))
+        if cond is None and num_groups is None:
+            num_groups = self.contexts_per_batch
+        num_groups = condition_batch_size(cond, num_groups)
         event_shape, device = policy.event_shape, policy.times.device
         root = torch.randn((num_groups, *event_shape), generator=self.generator, device=device)
         frontier = root.unsqueeze(1)  # [G, n, *event]

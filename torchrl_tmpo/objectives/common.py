@@ -134,7 +134,9 @@ class TrajectoryGroupLoss(LossModule):
     def _read_groups(self, tensordict: TensorDictBase):
         """Returns ``(transitions, episode_reward, path_index, path_weight)``, validated."""
         keys = self.tensor_keys
-        if keys.group_id in tensordict.keys(True):
+        reward = tensordict.get(keys.episode_reward, None)
+        # Flat layout: one row per trajectory (rewards [N] on a batch [N]) with a group id.
+        if keys.group_id in tensordict.keys(True) and reward is not None and reward.shape == tensordict.batch_size:
             tensordict = group_by_id(tensordict, keys=keys)
         transitions, reward, path_index, path_weight = check_layout(tensordict, keys=keys)
         check_group_inputs(reward, reward_name=repr(keys.episode_reward))
