@@ -65,3 +65,11 @@ def test_anchored_target_reaches_the_same_fixed_point_from_a_uniform_reference()
     weights, _ = standardized_target_fixed_point(reward(grid.unsqueeze(-1)), beta=1.0)
     expected = torch.stack([weights[(grid - c).abs() <= RADIUS].sum() for c in centers])
     torch.testing.assert_close(mass, expected.float(), atol=0.03, rtol=0)
+
+
+@pytest.mark.slow
+def test_trajectory_matching_stays_multimodal_over_a_long_run():
+    """3000 updates (about 15 s): the fixed point is stable, not a slow collapse."""
+    mass, _ = _train(TrajectoryMatchingLoss, "loss_tm", steps=3000, seed=0, beta=1.0)
+    assert (mass >= 0.08).all(), mass
+    assert (mass[:-1] > mass[1:]).all(), mass
