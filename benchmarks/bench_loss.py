@@ -19,15 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
-import time
 
 import torch
 
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.testing import GaussianStepActor, random_groups
+from timing import emit, median_times  # benchmarks/timing.py
 
 NUM_GROUPS, STEPS, EVENT_DIM, HIDDEN = 8, 10, 256, 1024
 
@@ -37,12 +36,6 @@ def make_problem(group_size: int, seed: int = 0):
     actor = GaussianStepActor(event_dim=EVENT_DIM, hidden=HIDDEN)
     td = random_groups(actor, NUM_GROUPS, group_size, STEPS, generator=torch.Generator().manual_seed(seed))
     return actor, td
-
-
-def time_once(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
 
 
 def timing(rounds: int, group_size: int = 27) -> dict:
@@ -62,13 +55,7 @@ def timing(rounds: int, group_size: int = 27) -> dict:
         return run
 
     candidates = {"log_prob_only": bare, "one_pass": with_loss(one_pass), "micro_batch": with_loss(micro)}
-    for fn in candidates.values():  # warm-up
-        fn()
-    times = {name: [] for name in candidates}
-    for _ in range(rounds):
-        for name, fn in candidates.items():
-            times[name].append(time_once(fn))
-    median = {name: statistics.median(values) for name, values in times.items()}
+    median = median_times(candidates, rounds)
     return {
         "num_groups": NUM_GROUPS,
         "group_size": group_size,
@@ -129,11 +116,7 @@ def main() -> None:
         "time": timing(args.rounds),
         "peak_memory_mib": memory(),
     }
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as handle:
-            handle.write(text)
+    emit(report, args.out)
 
 
 if __name__ == "__main__":

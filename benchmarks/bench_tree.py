@@ -17,9 +17,6 @@ collector <= 1.15x the bare forward time. Prints JSON.
 from __future__ import annotations
 
 import argparse
-import json
-import statistics
-import time
 
 import torch
 from tensordict import TensorDict
@@ -28,6 +25,7 @@ from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import FixedScheduler, TreeCollector, tree_nfe
 from torchrl_tmpo.data import independent_groups
 from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity
+from timing import emit, median_times  # benchmarks/timing.py
 
 NUM_STEPS, BRANCH, LEVELS, GROUPS = 10, 3, [0, 3, 6], 4
 
@@ -89,18 +87,6 @@ def bare_forward(sampler: FlowSampler, inputs: list[tuple]) -> None:
         sampler.velocity_net(rows, t, batch_cond)
 
 
-def median_times(candidates: dict, rounds: int) -> dict:
-    for fn in candidates.values():
-        fn()  # warm-up
-    times = {name: [] for name in candidates}
-    for _ in range(rounds):
-        for name, fn in candidates.items():
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(values) for name, values in times.items()}
-
-
 def bench_model(name, net, event_shape, cond, rounds) -> dict:
     sampler = FlowSampler(net, FlowSDE(0.7), event_shape=event_shape, num_steps=NUM_STEPS, stochastic_steps=LEVELS)
     reward = lambda x: -x.flatten(2).pow(2).mean(-1)  # noqa: E731
@@ -160,11 +146,7 @@ def main() -> None:
     }
     for name, (net, event_shape, cond) in make_models().items():
         report[name] = bench_model(name, net, event_shape, cond, args.rounds)
-    text = json.dumps(report, indent=2)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as handle:
-            handle.write(text)
+    emit(report, args.out)
 
 
 if __name__ == "__main__":
