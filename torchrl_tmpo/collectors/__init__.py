@@ -1,5 +1,7 @@
-"""Collectors that emit trajectory groups: the T2I tree collector and its branch schedulers."""
+"""Collectors that emit trajectory groups: the T2I tree collector (with its branch schedulers)
+and the grouped action-chunk collector (in progress)."""
 
+from torchrl_tmpo.collectors.grouped_collector import GroupedCollector
 from torchrl_tmpo.collectors.schedulers import (
     BranchScheduler,
     CoarseToFineScheduler,
@@ -15,6 +17,7 @@ __all__ = [
     "BranchScheduler",
     "CoarseToFineScheduler",
     "FixedScheduler",
+    "GroupedCollector",
     "RandomWindowScheduler",
     "SlidingWindowScheduler",
     "TreeCollector",

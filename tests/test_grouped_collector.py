@@ -1,0 +1,98 @@
+"""GroupedCollector (issue 5, in progress): shared resets, chunk accounting, the group layout."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase, GymEnv, SerialEnv
+
+from torchrl_tmpo import TrajectoryMatchingLoss
+from torchrl_tmpo.collectors.grouped_collector import GroupedCollector
+from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
+
+
+class TerminatingEnv(EnvBase):
+    """Terminates after ``3 + seed % 4`` steps; observation [step count, seed]."""
+
+    def __init__(self):
+        super().__init__(batch_size=[])
+        self.observation_spec = Composite(observation=Unbounded(shape=(2,)))
+        self.action_spec = Bounded(-1.0, 1.0, shape=(1,))
+        self.reward_spec = Unbounded(shape=(1,))
+        self._seed, self._count = 0, 0
+
+    def _set_seed(self, seed):
+        self._seed = int(seed or 0)
+
+    def _reset(self, tensordict=None, seed=None, **kwargs):
+        if seed is not None:
+            self._seed = int(seed)
+        self._count = 0
+        return TensorDict({"observation": torch.tensor([0.0, float(self._seed)]),
+                           "done": torch.tensor([False]), "terminated": torch.tensor([False])}, [])
+
+    def _step(self, tensordict):
+        self._count += 1
+        done = self._count >= 3 + self._seed % 4
+        return TensorDict({"observation": torch.tensor([float(self._count), float(self._seed)]),
+                           "reward": -tensordict["action"].abs(), "done": torch.tensor([done]),
+                           "terminated": torch.tensor([done])}, [])
+
+
+def _policy(observation_dim, horizon=4, execute=2, seed=0):
+    torch.manual_seed(seed)
+    net = ChunkVelocity(horizon, 1, observation_dim, hidden=16, num_blocks=1)
+    sampler = FlowSampler(net, FlowSDE(0.5), event_shape=(horizon, 1), num_steps=2)
+    return ActionChunkPolicy(sampler, execute_horizon=execute, generator=torch.Generator().manual_seed(seed))
+
+
+def _collect(env_fn, groups=3, size=2, max_steps=7, seed=0, **kwargs):
+    policy = _policy(kwargs.pop("observation_dim", 3), seed=seed)
+    collector = GroupedCollector(SerialEnv(groups * size, env_fn), policy, num_groups=groups, group_size=size,
+                                 max_steps=max_steps, total_groups=groups, seed=seed, **kwargs)
+    batches = list(collector)
+    collector.shutdown()
+    return batches, policy
+
+
+def test_slots_of_a_group_share_the_reset_and_groups_differ():
+    (td,), _ = _collect(lambda: GymEnv("Pendulum-v1"))
+    first = td["transitions", "cond", "observation"].reshape(3, 2, -1, 2, 3)[:, :, 0, 0]  # query 0, step 0
+    assert torch.equal(first[:, 0], first[:, 1])
+    assert not torch.equal(first[0, 0], first[1, 0]) and not torch.equal(first[1, 0], first[2, 0])
+
+
+def test_collection_is_reproducible_bit_for_bit():
+    (first,), _ = _collect(lambda: GymEnv("Pendulum-v1"), seed=3)
+    (second,), _ = _collect(lambda: GymEnv("Pendulum-v1"), seed=3)
+    assert (first == second).all()
+
+
+def test_chunk_accounting_masks_and_weights():
+    (td,), policy = _collect(TerminatingEnv, groups=4, size=2, max_steps=5, observation_dim=2)
+    steps = td["trajectories", "env_steps"]
+    executed, valid = td["queries", "executed"], td["queries", "valid"]
+    assert torch.equal(steps, executed.sum(-1))  # env steps = sum of executed prefixes
+    # group g resets with seed g: episodes of 3 + g % 4 steps, capped by the budget of 5
+    assert torch.equal(steps[:, 0], torch.tensor([3, 4, 5, 5]))
+    # 3 steps with H' = 2: the second chunk ends after one step, inside the chunk
+    assert td["trajectories", "ended_inside_chunk"][0].all() and not td["trajectories", "ended_inside_chunk"][1].any()
+    num_queries = td["trajectories", "num_queries"]
+    assert torch.equal(num_queries, valid.sum(-1)) and torch.equal(num_queries[:, 0], torch.tensor([2, 2, 3, 3]))
+    assert (executed[~valid] == 0).all()  # padded queries execute nothing
+    weight = td["trajectories", "path_weight"].reshape(*valid.shape, -1)
+    expected = valid.float() / num_queries.unsqueeze(-1)
+    torch.testing.assert_close(weight, expected.unsqueeze(-1).expand_as(weight))
+    # The matching loss consumes the output unchanged; its gradient reaches the action expert.
+    TrajectoryMatchingLoss(policy)(td)["loss_tm"].backward()
+    assert all(p.grad is not None for p in policy.sampler.velocity_net.parameters())
+
+
+def test_bad_input_raises():
+    policy = _policy(3)
+    with pytest.raises(ValueError, match="group_size must be >= 2"):
+        GroupedCollector(SerialEnv(3, lambda: GymEnv("Pendulum-v1")), policy, num_groups=3, group_size=1, max_steps=4)
+    with pytest.raises(ValueError, match=r"env batch is \(4,\) but G x K = 3 x 2 needs \(6,\)"):
+        GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, num_groups=3, group_size=2, max_steps=4)
+    with pytest.raises(ValueError, match="GymEnv cannot share resets"):
+        GroupedCollector(GymEnv("Pendulum-v1"), policy, num_groups=1, group_size=2, max_steps=4)
