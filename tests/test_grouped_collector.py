@@ -39,10 +39,10 @@ class TerminatingEnv(EnvBase):
                            "terminated": torch.tensor([done])}, [])
 
 
-def _policy(observation_dim, horizon=4, execute=2, seed=0):
+def _policy(observation_dim, horizon=4, execute=2, seed=0, action_dim=1):
     torch.manual_seed(seed)
-    net = ChunkVelocity(horizon, 1, observation_dim, hidden=16, num_blocks=1)
-    sampler = FlowSampler(net, FlowSDE(0.5), event_shape=(horizon, 1), num_steps=2)
+    net = ChunkVelocity(horizon, action_dim, observation_dim, hidden=16, num_blocks=1)
+    sampler = FlowSampler(net, FlowSDE(0.5), event_shape=(horizon, action_dim), num_steps=2)
     return ActionChunkPolicy(sampler, execute_horizon=execute, generator=torch.Generator().manual_seed(seed))
 
 
@@ -96,3 +96,18 @@ def test_bad_input_raises():
         GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, num_groups=3, group_size=2, max_steps=4)
     with pytest.raises(ValueError, match="GymEnv cannot share resets"):
         GroupedCollector(GymEnv("Pendulum-v1"), policy, num_groups=1, group_size=2, max_steps=4)
+
+
+def test_pointmaze_groups_share_resets():
+    from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, grouped_env, pointmaze_env
+
+    if not HAS_GYMNASIUM_ROBOTICS:
+        pytest.skip("gymnasium-robotics is not installed")
+    env = grouped_env(pointmaze_env, num_groups=2, group_size=2)
+    policy = _policy(4, seed=1, action_dim=2)
+    collector = GroupedCollector(env, policy, num_groups=2, group_size=2, max_steps=4, total_groups=2, seed=5)
+    td = next(iter(collector))
+    collector.shutdown()
+    first = td["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 4)[:, :, 0, 0]
+    assert torch.equal(first[:, 0], first[:, 1]) and not torch.equal(first[0, 0], first[1, 0])
+    assert torch.equal(td["trajectories", "env_steps"], torch.full((2, 2), 4))

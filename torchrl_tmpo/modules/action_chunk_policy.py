@@ -78,10 +78,15 @@ class ActionChunkPolicy(TensorDictModuleBase):
         self.out_keys = [action_key, chunk_key, transitions_key]
 
     def condition(self, tensordict: TensorDictBase) -> TensorDict:
-        """The velocity network's condition, flattened to batch ``[N]``."""
+        """The velocity network's condition, flattened to batch ``[N]``, in the policy's dtype.
+
+        Simulators often emit float64 observations; they are cast to the sampler's dtype.
+        """
         entries = {"observation": tensordict.get(self.observation_key)}
         if self.instruction_key is not None:
             entries["instruction"] = tensordict.get(self.instruction_key)
+        dtype = self.sampler.times.dtype
+        entries = {key: value.to(dtype) if value.is_floating_point() else value for key, value in entries.items()}
         return TensorDict(entries, batch_size=tensordict.batch_size).reshape(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
