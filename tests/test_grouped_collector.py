@@ -111,3 +111,28 @@ def test_pointmaze_groups_share_resets():
     first = td["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 4)[:, :, 0, 0]
     assert torch.equal(first[:, 0], first[:, 1]) and not torch.equal(first[0, 0], first[1, 0])
     assert torch.equal(td["trajectories", "env_steps"], torch.full((2, 2), 4))
+
+
+class FailingEnv(TerminatingEnv):
+    """Raises on its second step when reset with seed 1."""
+
+    def _step(self, tensordict):
+        if self._seed == 1 and self._count == 1:
+            raise ValueError("simulator exploded")
+        return super()._step(tensordict)
+
+
+@pytest.mark.parametrize("backend", ["serial", "parallel"])
+def test_an_env_error_names_the_slot_and_leaves_no_worker(backend):
+    import multiprocessing
+
+    from torchrl_tmpo.envs import grouped_env
+
+    env = grouped_env(FailingEnv, num_groups=2, group_size=2, backend=backend)
+    collector = GroupedCollector(env, _policy(2), num_groups=2, group_size=2, max_steps=6, total_groups=2)
+    # SerialEnv re-raises the slot's own error; ParallelEnv reports the failed worker (one per slot)
+    # and its log carries the slot's message.
+    expected = r"slot [23] raised during a step.*simulator exploded" if backend == "serial" else r"worker [23]"
+    with pytest.raises(Exception, match=expected):
+        next(iter(collector))
+    assert not [p for p in multiprocessing.active_children() if p.is_alive()]

@@ -148,7 +148,17 @@ class GroupedCollector(Collector):
                     break
                 td.set("action", chunk[:, j])
                 td.set("_step", step_mask)
-                out = self.env.step(td)
+                try:
+                    out = self.env.step(td)
+                except Exception:
+                    # Leave no worker process behind (a ParallelEnv's other workers are alive);
+                    # closing complains about the failed worker: the step's error is the one to report.
+                    try:
+                        self.env.close(raise_if_closed=False)
+                    except Exception:
+                        pass
+                    self.shutdown(raise_on_error=False)
+                    raise
                 next_td = out.get("next")
                 done = next_td.get("done").reshape(slots)
                 rewards.append(next_td.get("reward").reshape(slots))

@@ -24,13 +24,35 @@ try:  # gymnasium-robotics registers its envs on import (module top level, so wo
 except ImportError:  # the robotics extra is optional
     HAS_GYMNASIUM_ROBOTICS = False
 
-__all__ = ["grouped_env", "pointmaze_env", "HAS_GYMNASIUM_ROBOTICS"]
+__all__ = ["SlotEnvFactory", "grouped_env", "pointmaze_env", "HAS_GYMNASIUM_ROBOTICS"]
+
+
+class SlotEnvFactory:
+    """Builds the env of one slot and makes its step errors name the slot (picklable)."""
+
+    def __init__(self, make_env: Callable[[], EnvBase], slot: int) -> None:
+        self.make_env, self.slot = make_env, slot
+
+    def __call__(self) -> EnvBase:
+        env = self.make_env()
+        step, slot = env._step, self.slot
+
+        def tagged_step(tensordict):
+            try:
+                return step(tensordict)
+            except Exception as error:
+                raise RuntimeError(f"the env of slot {slot} raised during a step: {error!r}") from error
+
+        env._step = tagged_step
+        return env
 
 
 def grouped_env(
     make_env: Callable[[], EnvBase], num_groups: int, group_size: int, *, backend: str = "serial"
 ) -> SerialEnv | ParallelEnv:
     """A batched env of ``num_groups * group_size`` slots (slot ``g * K + k``).
+
+    An error raised by a slot's env during a step is re-raised naming the slot.
 
     Args:
         make_env: builds one env (a picklable callable for ``backend="parallel"``).
@@ -48,7 +70,8 @@ def grouped_env(
     if backend not in ("serial", "parallel"):
         raise ValueError(f"backend must be 'serial' or 'parallel', got {backend!r}.")
     batched = SerialEnv if backend == "serial" else ParallelEnv
-    return batched(num_groups * group_size, make_env)
+    slots = num_groups * group_size
+    return batched(slots, [SlotEnvFactory(make_env, slot) for slot in range(slots)])
 
 
 def pointmaze_env(env_id: str = "PointMaze_UMaze-v3", **kwargs) -> GymEnv:
