@@ -31,6 +31,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_loss.py
 	$(PY) benchmarks/bench_tree.py
+	$(PY) benchmarks/bench_grouped.py
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache .hypothesis
