@@ -88,6 +88,11 @@ class GroupedCollector(Collector):
     ) -> None:
         if group_size < 2:
             raise ValueError(f"group_size must be >= 2 (a group compares K trajectories), got {group_size}.")
+        if not isinstance(create_env_fn, EnvBase):  # a factory, e.g. from MultiSyncCollector's workers
+            create_env_fn = create_env_fn(**(kwargs.pop("create_env_kwargs", None) or {}))
+        # Set by MultiCollector for every collector_class; the grouped batch size is fixed by G x K.
+        for name in ("frames_per_batch", "total_frames", "use_buffers"):
+            kwargs.pop(name, None)
         if not callable(episode_reward) and episode_reward not in _EPISODE_REWARDS:
             raise ValueError(f"episode_reward must be one of {_EPISODE_REWARDS} or a callable, got {episode_reward!r}.")
         if _batched_base(create_env_fn) is None:
@@ -107,7 +112,12 @@ class GroupedCollector(Collector):
                          use_buffers=False, **kwargs)
         self.num_groups, self.group_size, self.max_steps = num_groups, group_size, max_steps
         self.episode_reward, self.seed = episode_reward, seed
-        self.chunk_policy = policy
+        # MultiCollector workers may get the policy through policy_factory: use the built one.
+        self.chunk_policy = policy if policy is not None else self.policy
+        if not hasattr(self.chunk_policy, "execute_horizon"):
+            raise TypeError(
+                f"GroupedCollector needs an ActionChunkPolicy, got {type(self.chunk_policy).__name__}."
+            )
         self._iteration = 0
 
     def _increment_frames(self, numel: int) -> None:
@@ -191,4 +201,7 @@ class GroupedCollector(Collector):
         td.set(("trajectories", "ended_inside_chunk"), ended_inside.reshape(groups, size))
         td.set(("queries", "valid"), valid.reshape(groups, size, -1))
         td.set(("queries", "executed"), torch.stack(executed, -1).reshape(groups, size, -1))
+        # One trajectory id per group, the bookkeeping TorchRL's multi-process collectors read.
+        first = (self._iteration - 1) * groups
+        td.set(("collector", "traj_ids"), torch.arange(first, first + groups))
         return td
