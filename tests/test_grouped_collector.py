@@ -136,3 +136,30 @@ def test_an_env_error_names_the_slot_and_leaves_no_worker(backend):
     with pytest.raises(Exception, match=expected):
         next(iter(collector))
     assert not [p for p in multiprocessing.active_children() if p.is_alive()]
+
+
+def _pendulum_groups():
+    from torchrl_tmpo.envs import grouped_env
+
+    return grouped_env(lambda: GymEnv("Pendulum-v1"), num_groups=2, group_size=2)
+
+
+def test_works_as_the_collector_class_of_multi_sync_collector():
+    import functools
+
+    from torchrl.collectors import MultiSyncCollector
+
+    policy = _policy(3)
+    policy.generator = None  # torch.Generator does not pickle to the worker processes
+    collector = MultiSyncCollector(
+        [_pendulum_groups, _pendulum_groups], policy,
+        collector_class=functools.partial(GroupedCollector, num_groups=2, group_size=2, max_steps=4),
+        frames_per_batch=8, total_frames=16, cat_results=0, use_buffers=True,
+    )
+    batches = [batch.clone() for batch in collector]
+    collector.shutdown()
+    assert len(batches) >= 2 and all(batch.batch_size == (4,) for batch in batches)  # 2 workers x 2 groups
+    for batch in batches:
+        first = batch["transitions", "cond", "observation"].reshape(4, 2, -1, 2, 3)[:, :, 0, 0]
+        assert torch.equal(first[:, 0], first[:, 1])  # a group never spans workers
+    assert not torch.equal(batches[0]["trajectories", "episode_reward"], batches[1]["trajectories", "episode_reward"])

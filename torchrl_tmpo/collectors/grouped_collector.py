@@ -41,7 +41,8 @@ class GroupedCollector(Collector):
     waits (partial steps) until its group is done.
 
     Yields one trajectory-group TensorDict (batch ``[G]``, :mod:`torchrl_tmpo.data`) per
-    iteration: each trajectory's transitions are its T_i queries' sampler transitions, with
+    iteration, padded to ``T = ceil(max_steps / H')`` queries so that every batch has the same
+    shape: each trajectory's transitions are its T_i queries' sampler transitions, with
     ``path_weight = 1 / T_i`` (the paper's length-normalized chunk score), plus
     ``("trajectories", "num_queries" | "env_steps" | "ended_inside_chunk")`` ``[G, K]`` and the
     per-query data ``("queries", "valid" | "executed")`` ``[G, K, T]``.
@@ -114,6 +115,11 @@ class GroupedCollector(Collector):
         self.episode_reward, self.seed = episode_reward, seed
         # MultiCollector workers may get the policy through policy_factory: use the built one.
         self.chunk_policy = policy if policy is not None else self.policy
+        self.max_queries = -(-max_steps // getattr(self.chunk_policy, "execute_horizon", 1))
+        if self.return_same_td:
+            # Multi-process runners share the first batch's memory and then only signal: every
+            # batch is written in place into it (fixed shapes, see max_queries).
+            self._use_buffers, self._final_rollout = True, TensorDict()
         if not hasattr(self.chunk_policy, "execute_horizon"):
             raise TypeError(
                 f"GroupedCollector needs an ActionChunkPolicy, got {type(self.chunk_policy).__name__}."
@@ -181,9 +187,21 @@ class GroupedCollector(Collector):
                 td = step_mdp(out.exclude("_step"), keep_other=True)
             executed.append(taken)
             active &= env_steps < self.max_steps
+        # Pad to the most queries a budget allows, so every batch has the same shape.
+        for _ in range(len(queries), self.max_queries):
+            queries.append((torch.zeros_like(queries[0][0]), torch.zeros(slots, dtype=torch.bool)))
+            executed.append(torch.zeros(slots, dtype=torch.long))
         self._iteration += 1
-        return self._layout(queries, executed, torch.stack(rewards, -1), torch.stack(reward_mask, -1),
-                            env_steps, ended_inside)
+        out = self._layout(queries, executed, torch.stack(rewards, -1), torch.stack(reward_mask, -1),
+                           env_steps, ended_inside)
+        if not self.return_same_td:
+            return out
+        # Multi-process runners read every batch from the first one's (shared) memory.
+        if getattr(self, "_shared_out", None) is None:
+            self._shared_out = out
+        else:
+            self._shared_out.update_(out)
+        return self._shared_out
 
     def _layout(self, queries, executed, rewards, reward_mask, env_steps, ended_inside) -> TensorDict:
         groups, size = self.num_groups, self.group_size
