@@ -1,6 +1,7 @@
 """Collectors that emit trajectory groups: the T2I tree collector (with its branch schedulers)
-and the grouped action-chunk collector (in progress)."""
+and the grouped action-chunk collector (with its episode rewards)."""
 
+from torchrl_tmpo.collectors.episode_rewards import SuccessEfficiencyReward
 from torchrl_tmpo.collectors.grouped_collector import GroupedCollector
 from torchrl_tmpo.collectors.schedulers import (
     BranchScheduler,
@@ -20,6 +21,7 @@ __all__ = [
     "GroupedCollector",
     "RandomWindowScheduler",
     "SlidingWindowScheduler",
+    "SuccessEfficiencyReward",
     "TreeCollector",
     "independent_groups",
     "tree_nfe",

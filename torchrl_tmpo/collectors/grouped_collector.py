@@ -1,16 +1,11 @@
-"""GroupedCollector: G groups x K slots of action-chunk rollouts from shared resets.
-
-Work in progress (issue 5): shared resets by per-group seed on TorchRL batched envs
-(``SerialEnv`` / ``ParallelEnv``), chunk execution with partial steps, the trajectory-group
-output. Env adapters, MultiSync/Ray scale-out and the benchmarks are not built yet.
-"""
+"""GroupedCollector: G groups x K slots of action-chunk rollouts from shared resets."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.batched_envs import BatchedEnvBase
@@ -23,18 +18,32 @@ __all__ = ["GroupedCollector"]
 _EPISODE_REWARDS = ("sum", "terminal")
 
 
-def _batched_base(env: EnvBase):
-    """The SerialEnv/ParallelEnv under any transforms, or None."""
-    while not isinstance(env, BatchedEnvBase) and hasattr(env, "base_env"):
+def _reset_mode(env: EnvBase) -> str | None:
+    """How the env under any transforms shares resets: "list_of_kwargs", "group_seed" or None."""
+    while True:
+        if isinstance(env, BatchedEnvBase):
+            return "list_of_kwargs"
+        if getattr(env, "group_seed_key", None) is not None:
+            return "group_seed"
+        if not hasattr(env, "base_env"):
+            return None
         env = env.base_env
-    return env if isinstance(env, BatchedEnvBase) else None
+
+
+def _group_seed_key(env: EnvBase):
+    while getattr(env, "group_seed_key", None) is None:
+        env = env.base_env
+    return env.group_seed_key
 
 
 class GroupedCollector(Collector):
     """Rollouts of G groups x K slots: each group shares one reset, each slot its own action noise.
 
-    The env is a batched env of ``G * K`` sub-envs (slot ``g * K + k``). Every iteration,
-    the K slots of group g are reset with the same seed. The policy (an
+    The env has batch ``[G * K]`` (slot ``g * K + k``). Every iteration, the K slots of
+    group g are reset with the same seed: through ``list_of_kwargs`` on a ``SerialEnv`` /
+    ``ParallelEnv``, or through the reset entry named by the env's ``group_seed_key``
+    (natively batched envs such as :class:`~torchrl_tmpo.envs.WallDetourEnv` and the adapters
+    of :mod:`torchrl_tmpo.envs`, which may clone a simulator state instead of re-seeding). The policy (an
     :class:`~torchrl_tmpo.modules.ActionChunkPolicy`) is queried, the first ``H'`` actions
     of its chunk are executed one env step at a time (fewer when the episode ends inside the
     chunk or the step budget ``max_steps`` runs out), then it re-observes. A finished slot
@@ -48,14 +57,22 @@ class GroupedCollector(Collector):
     per-query data ``("queries", "valid" | "executed")`` ``[G, K, T]``.
 
     Args:
-        create_env_fn: a ``SerialEnv`` / ``ParallelEnv`` (possibly transformed) of ``G * K`` envs.
+        create_env_fn: a ``SerialEnv`` / ``ParallelEnv`` of ``G * K`` envs, or an env with a
+            ``group_seed_key`` and batch ``[G * K]`` (possibly transformed), or a factory of one.
         policy: an ActionChunkPolicy.
 
     Keyword Args:
         num_groups, group_size: G and K (K >= 2).
         max_steps: L, the env-step budget of a trajectory.
         episode_reward: ``"sum"`` of step rewards, ``"terminal"`` (last executed step), or a
-            callable ``(rewards [N, T_env], mask [N, T_env]) -> [N]``.
+            callable ``(rewards [N, L], mask [N, L]) -> [N]``, or, when ``record_keys`` are set,
+            ``(rewards, mask, steps) -> [N]`` where ``steps`` is the TensorDict ``[N, L]`` of the
+            recorded entries (e.g. :func:`~torchrl_tmpo.collectors.success_efficiency_reward`).
+            Step ``l`` of a row is that slot's l-th executed step; ``mask`` marks executed steps.
+        record_keys: entries of the env's ``"next"`` data to keep per executed step, written to
+            ``("steps", key)`` ``[G, K, L]`` (with ``("steps", "valid")``) and their value at
+            the last executed step to ``("trajectories", key)`` ``[G, K, ...]`` (e.g.
+            ``"success"``, a route label for evaluation, positions for plots).
         total_groups: groups to collect in all (-1: endless); each iteration yields G.
         seed: base seed of the shared resets (group g of iteration i uses ``seed + i * G + g``).
         **kwargs: passed to TorchRL's ``Collector``.
@@ -85,6 +102,7 @@ class GroupedCollector(Collector):
         episode_reward: str | Callable = "sum",
         total_groups: int = -1,
         seed: int = 0,
+        record_keys: Sequence[NestedKey] = (),
         **kwargs,
     ) -> None:
         if group_size < 2:
@@ -96,10 +114,12 @@ class GroupedCollector(Collector):
             kwargs.pop(name, None)
         if not callable(episode_reward) and episode_reward not in _EPISODE_REWARDS:
             raise ValueError(f"episode_reward must be one of {_EPISODE_REWARDS} or a callable, got {episode_reward!r}.")
-        if _batched_base(create_env_fn) is None:
+        self._reset_mode = _reset_mode(create_env_fn)
+        if self._reset_mode is None:
             raise ValueError(
                 f"{type(create_env_fn).__name__} cannot share resets: GroupedCollector needs a SerialEnv or "
-                "ParallelEnv (reset with one seed per group through list_of_kwargs)."
+                "ParallelEnv (reset with one seed per group through list_of_kwargs) or an env with a "
+                "`group_seed_key` (see torchrl_tmpo.envs.shared_reset)."
             )
         slots = num_groups * group_size
         if tuple(create_env_fn.batch_size) != (slots,):
@@ -113,6 +133,7 @@ class GroupedCollector(Collector):
                          use_buffers=False, **kwargs)
         self.num_groups, self.group_size, self.max_steps = num_groups, group_size, max_steps
         self.episode_reward, self.seed = episode_reward, seed
+        self.record_keys = list(record_keys)
         # MultiCollector workers may get the policy through policy_factory: use the built one.
         self.chunk_policy = policy if policy is not None else self.policy
         self.max_queries = -(-max_steps // getattr(self.chunk_policy, "execute_horizon", 1))
@@ -132,11 +153,16 @@ class GroupedCollector(Collector):
 
     def _shared_reset(self) -> TensorDictBase:
         seeds = [self.seed + self._iteration * self.num_groups + g for g in range(self.num_groups)]
-        kwargs = [{"seed": seed} for seed in seeds for _ in range(self.group_size)]
-        return self.env.reset(list_of_kwargs=kwargs)
+        slot_seeds = [seed for seed in seeds for _ in range(self.group_size)]
+        if self._reset_mode == "group_seed":
+            request = TensorDict({_group_seed_key(self.env): torch.tensor(slot_seeds)}, batch_size=self.env.batch_size)
+            return self.env.reset(request)
+        return self.env.reset(list_of_kwargs=[{"seed": seed} for seed in slot_seeds])
 
-    def _episode_reward(self, rewards: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def _episode_reward(self, rewards: torch.Tensor, mask: torch.Tensor, steps: TensorDictBase) -> torch.Tensor:
         if callable(self.episode_reward):
+            if self.record_keys:
+                return self.episode_reward(rewards, mask, steps)
             return self.episode_reward(rewards, mask)
         if self.episode_reward == "sum":
             return (rewards * mask).sum(-1)
@@ -151,11 +177,16 @@ class GroupedCollector(Collector):
         active = torch.ones(slots, dtype=torch.bool)
         env_steps = torch.zeros(slots, dtype=torch.long)
         ended_inside = torch.zeros(slots, dtype=torch.bool)
-        queries, executed, rewards, reward_mask = [], [], [], []
+        queries, executed, rewards, reward_mask, records = [], [], [], [], []
         while active.any():
             td = policy(td)
             queries.append((td.get(policy.transitions_key).clone(), active.clone()))
             chunk = td.get(policy.action_key)
+            if chunk.shape[1] < horizon:
+                raise ValueError(
+                    f"the policy wrote a chunk of {chunk.shape[1]} actions at {policy.action_key!r} (shape "
+                    f"{tuple(chunk.shape)}) but execute_horizon H'={horizon}: the chunk must hold >= H' actions."
+                )
             prefix = torch.where(active, (self.max_steps - env_steps).clamp(max=horizon), 0)
             taken = torch.zeros(slots, dtype=torch.long)
             for j in range(horizon):
@@ -179,6 +210,8 @@ class GroupedCollector(Collector):
                 done = next_td.get("done").reshape(slots)
                 rewards.append(next_td.get("reward").reshape(slots))
                 reward_mask.append(step_mask)
+                if self.record_keys:
+                    records.append(self._select_records(next_td, slots))
                 taken += step_mask
                 env_steps += step_mask
                 ended = step_mask & done
@@ -189,11 +222,12 @@ class GroupedCollector(Collector):
             active &= env_steps < self.max_steps
         # Pad to the most queries a budget allows, so every batch has the same shape.
         for _ in range(len(queries), self.max_queries):
-            queries.append((torch.zeros_like(queries[0][0]), torch.zeros(slots, dtype=torch.bool)))
+            # A copy of a real query (valid times for the kernels), masked out by weight 0.
+            queries.append((queries[0][0].clone(), torch.zeros(slots, dtype=torch.bool)))
             executed.append(torch.zeros(slots, dtype=torch.long))
         self._iteration += 1
-        out = self._layout(queries, executed, torch.stack(rewards, -1), torch.stack(reward_mask, -1),
-                           env_steps, ended_inside)
+        steps = self._compact_steps(torch.stack(reward_mask, -1), torch.stack(rewards, -1), records)
+        out = self._layout(queries, executed, steps, env_steps, ended_inside)
         if not self.return_same_td:
             return out
         # Multi-process runners read every batch from the first one's (shared) memory.
@@ -203,14 +237,38 @@ class GroupedCollector(Collector):
             self._shared_out.update_(out)
         return self._shared_out
 
-    def _layout(self, queries, executed, rewards, reward_mask, env_steps, ended_inside) -> TensorDict:
+    def _select_records(self, next_td: TensorDictBase, slots: int) -> TensorDictBase:
+        missing = [key for key in self.record_keys if key not in next_td.keys(True)]
+        if missing:
+            raise KeyError(
+                f"record_keys {missing} are not in the env's step output; it has {sorted(map(str, next_td.keys(True, True)))}."
+            )
+        return next_td.select(*self.record_keys).reshape(slots).clone()
+
+    def _compact_steps(self, mask: torch.Tensor, rewards: torch.Tensor, records: list) -> TensorDict:
+        """Per-slot executed steps [N, L]: env calls where a slot waited are squeezed out."""
+        slots = mask.shape[0]
+        position = torch.where(mask, mask.long().cumsum(-1) - 1, self.max_steps)  # waits go to a dropped column
+        steps = TensorDict({"reward": rewards}, batch_size=mask.shape)
+        if records:
+            steps.update(torch.stack(records, 1))
+        compact = steps.new_zeros(slots, self.max_steps + 1)
+        rows = torch.arange(slots).unsqueeze(-1).expand_as(position)
+        compact[rows.reshape(-1), position.reshape(-1)] = steps.reshape(-1)
+        compact = compact[:, : self.max_steps]
+        compact.set("valid", torch.arange(self.max_steps) < mask.sum(-1, keepdim=True))
+        return compact
+
+    def _layout(self, queries, executed, steps, env_steps, ended_inside) -> TensorDict:
         groups, size = self.num_groups, self.group_size
         valid = torch.stack([mask for _, mask in queries], -1)  # [N, T]
         transitions = torch.stack([record for record, _ in queries], 1)  # [N, T, n]
         num_queries = valid.sum(-1)
         steps_per_query = transitions.batch_size[-1]
         weight = (valid.float() / num_queries.clamp_min(1).unsqueeze(-1)).unsqueeze(-1).expand(*valid.shape, steps_per_query)
-        episode_reward = self._episode_reward(rewards, reward_mask).reshape(groups, size)
+        valid_steps = steps.get("valid")
+        episode_reward = self._episode_reward(steps.get("reward"), valid_steps, steps.select(*self.record_keys))
+        episode_reward = episode_reward.reshape(groups, size)
         td = independent_groups(
             transitions.reshape(groups, size, -1), episode_reward, weight.reshape(groups, size, -1)
         )
@@ -219,6 +277,13 @@ class GroupedCollector(Collector):
         td.set(("trajectories", "ended_inside_chunk"), ended_inside.reshape(groups, size))
         td.set(("queries", "valid"), valid.reshape(groups, size, -1))
         td.set(("queries", "executed"), torch.stack(executed, -1).reshape(groups, size, -1))
+        if self.record_keys:
+            last = (env_steps - 1).clamp_min(0)
+            recorded = steps.select(*self.record_keys, "valid")
+            td.set("steps", recorded.reshape(groups, size, -1))
+            final = recorded.exclude("valid")[torch.arange(len(last)), last]
+            for key, value in final.items(True, True):
+                td.set(("trajectories",) + ((key,) if isinstance(key, str) else key), value.reshape(groups, size, *value.shape[1:]))
         # One trajectory id per group, the bookkeeping TorchRL's multi-process collectors read.
         first = (self._iteration - 1) * groups
         td.set(("collector", "traj_ids"), torch.arange(first, first + groups))

@@ -1,0 +1,270 @@
+"""WallDetour: does RL post-training keep both routes of an SFT flow policy?
+
+The paper's strategy-coverage experiment. A 2-D point agent reaches a target by a short
+LEFT or a longer RIGHT detour around an asymmetric wall; both succeed under the reward
+``0.9 * success + 0.1 * path efficiency``. An action-chunk flow policy is SFT-trained
+(flow-matching BC) on scripted demonstrations of both routes, then post-trained with the
+GroupedCollector (8 groups x 8 slots sharing a reset, chunks of H=8 with H'=4 executed)
+under each method, same budget, same seeds, no route labels and no diversity bonus:
+
+* ``tmpo``: Uni-TMPO as in the paper (``TrajectoryMatchingLoss``, Flow-SDE, beta=1 on
+  group-standardized rewards);
+* ``tmpo_raw``: the same loss on raw rewards (``standardize_rewards=False``, beta=10);
+* ``reward_max_flow_sde`` and ``reward_max_flow_noise``: reward maximization
+  (``FlowGRPOLoss``) with the Flow-SDE and the Flow-Noise (pi_RL) kernels.
+
+After training, each policy is evaluated in distribution (ID) and with LEFT blocked
+(zero adaptation). The route label is read only for evaluation and the training curves.
+
+    python examples/wall_detour.py --out runs/wall_detour            # 3 seeds x 4 methods
+    python examples/wall_detour.py --quick --out runs/wall_detour_quick
+    python examples/wall_detour.py --env pointmaze --out runs/wall_detour_pointmaze
+
+Writes ``metrics.json`` (per method: ID success, LEFT/RIGHT mass, normalized route entropy,
+Block-Left success; mean and spread over seeds), ``rollouts.png`` (ID and Block-Left
+rollouts per method), ``route_mass.png``, ``training_curves.png`` and TorchRL CSV logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
+from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
+from torchrl_tmpo.envs import WallDetourEnv, wall_detour_demonstrations  # noqa: E402
+from torchrl_tmpo.metrics import route_coverage  # noqa: E402
+from torchrl_tmpo.modules import (  # noqa: E402
+    ActionChunkPolicy,
+    ChunkVelocity,
+    FlowNoise,
+    FlowSampler,
+    FlowSDE,
+    NoiseHead,
+)
+from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
+
+METHODS = {
+    "tmpo": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True},
+    "tmpo_raw": {"loss": "tmpo", "kernel": "flow_sde", "beta": 10.0, "standardize": False},
+    "reward_max_flow_sde": {"loss": "reward_max", "kernel": "flow_sde"},
+    "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
+}
+RECORDED = ["observation", "success", "route"]
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/wall_detour"))
+    parser.add_argument("--env", choices=["torch", "pointmaze"], default="torch")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--iterations", type=int, default=150, help="RL updates (one collected batch each)")
+    parser.add_argument("--groups", type=int, default=8)
+    parser.add_argument("--group-size", type=int, default=8)
+    parser.add_argument("--horizon", type=int, default=8, help="H, actions per chunk")
+    parser.add_argument("--execute", type=int, default=4, help="H', executed actions per chunk")
+    parser.add_argument("--max-steps", type=int, default=40, help="L, the step budget")
+    parser.add_argument("--flow-steps", type=int, default=4, help="denoising steps per chunk (all stochastic)")
+    parser.add_argument("--noise-level", type=float, default=0.5, help="Flow-SDE a")
+    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--demos", type=int, default=100, help="scripted episodes per route")
+    parser.add_argument("--sft-updates", type=int, default=1500)
+    parser.add_argument("--eval-batches", type=int, default=4, help="evaluation batches of G x K episodes")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates")
+    args = parser.parse_args()
+    if args.quick:
+        args.seeds, args.iterations, args.sft_updates, args.demos, args.eval_batches = 1, 3, 50, 10, 1
+    return args
+
+
+def make_env(args, num_envs: int, block_left: bool = False):
+    return WallDetourEnv(num_envs, block_left=block_left, max_steps=args.max_steps)
+
+
+def sft_velocity(args, seed: int) -> ChunkVelocity:
+    """Flow-matching BC on scripted LEFT and RIGHT demonstrations."""
+    torch.manual_seed(seed)
+    data = wall_detour_demonstrations(args.demos, horizon=args.horizon, seed=seed, max_steps=args.max_steps)
+    net = ChunkVelocity(args.horizon, 2, observation_dim=2, hidden=128)
+    generator = torch.Generator().manual_seed(seed)
+
+    def batch(size: int):
+        return data[torch.randint(len(data), (size,), generator=generator)]
+
+    fit_flow_matching(net, batch, updates=args.sft_updates, batch_size=512, lr=2e-3, progress=True)
+    return net
+
+
+def make_policy(args, net: ChunkVelocity, kernel: str, seed: int) -> ActionChunkPolicy:
+    if kernel == "flow_sde":
+        transition = FlowSDE(args.noise_level)
+    else:
+        transition = FlowNoise(NoiseHead((args.horizon, 2), hidden=64), sigma_min=0.02, sigma_max=0.3)
+    sampler = FlowSampler(copy.deepcopy(net), transition, event_shape=(args.horizon, 2), num_steps=args.flow_steps)
+    return ActionChunkPolicy(sampler, execute_horizon=args.execute, generator=torch.Generator().manual_seed(seed))
+
+
+def make_loss(setting: dict, policy: ActionChunkPolicy):
+    if setting["loss"] == "reward_max":
+        return FlowGRPOLoss(policy, clip_epsilon=0.2), "loss_policy"
+    return TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"]), "loss_tm"
+
+
+def collector(args, policy, env, seed: int, batches: int) -> GroupedCollector:
+    return GroupedCollector(
+        env, policy, num_groups=args.groups, group_size=args.group_size, max_steps=args.max_steps,
+        total_groups=batches * args.groups, seed=seed, record_keys=RECORDED,
+    )
+
+
+@torch.no_grad()
+def evaluate(args, policy, seed: int, block_left: bool) -> dict:
+    env = make_env(args, args.groups * args.group_size, block_left)
+    batches = list(collector(args, policy, env, seed, args.eval_batches))
+    routes = torch.cat([b["trajectories", "route"].reshape(-1) for b in batches])
+    success = torch.cat([b["trajectories", "success"].reshape(-1) for b in batches])
+    out = route_coverage(routes, success)
+    first = batches[0]
+    out["paths"] = first["steps", "observation"].reshape(-1, args.max_steps, 2)[:24].tolist()
+    out["path_valid"] = first["steps", "valid"].reshape(-1, args.max_steps)[:24].tolist()
+    return out
+
+
+def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger: CSVLogger) -> tuple:
+    policy = make_policy(args, net, setting["kernel"], seed)
+    loss_module, loss_key = make_loss(setting, policy)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
+    env = make_env(args, args.groups * args.group_size)
+    curve = []
+    progress = tqdm(collector(args, policy, env, 1000 * seed + 17, args.iterations),
+                    total=args.iterations, desc=f"{name} seed {seed}", leave=False, disable=None)
+    for iteration, batch in enumerate(progress):
+        loss = loss_module(batch)
+        optimizer.zero_grad()
+        loss[loss_key].backward()
+        optimizer.step()
+        coverage = route_coverage(batch["trajectories", "route"], batch["trajectories", "success"])
+        row = {"reward": batch["trajectories", "episode_reward"].mean().item(), "success": coverage["success"],
+               "left_mass": coverage["route_mass"][0], "loss": loss[loss_key].item()}
+        curve.append(row)
+        for key, value in row.items():
+            logger.log_scalar(f"{name}/seed{seed}/{key}", value, step=iteration)
+    return policy, curve
+
+
+def summarize(runs: list[dict]) -> dict:
+    """Mean and spread (std over seeds) of each scalar metric."""
+    def stats(values):
+        values = torch.tensor(values, dtype=torch.float64)
+        return {"mean": values.mean().item(), "std": values.std(unbiased=False).item(), "per_seed": values.tolist()}
+
+    return {
+        "id_success": stats([r["id"]["success"] for r in runs]),
+        "left_mass": stats([r["id"]["route_mass"][0] for r in runs]),
+        "right_mass": stats([r["id"]["route_mass"][1] for r in runs]),
+        "route_entropy": stats([r["id"]["route_entropy"] for r in runs]),
+        "block_left_success": stats([r["block_left"]["success"] for r in runs]),
+    }
+
+
+def draw_walls(axis, block_left: bool) -> None:
+    env = WallDetourEnv(1, block_left=block_left)
+    for x0, x1, y0, y1 in env.walls.tolist():
+        axis.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.3"))
+    axis.add_patch(plt.Circle(env.target.tolist(), env.success_radius, color="tab:green", alpha=0.4))
+    axis.set_xlim(-1, 1), axis.set_ylim(-1, 1), axis.set_aspect("equal"), axis.set_xticks([]), axis.set_yticks([])
+
+
+def plot(args, results: dict) -> None:
+    names = list(results)
+    fig, axes = plt.subplots(2, len(names), figsize=(3.2 * len(names), 6.4), squeeze=False)
+    for column, name in enumerate(names):
+        first_seed = results[name]["runs"][0]
+        for row, split in enumerate(("id", "block_left")):
+            axis = axes[row, column]
+            draw_walls(axis, split == "block_left")
+            for path, valid in zip(first_seed[split]["paths"], first_seed[split]["path_valid"]):
+                points = torch.tensor(path)[torch.tensor(valid)]
+                axis.plot(points[:, 0], points[:, 1], lw=0.8, alpha=0.7)
+            stats = results[name]["summary"]
+            title = f"{name}\nID success {stats['id_success']['mean']:.2f}" if row == 0 else \
+                f"Block-Left success {stats['block_left_success']['mean']:.2f}"
+            axis.set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out / "rollouts.png", dpi=120)
+    plt.close(fig)
+
+    fig, axis = plt.subplots(figsize=(1.6 * len(names) + 2, 3.2))
+    left = [results[n]["summary"]["left_mass"]["mean"] for n in names]
+    right = [results[n]["summary"]["right_mass"]["mean"] for n in names]
+    spread = [results[n]["summary"]["left_mass"]["std"] for n in names]
+    axis.bar(names, left, yerr=spread, label="LEFT", color="tab:blue")
+    axis.bar(names, right, bottom=left, label="RIGHT", color="tab:orange")
+    axis.set_ylabel("route mass (successful ID episodes)"), axis.legend(), axis.tick_params(axis="x", labelsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out / "route_mass.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for name in names:
+        curves = torch.tensor([[row["left_mass"] for row in run["curve"]] for run in results[name]["runs"]])
+        rewards = torch.tensor([[row["reward"] for row in run["curve"]] for run in results[name]["runs"]])
+        axes[0].plot(rewards.mean(0), label=name), axes[1].plot(curves.mean(0), label=name)
+    axes[0].set_title("episode reward (training batches)"), axes[1].set_title("LEFT mass (training batches)")
+    axes[0].set_xlabel("update"), axes[1].set_xlabel("update"), axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out / "training_curves.png", dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    args = parse_args()
+    # Small networks: one thread is faster than two fighting over two cores (and the env).
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    logger = CSVLogger(exp_name="wall_detour", log_dir=str(args.out))
+    started = time.perf_counter()
+    results = {name: {"setting": METHODS.get(name), "runs": []} for name in ["sft", *args.methods]}
+    for seed in range(args.seeds):
+        net = sft_velocity(args, seed)
+        sft_policy = make_policy(args, net, "flow_sde", seed)
+        results["sft"]["runs"].append({"id": evaluate(args, sft_policy, 10_000 + seed, False),
+                                       "block_left": evaluate(args, sft_policy, 10_000 + seed, True), "curve": []})
+        for name in args.methods:
+            policy, curve = train(args, name, METHODS[name], net, seed, logger)
+            results[name]["runs"].append({"id": evaluate(args, policy, 10_000 + seed, False),
+                                          "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve})
+    results["sft"]["setting"] = {"loss": "flow-matching BC only", "kernel": "flow_sde"}
+    for result in results.values():
+        result["summary"] = summarize(result["runs"])
+    plot(args, results)
+    metrics = {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "seconds": time.perf_counter() - started,
+        "methods": {name: {"setting": r["setting"], **r["summary"]} for name, r in results.items()},
+    }
+    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    print(f"WallDetour ({args.env}), {args.seeds} seed(s), {args.iterations} updates, {metrics['seconds']:.0f} s")
+    print(f"{'method':24s} {'ID success':>11s} {'LEFT/RIGHT':>11s} {'entropy':>8s} {'Block-Left':>11s}")
+    for name, summary in metrics["methods"].items():
+        print(f"{name:24s} {summary['id_success']['mean']:11.2f} "
+              f"{summary['left_mass']['mean']:5.2f}/{summary['right_mass']['mean']:.2f} "
+              f"{summary['route_entropy']['mean']:8.2f} {summary['block_left_success']['mean']:11.2f}")
+    print(f"wrote {args.out / 'metrics.json'} and plots")
+
+
+if __name__ == "__main__":
+    main()
