@@ -26,7 +26,7 @@ test-slow: $(STAMP)
 	$(PY) -m pytest -q -n $(JOBS) -m slow tests
 
 demo: $(STAMP)
-	$(PY) examples/five_modes_flow.py --out $(OUT)/five_modes
+	$(PY) examples/wall_detour.py --out $(OUT)/wall_detour
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_loss.py

@@ -9,14 +9,19 @@ under each method, same budget, same seeds, no route labels and no diversity bon
 
 * ``tmpo``: Uni-TMPO as in the paper (``TrajectoryMatchingLoss``, Flow-SDE, beta=1 on
   group-standardized rewards);
-* ``tmpo_raw``: the same loss on raw rewards (``standardize_rewards=False``, beta=10);
+* ``tmpo_anchored_raw``: the best principled setting found for flow policies (see
+  docs/findings.md): the target anchored at the frozen SFT policy,
+  ``q ∝ p_ref(tau) exp(beta R)`` on raw rewards with beta=10, whose fixed point is the
+  KL-regularized optimum ``pi ∝ pi_SFT exp(beta R)``;
 * ``reward_max_flow_sde`` and ``reward_max_flow_noise``: reward maximization
-  (``FlowGRPOLoss``) with the Flow-SDE and the Flow-Noise (pi_RL) kernels.
+  (``FlowGRPOLoss``) with the Flow-SDE and the Flow-Noise (pi_RL) kernels;
+* not run by default (``--methods``): the ablations ``tmpo_raw`` (paper target, raw
+  rewards, beta=10) and ``tmpo_anchored`` (anchored target, standardized, beta=1).
 
 After training, each policy is evaluated in distribution (ID) and with LEFT blocked
 (zero adaptation). The route label is read only for evaluation and the training curves.
 
-    python examples/wall_detour.py --out runs/wall_detour            # 3 seeds x 4 methods
+    python examples/wall_detour.py --out runs/wall_detour            # 3 seeds x 4 methods, ~8 min
     python examples/wall_detour.py --quick --out runs/wall_detour_quick
     python examples/wall_detour.py --env pointmaze --out runs/wall_detour_pointmaze
 
@@ -59,9 +64,13 @@ from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 METHODS = {
     "tmpo": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True},
     "tmpo_raw": {"loss": "tmpo", "kernel": "flow_sde", "beta": 10.0, "standardize": False},
+    "tmpo_anchored": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True, "target": "anchored"},
+    "tmpo_anchored_raw": {"loss": "tmpo", "kernel": "flow_sde", "beta": 10.0, "standardize": False,
+                          "target": "anchored"},
     "reward_max_flow_sde": {"loss": "reward_max", "kernel": "flow_sde"},
     "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
 }
+DEFAULT_METHODS = ["tmpo", "tmpo_anchored_raw", "reward_max_flow_sde", "reward_max_flow_noise"]
 RECORDED = ["observation", "success", "route"]
 
 
@@ -69,9 +78,9 @@ def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/wall_detour"))
     parser.add_argument("--env", choices=["torch", "pointmaze"], default="torch")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS, choices=list(METHODS))
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--iterations", type=int, default=150, help="RL updates (one collected batch each)")
+    parser.add_argument("--iterations", type=int, default=300, help="RL updates (one collected batch each)")
     parser.add_argument("--groups", type=int, default=8)
     parser.add_argument("--group-size", type=int, default=8)
     parser.add_argument("--horizon", type=int, default=8, help="H, actions per chunk")
@@ -120,7 +129,11 @@ def make_policy(args, net: ChunkVelocity, kernel: str, seed: int) -> ActionChunk
 def make_loss(setting: dict, policy: ActionChunkPolicy):
     if setting["loss"] == "reward_max":
         return FlowGRPOLoss(policy, clip_epsilon=0.2), "loss_policy"
-    return TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"]), "loss_tm"
+    target = setting.get("target", "paper")
+    reference = copy.deepcopy(policy) if target == "anchored" else None  # the SFT policy, frozen
+    loss = TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"],
+                                  target=target, reference_actor=reference)
+    return loss, "loss_tm"
 
 
 def collector(args, policy, env, seed: int, batches: int) -> GroupedCollector:

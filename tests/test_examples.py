@@ -68,3 +68,20 @@ def test_tree_toy_example_writes_metrics_and_branch_plot(tmp_path):
         assert metrics[name]["mean_nfe_per_iteration"] <= metrics[name]["independent_nfe_per_iteration"]
     for name in ("branch_levels.png", "curves.png"):
         assert (tmp_path / name).stat().st_size > 1000
+
+
+def test_wall_detour_quick_run_writes_valid_metrics_and_plots(tmp_path):
+    command = [sys.executable, str(ROOT / "examples" / "wall_detour.py"), "--quick", "--out", str(tmp_path)]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "Block-Left" in result.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    methods = metrics["methods"]
+    assert {"sft", "tmpo", "reward_max_flow_sde", "reward_max_flow_noise"} <= set(methods)
+    for summary in methods.values():
+        for name in ("id_success", "left_mass", "right_mass", "route_entropy", "block_left_success"):
+            assert 0.0 <= summary[name]["mean"] <= 1.0 and summary[name]["std"] >= 0.0
+        left, right = summary["left_mass"]["mean"], summary["right_mass"]["mean"]
+        assert left + right == 0.0 or abs(left + right - 1.0) < 1e-6
+    for name in ("rollouts.png", "route_mass.png", "training_curves.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+    assert list(tmp_path.glob("**/scalars/*.csv"))  # TorchRL's CSV logger wrote the curves

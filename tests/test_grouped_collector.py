@@ -1,4 +1,4 @@
-"""GroupedCollector (issue 5, in progress): shared resets, chunk accounting, the group layout."""
+"""GroupedCollector: shared resets, chunk accounting, the group layout, recorded steps, episode rewards."""
 
 import pytest
 import torch
@@ -98,6 +98,71 @@ def test_bad_input_raises():
         GroupedCollector(GymEnv("Pendulum-v1"), policy, num_groups=1, group_size=2, max_steps=4)
 
 
+class ShortChunkPolicy(ActionChunkPolicy):
+    """Writes a chunk one action shorter than its execute_horizon (a user policy's bug)."""
+
+    def forward(self, tensordict):
+        tensordict = super().forward(tensordict)
+        return tensordict.set(self.action_key, tensordict.get(self.action_key)[:, :-1])
+
+
+def test_a_chunk_shorter_than_the_executed_prefix_raises():
+    base = _policy(2)
+    policy = ShortChunkPolicy(base.sampler, execute_horizon=2)
+    collector = GroupedCollector(SerialEnv(2, TerminatingEnv), policy, num_groups=1, group_size=2, max_steps=4)
+    with pytest.raises(ValueError, match=r"chunk of 1 actions .* execute_horizon H'=2"):
+        next(iter(collector))
+    collector.shutdown()
+
+
+def test_recorded_steps_are_compacted_per_slot_and_feed_the_episode_reward():
+    # TerminatingEnv: slots of group g end after 3 + g % 4 steps; the others wait meanwhile.
+    seen = {}
+
+    def episode_reward(rewards, mask, steps):
+        seen["steps"] = steps
+        return steps["observation"][..., 0].masked_fill(~mask, 0).amax(-1)  # the last step count
+
+    (td,), _ = _collect(TerminatingEnv, groups=3, size=2, max_steps=6, observation_dim=2,
+                        record_keys=["observation"], episode_reward=episode_reward)
+    steps = td["steps"]
+    lengths = td["trajectories", "env_steps"]
+    assert torch.equal(lengths[:, 0], torch.tensor([3, 4, 5]))
+    # Step l of a slot is its l-th executed step: the step counter reads l + 1, then zeros.
+    counter = steps["observation"][..., 0]
+    expected = torch.arange(1, 7).float().expand_as(counter) * steps["valid"]
+    assert torch.equal(counter, expected) and torch.equal(steps["valid"].sum(-1), lengths)
+    assert torch.equal(td["trajectories", "episode_reward"], lengths.float())
+    assert torch.equal(td["trajectories", "observation"][..., 0], lengths.float())
+    assert seen["steps"].batch_size == (6, 6)
+
+
+def test_success_efficiency_reward_from_recorded_success():
+    from torchrl_tmpo.collectors import SuccessEfficiencyReward
+    from torchrl_tmpo.envs import WallDetourEnv
+
+    env = WallDetourEnv(4, max_steps=30)
+    policy = _policy(2, action_dim=2)
+    collector = GroupedCollector(env, policy, num_groups=2, group_size=2, max_steps=30, total_groups=2,
+                                 record_keys=["success"], episode_reward=SuccessEfficiencyReward())
+    td = next(iter(collector))
+    success = td["steps", "success"].squeeze(-1) & td["steps", "valid"]
+    first = torch.where(success.any(-1), success.long().argmax(-1) + 1, 30)
+    expected = success.any(-1).float() * (0.9 + 0.1 * (1 - first.float() / 30))
+    torch.testing.assert_close(td["trajectories", "episode_reward"], expected)
+    with pytest.raises(KeyError, match="record_keys"):
+        SuccessEfficiencyReward()(torch.zeros(1, 2), torch.ones(1, 2, dtype=torch.bool), TensorDict({}, [1, 2]))
+
+
+def test_missing_record_key_is_named():
+    policy = _policy(2)
+    collector = GroupedCollector(SerialEnv(2, TerminatingEnv), policy, num_groups=1, group_size=2, max_steps=4,
+                                 record_keys=["not_there"])
+    with pytest.raises(KeyError, match="not_there"):
+        next(iter(collector))
+    collector.shutdown()
+
+
 def test_pointmaze_groups_share_resets():
     from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, grouped_env, pointmaze_env
 
@@ -163,3 +228,40 @@ def test_works_as_the_collector_class_of_multi_sync_collector():
         first = batch["transitions", "cond", "observation"].reshape(4, 2, -1, 2, 3)[:, :, 0, 0]
         assert torch.equal(first[:, 0], first[:, 1])  # a group never spans workers
     assert not torch.equal(batches[0]["trajectories", "episode_reward"], batches[1]["trajectories", "episode_reward"])
+    # Workers reset from different seeds: no group is collected twice.
+    starts = torch.cat([batch["transitions", "cond", "observation"].reshape(4, 2, -1, 2, 3)[:, 0, 0, 0]
+                        for batch in batches])
+    assert len({tuple(row.tolist()) for row in starts}) == len(starts)
+
+
+def test_works_with_ray_collector():
+    pytest.importorskip("ray")
+    import functools
+
+    import ray
+    from torchrl.collectors.distributed import RayCollector
+
+    from torchrl_tmpo.envs import grouped_env
+
+    # Ray's workers import what they unpickle: build the env from library objects only.
+    make_env = functools.partial(grouped_env, functools.partial(GymEnv, "Pendulum-v1"), 2, 2)
+    policy = _policy(3)
+    policy.generator = None
+    ray.init(num_cpus=2, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False)
+    try:
+        collector = RayCollector(
+            [make_env, make_env], policy, collector_class=GroupedCollector,
+            collector_kwargs={"num_groups": 2, "group_size": 2, "max_steps": 4},
+            remote_configs={"num_cpus": 1, "memory": 1024**3}, frames_per_batch=4, total_frames=16, sync=False,
+        )
+        batches = [batch.clone() for batch in collector]
+        collector.shutdown()
+    finally:
+        ray.shutdown()
+    assert len(batches) >= 2 and all(batch.batch_size == (2,) for batch in batches)
+    starts = set()
+    for batch in batches:
+        first = batch["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 3)[:, :, 0, 0]
+        assert torch.equal(first[:, 0], first[:, 1])
+        starts |= {tuple(row.tolist()) for row in first[:, 0]}
+    assert len(starts) == 2 * len(batches)  # every batch brings new groups

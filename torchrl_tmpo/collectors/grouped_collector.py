@@ -16,6 +16,7 @@ from torchrl_tmpo.data.trajectory_groups import independent_groups
 __all__ = ["GroupedCollector"]
 
 _EPISODE_REWARDS = ("sum", "terminal")
+WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
 
 
 def _reset_mode(env: EnvBase) -> str | None:
@@ -74,7 +75,10 @@ class GroupedCollector(Collector):
             the last executed step to ``("trajectories", key)`` ``[G, K, ...]`` (e.g.
             ``"success"``, a route label for evaluation, positions for plots).
         total_groups: groups to collect in all (-1: endless); each iteration yields G.
-        seed: base seed of the shared resets (group g of iteration i uses ``seed + i * G + g``).
+        seed: base seed of the shared resets: group g of iteration i uses ``seed + i * G + g``,
+            plus ``worker_idx * WORKER_SEED_STRIDE`` when a multi-process runner (TorchRL's
+            ``MultiSyncCollector`` or ``RayCollector``) passes its ``worker_idx``, so that
+            workers never collect the same groups. ``set_seed`` changes it.
         **kwargs: passed to TorchRL's ``Collector``.
 
     Examples:
@@ -132,7 +136,8 @@ class GroupedCollector(Collector):
         super().__init__(create_env_fn, policy, frames_per_batch=slots, total_frames=total_frames,
                          use_buffers=False, **kwargs)
         self.num_groups, self.group_size, self.max_steps = num_groups, group_size, max_steps
-        self.episode_reward, self.seed = episode_reward, seed
+        self.episode_reward = episode_reward
+        self.seed = seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
         self.record_keys = list(record_keys)
         # MultiCollector workers may get the policy through policy_factory: use the built one.
         self.chunk_policy = policy if policy is not None else self.policy
@@ -146,6 +151,12 @@ class GroupedCollector(Collector):
                 f"GroupedCollector needs an ActionChunkPolicy, got {type(self.chunk_policy).__name__}."
             )
         self._iteration = 0
+
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """Sets the base seed of the shared resets (and the env's); returns the next free seed."""
+        self.seed = seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
+        super().set_seed(seed, static_seed=static_seed)
+        return seed + WORKER_SEED_STRIDE
 
     def _increment_frames(self, numel: int) -> None:
         # A batch has G rows (groups); count its G x K trajectories.
