@@ -48,9 +48,16 @@ from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
-from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
+from torchrl_tmpo.collectors import GroupedCollector, SuccessEfficiencyReward  # noqa: E402
 from torchrl_tmpo.envs import WallDetourEnv, wall_detour_demonstrations  # noqa: E402
-from torchrl_tmpo.metrics import route_coverage  # noqa: E402
+from torchrl_tmpo.envs.wall_detour_maze import (  # noqa: E402
+    MAZE_ROUTE_BOUNDARY,
+    POLICY_OBSERVATION_KEY,
+    wall_detour_maze_demonstrations,
+    wall_detour_maze_env,
+    wall_detour_maze_map,
+)
+from torchrl_tmpo.metrics import label_routes, route_coverage  # noqa: E402
 from torchrl_tmpo.modules import (  # noqa: E402
     ActionChunkPolicy,
     ChunkVelocity,
@@ -71,7 +78,11 @@ METHODS = {
     "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
 }
 DEFAULT_METHODS = ["tmpo", "tmpo_anchored_raw", "reward_max_flow_sde", "reward_max_flow_noise"]
-RECORDED = ["observation", "success", "route"]
+# Per env: budget L, chunk H and H', the policy's observation, what the collector records.
+ENV_DEFAULTS = {
+    "torch": {"max_steps": 40, "horizon": 8, "execute": 4},
+    "pointmaze": {"max_steps": 250, "horizon": 16, "execute": 8},
+}
 
 
 def parse_args() -> argparse.Namespace:
@@ -83,9 +94,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--iterations", type=int, default=300, help="RL updates (one collected batch each)")
     parser.add_argument("--groups", type=int, default=8)
     parser.add_argument("--group-size", type=int, default=8)
-    parser.add_argument("--horizon", type=int, default=8, help="H, actions per chunk")
-    parser.add_argument("--execute", type=int, default=4, help="H', executed actions per chunk")
-    parser.add_argument("--max-steps", type=int, default=40, help="L, the step budget")
+    parser.add_argument("--horizon", type=int, default=None, help="H, actions per chunk (8 torch, 16 pointmaze)")
+    parser.add_argument("--execute", type=int, default=None, help="H', executed actions (4 torch, 8 pointmaze)")
+    parser.add_argument("--max-steps", type=int, default=None, help="L, the step budget (40 torch, 250 pointmaze)")
     parser.add_argument("--flow-steps", type=int, default=4, help="denoising steps per chunk (all stochastic)")
     parser.add_argument("--noise-level", type=float, default=0.5, help="Flow-SDE a")
     parser.add_argument("--lr", type=float, default=3e-4)
@@ -94,20 +105,29 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--eval-batches", type=int, default=4, help="evaluation batches of G x K episodes")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates")
     args = parser.parse_args()
+    for name, value in ENV_DEFAULTS[args.env].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     if args.quick:
         args.seeds, args.iterations, args.sft_updates, args.demos, args.eval_batches = 1, 3, 50, 10, 1
     return args
 
 
 def make_env(args, num_envs: int, block_left: bool = False):
+    if args.env == "pointmaze":
+        return wall_detour_maze_env(num_envs, block_left=block_left, max_episode_steps=args.max_steps)
     return WallDetourEnv(num_envs, block_left=block_left, max_steps=args.max_steps)
 
 
 def sft_velocity(args, seed: int) -> ChunkVelocity:
     """Flow-matching BC on scripted LEFT and RIGHT demonstrations."""
     torch.manual_seed(seed)
-    data = wall_detour_demonstrations(args.demos, horizon=args.horizon, seed=seed, max_steps=args.max_steps)
-    net = ChunkVelocity(args.horizon, 2, observation_dim=2, hidden=128)
+    if args.env == "pointmaze":
+        data = wall_detour_maze_demonstrations(args.demos, horizon=args.horizon, seed=seed,
+                                               max_episode_steps=args.max_steps)
+    else:
+        data = wall_detour_demonstrations(args.demos, horizon=args.horizon, seed=seed, max_steps=args.max_steps)
+    net = ChunkVelocity(args.horizon, 2, observation_dim=data["cond", "observation"].shape[-1], hidden=128)
     generator = torch.Generator().manual_seed(seed)
 
     def batch(size: int):
@@ -123,7 +143,9 @@ def make_policy(args, net: ChunkVelocity, kernel: str, seed: int) -> ActionChunk
     else:
         transition = FlowNoise(NoiseHead((args.horizon, 2), hidden=64), sigma_min=0.02, sigma_max=0.3)
     sampler = FlowSampler(copy.deepcopy(net), transition, event_shape=(args.horizon, 2), num_steps=args.flow_steps)
-    return ActionChunkPolicy(sampler, execute_horizon=args.execute, generator=torch.Generator().manual_seed(seed))
+    observation_key = POLICY_OBSERVATION_KEY if args.env == "pointmaze" else "observation"
+    return ActionChunkPolicy(sampler, execute_horizon=args.execute, observation_key=observation_key,
+                             generator=torch.Generator().manual_seed(seed))
 
 
 def make_loss(setting: dict, policy: ActionChunkPolicy):
@@ -137,21 +159,36 @@ def make_loss(setting: dict, policy: ActionChunkPolicy):
 
 
 def collector(args, policy, env, seed: int, batches: int) -> GroupedCollector:
+    # The torch env pays its reward and labels routes itself; the maze reports success only.
+    if args.env == "pointmaze":
+        recorded, episode_reward = ["observation", "success"], SuccessEfficiencyReward()
+    else:
+        recorded, episode_reward = ["observation", "success", "route"], "sum"
     return GroupedCollector(
         env, policy, num_groups=args.groups, group_size=args.group_size, max_steps=args.max_steps,
-        total_groups=batches * args.groups, seed=seed, record_keys=RECORDED,
+        total_groups=batches * args.groups, seed=seed, record_keys=recorded, episode_reward=episode_reward,
     )
+
+
+def routes_and_success(args, batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-trajectory route labels (evaluation only) and success flags of a collected batch."""
+    success = batch["trajectories", "success"].reshape(-1)
+    if args.env == "pointmaze":
+        positions = batch["steps", "observation"][..., :2].reshape(-1, args.max_steps, 2).float()
+        valid = batch["steps", "valid"].reshape(-1, args.max_steps)
+        return label_routes(positions, valid, **MAZE_ROUTE_BOUNDARY), success
+    return batch["trajectories", "route"].reshape(-1), success
 
 
 @torch.no_grad()
 def evaluate(args, policy, seed: int, block_left: bool) -> dict:
     env = make_env(args, args.groups * args.group_size, block_left)
     batches = list(collector(args, policy, env, seed, args.eval_batches))
-    routes = torch.cat([b["trajectories", "route"].reshape(-1) for b in batches])
-    success = torch.cat([b["trajectories", "success"].reshape(-1) for b in batches])
-    out = route_coverage(routes, success)
+    env.close()
+    labelled = [routes_and_success(args, batch) for batch in batches]
+    out = route_coverage(torch.cat([r for r, _ in labelled]), torch.cat([s for _, s in labelled]))
     first = batches[0]
-    out["paths"] = first["steps", "observation"].reshape(-1, args.max_steps, 2)[:24].tolist()
+    out["paths"] = first["steps", "observation"][..., :2].reshape(-1, args.max_steps, 2)[:24].float().tolist()
     out["path_valid"] = first["steps", "valid"].reshape(-1, args.max_steps)[:24].tolist()
     return out
 
@@ -169,12 +206,13 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
         optimizer.zero_grad()
         loss[loss_key].backward()
         optimizer.step()
-        coverage = route_coverage(batch["trajectories", "route"], batch["trajectories", "success"])
-        row = {"reward": batch["trajectories", "episode_reward"].mean().item(), "success": coverage["success"],
+        coverage = route_coverage(*routes_and_success(args, batch))
+        row = {"reward": batch["trajectories", "episode_reward"].float().mean().item(), "success": coverage["success"],
                "left_mass": coverage["route_mass"][0], "loss": loss[loss_key].item()}
         curve.append(row)
         for key, value in row.items():
             logger.log_scalar(f"{name}/seed{seed}/{key}", value, step=iteration)
+    env.close()
     return policy, curve
 
 
@@ -193,7 +231,20 @@ def summarize(runs: list[dict]) -> dict:
     }
 
 
-def draw_walls(axis, block_left: bool) -> None:
+def draw_walls(axis, args, block_left: bool) -> None:
+    if args.env == "pointmaze":  # cells of size 1 centred on the maze's middle
+        maze = wall_detour_maze_map(block_left)
+        rows, columns = len(maze), len(maze[0])
+        for i, row in enumerate(maze):
+            for j, cell in enumerate(row):
+                x, y = j - (columns - 1) / 2, (rows - 1) / 2 - i
+                if cell == 1:
+                    axis.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.3"))
+                elif cell == "g":
+                    axis.add_patch(plt.Circle((x, y), 0.45, color="tab:green", alpha=0.4))
+        axis.set_xlim(-columns / 2, columns / 2), axis.set_ylim(-rows / 2, rows / 2)
+        axis.set_aspect("equal"), axis.set_xticks([]), axis.set_yticks([])
+        return
     env = WallDetourEnv(1, block_left=block_left)
     for x0, x1, y0, y1 in env.walls.tolist():
         axis.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.3"))
@@ -208,7 +259,7 @@ def plot(args, results: dict) -> None:
         first_seed = results[name]["runs"][0]
         for row, split in enumerate(("id", "block_left")):
             axis = axes[row, column]
-            draw_walls(axis, split == "block_left")
+            draw_walls(axis, args, split == "block_left")
             for path, valid in zip(first_seed[split]["paths"], first_seed[split]["path_valid"]):
                 points = torch.tensor(path)[torch.tensor(valid)]
                 axis.plot(points[:, 0], points[:, 1], lw=0.8, alpha=0.7)

@@ -132,3 +132,12 @@ def test_grouped_collector_records_routes_success_and_steps():
     assert ((td["trajectories", "episode_reward"] > 0) == success).all()
     coverage = route_coverage(td["trajectories", "route"], td["trajectories", "success"])
     assert 0.0 <= coverage["success"] <= 1.0 and math.isfinite(coverage["route_entropy"])
+
+
+def test_shared_resets_reach_the_env_through_transforms():
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    env = TransformedEnv(WallDetourEnv(4), StepCounter())
+    start = env.reset(TensorDict({"group_seed": torch.tensor([1, 1, 2, 2])}, [4]))["observation"]
+    assert torch.equal(start[0], start[1]) and torch.equal(start[2], start[3]) and not torch.equal(start[1], start[2])
+    check_env_specs(env)

@@ -108,6 +108,7 @@ class WallDetourEnv(EnvBase):
         self.path_length = torch.zeros(n, device=dev)
         self.step_count = torch.zeros(n, dtype=torch.long, device=dev)
         self.route = torch.zeros(n, dtype=torch.long, device=dev)
+        self.seeds = torch.zeros(n, dtype=torch.long, device=dev)
         self.terminated = torch.zeros(n, dtype=torch.bool, device=dev)
         self.truncated = torch.zeros(n, dtype=torch.bool, device=dev)
         self.finished = torch.zeros(n, dtype=torch.bool, device=dev)
@@ -127,6 +128,10 @@ class WallDetourEnv(EnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(n, 2), device=dev)
         self.reward_spec = Unbounded(shape=(n, 1), device=dev)
+        # Declared as state so that the seed entry reaches _reset through TorchRL transforms too.
+        self.state_spec = Composite(
+            {self.group_seed_key: Unbounded(shape=(n,), dtype=torch.int64, device=dev)}, shape=(n,), device=dev
+        )
         flag = {"dtype": torch.bool, "shape": (n, 1), "device": dev}
         self.done_spec = Composite(
             {key: Categorical(2, **flag) for key in ("done", "terminated", "truncated")}, shape=(n,), device=dev
@@ -175,6 +180,8 @@ class WallDetourEnv(EnvBase):
             # One generator per distinct seed: equal seeds, bitwise-equal starts.
             jitter = torch.stack([torch.rand(2, generator=torch.Generator().manual_seed(int(s))) for s in seeds.tolist()])
         start = torch.tensor(START, device=self.device) + self.start_jitter * (2 * jitter.to(self.device) - 1)
+        if seeds is not None:
+            self.seeds = torch.where(reset, seeds, self.seeds)
         self.start = torch.where(reset.unsqueeze(-1), start, self.start)
         self.position = torch.where(reset.unsqueeze(-1), start, self.position)
         self.path_length = torch.where(reset, 0.0, self.path_length)
@@ -183,7 +190,8 @@ class WallDetourEnv(EnvBase):
         self.terminated = torch.where(reset, False, self.terminated)
         self.truncated = torch.where(reset, False, self.truncated)
         self.finished = self.terminated | self.truncated
-        return self._observation(self.terminated.unsqueeze(-1), self.truncated.unsqueeze(-1))
+        out = self._observation(self.terminated.unsqueeze(-1), self.truncated.unsqueeze(-1))
+        return out.set(self.group_seed_key, self.seeds.clone())
 
     def _observation(self, terminated: torch.Tensor, truncated: torch.Tensor) -> TensorDict:
         success = (self.position - self.target).norm(dim=-1, keepdim=True) < self.success_radius
