@@ -84,4 +84,4 @@ def test_wall_detour_quick_run_writes_valid_metrics_and_plots(tmp_path):
         assert left + right == 0.0 or abs(left + right - 1.0) < 1e-6
     for name in ("rollouts.png", "route_mass.png", "training_curves.png"):
         assert (tmp_path / name).stat().st_size > 1000
-    assert list(tmp_path.glob("**/scalars/*.csv"))  # TorchRL's CSV logger wrote the curves
+    assert list(tmp_path.glob("**/scalars/**/*.csv"))  # TorchRL's CSV logger wrote the curves

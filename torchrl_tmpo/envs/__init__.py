@@ -1,6 +1,19 @@
 """Environments and reward landscapes."""
 
 from torchrl_tmpo.envs.five_peaks import FivePeakReward
+from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
+from torchrl_tmpo.envs.metaworld_env import (
+    HAS_METAWORLD,
+    MetaWorldEnvFactory,
+    MetaWorldExpertPolicy,
+    MetaWorldState,
+    MetaWorldTaskEnv,
+    get_metaworld_state,
+    metaworld_expert_policy,
+    metaworld_group_env,
+    metaworld_observation,
+    set_metaworld_state,
+)
 from torchrl_tmpo.envs.robosuite_env import HAS_ROBOSUITE, SUCCESS_KEY, robosuite_env, robosuite_group_env
 from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS, grouped_env, pointmaze_env
 from torchrl_tmpo.envs.wall_detour import ROUTE_LEFT, ROUTE_NONE, ROUTE_RIGHT, WallDetourEnv
@@ -8,17 +21,28 @@ from torchrl_tmpo.envs.wall_detour_demos import scripted_rollout, wall_detour_de
 
 __all__ = [
     "FivePeakReward",
+    "GymnasiumGroupEnv",
     "HAS_GYMNASIUM_ROBOTICS",
+    "HAS_METAWORLD",
     "HAS_ROBOSUITE",
+    "MetaWorldEnvFactory",
+    "MetaWorldExpertPolicy",
+    "MetaWorldState",
+    "MetaWorldTaskEnv",
     "ROUTE_LEFT",
     "ROUTE_NONE",
     "ROUTE_RIGHT",
     "SUCCESS_KEY",
     "WallDetourEnv",
+    "get_metaworld_state",
     "grouped_env",
+    "metaworld_expert_policy",
+    "metaworld_group_env",
+    "metaworld_observation",
     "pointmaze_env",
     "robosuite_env",
     "robosuite_group_env",
     "scripted_rollout",
+    "set_metaworld_state",
     "wall_detour_demonstrations",
 ]

@@ -5,8 +5,13 @@ Shared resets per env type (what the GroupedCollector relies on):
 * gymnasium envs (classic control, gymnasium-robotics PointMaze and Fetch): the same reset
   seed gives a bitwise-identical reset, so ``SerialEnv`` / ``ParallelEnv`` of ``GymEnv``
   reset with ``list_of_kwargs=[{"seed": s_g}, ...]`` share the group's state;
-* MetaWorld (state clone) and robosuite (K envs built with one seed, ``hard_reset=False``):
-  adapters not built yet.
+* natively batched envs (:class:`~torchrl_tmpo.envs.WallDetourEnv`,
+  :class:`~torchrl_tmpo.envs.GymnasiumGroupEnv`) take a ``group_seed`` reset entry instead;
+* MetaWorld: :func:`~torchrl_tmpo.envs.metaworld_group_env` clones the group's first slot;
+* robosuite: :func:`~torchrl_tmpo.envs.robosuite_group_env` (exact seeded resets, every slot
+  built with the same construction seed, ``hard_reset=False``).
+
+The table in ``docs/architecture.md`` lists them side by side.
 """
 
 from __future__ import annotations

@@ -1,0 +1,62 @@
+"""The MuJoCo WallDetour variant: a gymnasium-robotics PointMaze with the asymmetric wall."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, ROUTE_LEFT, ROUTE_RIGHT
+
+pytestmark = pytest.mark.skipif(not HAS_GYMNASIUM_ROBOTICS, reason="gymnasium-robotics is not installed")
+
+
+def _drive(block_left, route, seed=0, steps=250):
+    """The scripted PD controller through the route's two waypoints, in a raw gymnasium maze."""
+    from torchrl_tmpo.envs.wall_detour_maze import _WAYPOINTS, _controller, make_wall_detour_maze
+
+    env = make_wall_detour_maze(block_left, steps)
+    obs, _ = env.reset(seed=seed)
+    waypoints = [np.array(w) for w in _WAYPOINTS[route]] + [obs["desired_goal"]]
+    current, positions = 0, []
+    for _ in range(steps):
+        position, velocity = obs["observation"][:2], obs["observation"][2:]
+        if current < 2 and np.linalg.norm(waypoints[current] - position) < 0.4:
+            current += 1
+        obs, _, terminated, truncated, info = env.step(_controller(position, velocity, waypoints[current]))
+        positions.append(obs["observation"][:2].copy())
+        if terminated or truncated:
+            break
+    env.close()
+    return bool(info.get("success", False)), np.stack(positions)
+
+
+def test_both_routes_succeed_left_is_shorter_and_block_left_blocks_left_only():
+    from torchrl_tmpo.envs.wall_detour_maze import MAZE_ROUTE_BOUNDARY
+    from torchrl_tmpo.metrics import label_routes
+
+    left_ok, left_path = _drive(False, ROUTE_LEFT)
+    right_ok, right_path = _drive(False, ROUTE_RIGHT)
+    assert left_ok and right_ok and len(left_path) < len(right_path)
+    blocked_left_ok, _ = _drive(True, ROUTE_LEFT)
+    blocked_right_ok, _ = _drive(True, ROUTE_RIGHT)
+    assert not blocked_left_ok and blocked_right_ok
+    paths = [torch.tensor(p[: len(left_path)], dtype=torch.float32) for p in (left_path, right_path[: len(left_path)])]
+    labels = label_routes(torch.stack(paths), torch.ones(2, len(left_path), dtype=torch.bool), **MAZE_ROUTE_BOUNDARY)
+    assert labels.tolist()[0] == ROUTE_LEFT
+
+
+def test_maze_demonstrations_hold_both_routes():
+    from torchrl_tmpo.envs.wall_detour_maze import wall_detour_maze_demonstrations
+
+    data = wall_detour_maze_demonstrations(2, horizon=8)
+    assert set(data["route"].tolist()) == {ROUTE_LEFT, ROUTE_RIGHT}
+    assert data["x"].shape[1:] == (8, 2) and data["cond", "observation"].shape[-1] == 6
+
+
+def test_maze_groups_share_resets_through_the_transform():
+    from torchrl_tmpo.envs.wall_detour_maze import POLICY_OBSERVATION_KEY, wall_detour_maze_env
+
+    env = wall_detour_maze_env(4)
+    start = env.reset(TensorDict({"group_seed": torch.tensor([7, 7, 8, 8])}, [4]))[POLICY_OBSERVATION_KEY]
+    env.close()
+    assert torch.equal(start[0], start[1]) and torch.equal(start[2], start[3]) and not torch.equal(start[1], start[2])
