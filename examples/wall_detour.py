@@ -89,7 +89,11 @@ def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/wall_detour"))
     parser.add_argument("--env", choices=["torch", "pointmaze"], default="torch")
-    parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS, choices=list(METHODS))
+    parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
+                        help=f"methods to run (known: {', '.join(METHODS)}, plus any given by --settings)")
+    parser.add_argument("--settings", type=str, default=None,
+                        help='extra methods as JSON, e.g. \'{"anchored_b3": {"loss": "tmpo", "kernel": "flow_sde", '
+                             '"beta": 3, "standardize": false, "target": "anchored"}}\'')
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--iterations", type=int, default=300, help="RL updates (one collected batch each)")
     parser.add_argument("--groups", type=int, default=8)
@@ -105,6 +109,11 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--eval-batches", type=int, default=4, help="evaluation batches of G x K episodes")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates")
     args = parser.parse_args()
+    if args.settings:
+        METHODS.update(json.loads(args.settings))
+    unknown = [name for name in args.methods if name not in METHODS]
+    if unknown:
+        parser.error(f"unknown methods {unknown}; known: {list(METHODS)}")
     for name, value in ENV_DEFAULTS[args.env].items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -283,7 +292,7 @@ def plot(args, results: dict) -> None:
     plt.close(fig)
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for name in names:
+    for name in (n for n in names if results[n]["runs"][0]["curve"]):  # SFT has no training curve
         curves = torch.tensor([[row["left_mass"] for row in run["curve"]] for run in results[name]["runs"]])
         rewards = torch.tensor([[row["reward"] for row in run["curve"]] for run in results[name]["runs"]])
         axes[0].plot(rewards.mean(0), label=name), axes[1].plot(curves.mean(0), label=name)

@@ -60,3 +60,13 @@ def test_maze_groups_share_resets_through_the_transform():
     start = env.reset(TensorDict({"group_seed": torch.tensor([7, 7, 8, 8])}, [4]))[POLICY_OBSERVATION_KEY]
     env.close()
     assert torch.equal(start[0], start[1]) and torch.equal(start[2], start[3]) and not torch.equal(start[1], start[2])
+
+
+def test_policy_observation_is_position_velocity_then_goal_like_the_demonstrations():
+    from torchrl_tmpo.envs.wall_detour_maze import POLICY_OBSERVATION_KEY, wall_detour_maze_env
+
+    env = wall_detour_maze_env(2)
+    td = env.reset(TensorDict({"group_seed": torch.tensor([1, 2])}, [2]))
+    env.close()
+    expected = torch.cat([td["observation"], td["desired_goal"]], -1)
+    assert torch.equal(td[POLICY_OBSERVATION_KEY], expected)

@@ -82,7 +82,9 @@ def wall_detour_maze_env(num_envs: int, *, block_left: bool = False, max_episode
 
     make_env = functools.partial(make_wall_detour_maze, block_left, max_episode_steps)
     base = GymnasiumGroupEnv(make_env, num_envs)
-    return TransformedEnv(base, CatTensors(["observation", "desired_goal"], POLICY_OBSERVATION_KEY, del_keys=False))
+    # sort=False: the policy sees [position, velocity, goal], the order of the demonstrations.
+    observation = CatTensors(["observation", "desired_goal"], POLICY_OBSERVATION_KEY, del_keys=False, sort=False)
+    return TransformedEnv(base, observation)
 
 
 def _controller(position, velocity, waypoint):
