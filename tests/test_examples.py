@@ -85,3 +85,11 @@ def test_wall_detour_quick_run_writes_valid_metrics_and_plots(tmp_path):
     for name in ("rollouts.png", "route_mass.png", "training_curves.png"):
         assert (tmp_path / name).stat().st_size > 1000
     assert list(tmp_path.glob("**/scalars/**/*.csv"))  # TorchRL's CSV logger wrote the curves
+
+
+def test_readme_grouped_rollout_snippet_runs():
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("## Grouped action-chunk rollouts") :]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert "coverage" in result.stdout and "route_mass" in result.stdout
