@@ -15,6 +15,9 @@ from torchrl_tmpo.data.trajectory_groups import independent_groups
 __all__ = ["GroupedCollector"]
 
 _EPISODE_REWARDS = ("sum", "terminal")
+PARTIAL_STEP_KEY = "_step"  # TorchRL's partial-step mask
+STEP_REWARD_KEY = "reward"  # the compacted per-step rewards inside the recorded steps
+DONE_NAME = "done"  # the last element of the env's done key that is the union of terminated/truncated
 WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
 
 
@@ -150,6 +153,9 @@ class GroupedCollector(Collector):
                 f"GroupedCollector needs an ActionChunkPolicy, got {type(self.chunk_policy).__name__}."
             )
         self._iteration = 0
+        # The env's "done" (it also lists "terminated" / "truncated"; "done" is their union).
+        dones = [key for key in self.env.done_keys if (key if isinstance(key, str) else key[-1]) == DONE_NAME]
+        self._done_key = dones[0] if dones else self.env.done_keys[0]
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
         """Sets the base seed of the shared resets (and the env's); returns the next free seed."""
@@ -203,8 +209,8 @@ class GroupedCollector(Collector):
                 step_mask = active & (j < prefix)
                 if not step_mask.any():
                     break
-                td.set("action", chunk[:, j])
-                td.set("_step", step_mask)
+                td.set(self.env.action_key, chunk[:, j])
+                td.set(PARTIAL_STEP_KEY, step_mask)
                 try:
                     out = self.env.step(td)
                 except Exception:
@@ -217,8 +223,8 @@ class GroupedCollector(Collector):
                     self.shutdown(raise_on_error=False)
                     raise
                 next_td = out.get("next")
-                done = next_td.get("done").reshape(slots)
-                rewards.append(next_td.get("reward").reshape(slots))
+                done = next_td.get(self._done_key).reshape(slots)
+                rewards.append(next_td.get(self.env.reward_key).reshape(slots))
                 reward_mask.append(step_mask)
                 if self.record_keys:
                     records.append(self._select_records(next_td, slots))
@@ -261,7 +267,7 @@ class GroupedCollector(Collector):
         """Per-slot executed steps [N, L]: env calls where a slot waited are squeezed out."""
         slots = mask.shape[0]
         position = torch.where(mask, mask.long().cumsum(-1) - 1, self.max_steps)  # waits go to a dropped column
-        steps = TensorDict({"reward": rewards}, batch_size=mask.shape)
+        steps = TensorDict({STEP_REWARD_KEY: rewards}, batch_size=mask.shape)
         if records:
             steps.update(torch.stack(records, 1))
         compact = steps.new_zeros(slots, self.max_steps + 1)
@@ -279,7 +285,7 @@ class GroupedCollector(Collector):
         steps_per_query = transitions.batch_size[-1]
         weight = (valid.float() / num_queries.clamp_min(1).unsqueeze(-1)).unsqueeze(-1).expand(*valid.shape, steps_per_query)
         valid_steps = steps.get("valid")
-        episode_reward = self._episode_reward(steps.get("reward"), valid_steps, steps.select(*self.record_keys))
+        episode_reward = self._episode_reward(steps.get(STEP_REWARD_KEY), valid_steps, steps.select(*self.record_keys))
         episode_reward = episode_reward.reshape(groups, size)
         td = independent_groups(
             transitions.reshape(groups, size, -1), episode_reward, weight.reshape(groups, size, -1)
