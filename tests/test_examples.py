@@ -1,9 +1,11 @@
-"""Examples run end to end and write their metrics and plots (numbers not asserted here)."""
+"""Examples run end to end and write their metrics and plots (numbers asserted only in slow tests)."""
 
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -93,3 +95,16 @@ def test_readme_grouped_rollout_snippet_runs():
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert "coverage" in result.stdout and "route_mass" in result.stdout
+
+
+@pytest.mark.slow
+def test_wall_detour_reward_max_collapses_and_anchored_raw_keeps_both_routes(tmp_path):
+    """The measured finding of docs/findings.md section 6, on one seed and half the budget."""
+    command = [sys.executable, str(ROOT / "examples" / "wall_detour.py"), "--out", str(tmp_path), "--seeds", "1",
+               "--iterations", "150", "--methods", "tmpo_anchored_raw", "reward_max_flow_sde"]
+    subprocess.run(command, capture_output=True, text=True, check=True)
+    methods = json.loads((tmp_path / "metrics.json").read_text())["methods"]
+    reward_max, anchored = methods["reward_max_flow_sde"], methods["tmpo_anchored_raw"]
+    assert reward_max["left_mass"]["mean"] >= 0.9 and reward_max["block_left_success"]["mean"] <= 0.1
+    assert anchored["route_entropy"]["mean"] >= 0.7 and anchored["block_left_success"]["mean"] >= 0.2
+    assert anchored["id_success"]["mean"] >= 0.8
