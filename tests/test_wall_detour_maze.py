@@ -1,6 +1,5 @@
 """The MuJoCo WallDetour variant: a gymnasium-robotics PointMaze with the asymmetric wall."""
 
-import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -11,23 +10,13 @@ pytestmark = pytest.mark.skipif(not HAS_GYMNASIUM_ROBOTICS, reason="gymnasium-ro
 
 
 def _drive(block_left, route, seed=0, steps=250):
-    """The scripted PD controller through the route's two waypoints, in a raw gymnasium maze."""
-    from torchrl_tmpo.envs.wall_detour_maze import _WAYPOINTS, _controller, make_wall_detour_maze
+    """The scripted PD controller (no noise, no jitter) in a raw gymnasium maze."""
+    from torchrl_tmpo.envs.wall_detour_maze import make_wall_detour_maze, scripted_maze_episode
 
     env = make_wall_detour_maze(block_left, steps)
-    obs, _ = env.reset(seed=seed)
-    waypoints = [np.array(w) for w in _WAYPOINTS[route]] + [obs["desired_goal"]]
-    current, positions = 0, []
-    for _ in range(steps):
-        position, velocity = obs["observation"][:2], obs["observation"][2:]
-        if current < 2 and np.linalg.norm(waypoints[current] - position) < 0.4:
-            current += 1
-        obs, _, terminated, truncated, info = env.step(_controller(position, velocity, waypoints[current]))
-        positions.append(obs["observation"][:2].copy())
-        if terminated or truncated:
-            break
+    episode = scripted_maze_episode(env, route, seed=seed, max_steps=steps)
     env.close()
-    return bool(info.get("success", False)), np.stack(positions)
+    return episode["success"], episode["positions"]
 
 
 def test_both_routes_succeed_left_is_shorter_and_block_left_blocks_left_only():

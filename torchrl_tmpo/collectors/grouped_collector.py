@@ -21,22 +21,20 @@ DONE_NAME = "done"  # the last element of the env's done key that is the union o
 WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
 
 
-def _reset_mode(env: EnvBase) -> str | None:
-    """How the env under any transforms shares resets: "list_of_kwargs", "group_seed" or None."""
+def _group_seed_source(env: EnvBase) -> tuple[str, NestedKey | None] | None:
+    """How the env under any transforms shares resets.
+
+    ``("list_of_kwargs", None)`` for a SerialEnv/ParallelEnv, ``("group_seed", key)`` for an env
+    with a ``group_seed_key``, None when it cannot.
+    """
     while True:
         if isinstance(env, BatchedEnvBase):
-            return "list_of_kwargs"
+            return "list_of_kwargs", None
         if getattr(env, "group_seed_key", None) is not None:
-            return "group_seed"
+            return "group_seed", env.group_seed_key
         if not hasattr(env, "base_env"):
             return None
         env = env.base_env
-
-
-def _group_seed_key(env: EnvBase):
-    while getattr(env, "group_seed_key", None) is None:
-        env = env.base_env
-    return env.group_seed_key
 
 
 class GroupedCollector(Collector):
@@ -70,7 +68,7 @@ class GroupedCollector(Collector):
         episode_reward: ``"sum"`` of step rewards, ``"terminal"`` (last executed step), or a
             callable ``(rewards [N, L], mask [N, L]) -> [N]``, or, when ``record_keys`` are set,
             ``(rewards, mask, steps) -> [N]`` where ``steps`` is the TensorDict ``[N, L]`` of the
-            recorded entries (e.g. :func:`~torchrl_tmpo.collectors.success_efficiency_reward`).
+            recorded entries (e.g. :class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward`).
             Step ``l`` of a row is that slot's l-th executed step; ``mask`` marks executed steps.
         record_keys: entries of the env's ``"next"`` data to keep per executed step, written to
             ``("steps", key)`` ``[G, K, L]`` (with ``("steps", "valid")``) and their value at
@@ -120,13 +118,14 @@ class GroupedCollector(Collector):
             kwargs.pop(name, None)
         if not callable(episode_reward) and episode_reward not in _EPISODE_REWARDS:
             raise ValueError(f"episode_reward must be one of {_EPISODE_REWARDS} or a callable, got {episode_reward!r}.")
-        self._reset_mode = _reset_mode(create_env_fn)
-        if self._reset_mode is None:
+        source = _group_seed_source(create_env_fn)
+        if source is None:
             raise ValueError(
                 f"{type(create_env_fn).__name__} cannot share resets: GroupedCollector needs a SerialEnv or "
                 "ParallelEnv (reset with one seed per group through list_of_kwargs) or an env with a "
                 "`group_seed_key` (see torchrl_tmpo.envs.shared_reset)."
             )
+        self._reset_mode, self._group_seed_key = source
         slots = num_groups * group_size
         if tuple(create_env_fn.batch_size) != (slots,):
             raise ValueError(
@@ -171,7 +170,7 @@ class GroupedCollector(Collector):
         seeds = [self.seed + self._iteration * self.num_groups + g for g in range(self.num_groups)]
         slot_seeds = [seed for seed in seeds for _ in range(self.group_size)]
         if self._reset_mode == "group_seed":
-            request = TensorDict({_group_seed_key(self.env): torch.tensor(slot_seeds)}, batch_size=self.env.batch_size)
+            request = TensorDict({self._group_seed_key: torch.tensor(slot_seeds)}, batch_size=self.env.batch_size)
             return self.env.reset(request)
         return self.env.reset(list_of_kwargs=[{"seed": seed} for seed in slot_seeds])
 
@@ -227,7 +226,9 @@ class GroupedCollector(Collector):
                 rewards.append(next_td.get(self.env.reward_key).reshape(slots))
                 reward_mask.append(step_mask)
                 if self.record_keys:
-                    records.append(self._select_records(next_td, slots))
+                    if not records:  # the env's outputs do not change during a rollout: check once
+                        self._check_record_keys(next_td)
+                    records.append(next_td.select(*self.record_keys).reshape(slots).clone())
                 taken += step_mask
                 env_steps += step_mask
                 ended = step_mask & done
@@ -255,13 +256,12 @@ class GroupedCollector(Collector):
             self._shared_out.update_(out)
         return self._shared_out
 
-    def _select_records(self, next_td: TensorDictBase, slots: int) -> TensorDictBase:
+    def _check_record_keys(self, next_td: TensorDictBase) -> None:
         missing = [key for key in self.record_keys if key not in next_td.keys(True)]
         if missing:
             raise KeyError(
                 f"record_keys {missing} are not in the env's step output; it has {sorted(map(str, next_td.keys(True, True)))}."
             )
-        return next_td.select(*self.record_keys).reshape(slots).clone()
 
     def _compact_steps(self, mask: torch.Tensor, rewards: torch.Tensor, records: list) -> TensorDict:
         """Per-slot executed steps [N, L]: env calls where a slot waited are squeezed out."""

@@ -111,7 +111,6 @@ class WallDetourEnv(EnvBase):
         self.seeds = torch.zeros(n, dtype=torch.long, device=dev)
         self.terminated = torch.zeros(n, dtype=torch.bool, device=dev)
         self.truncated = torch.zeros(n, dtype=torch.bool, device=dev)
-        self.finished = torch.zeros(n, dtype=torch.bool, device=dev)
         self._make_specs()
 
     def _make_specs(self) -> None:
@@ -136,6 +135,11 @@ class WallDetourEnv(EnvBase):
         self.done_spec = Composite(
             {key: Categorical(2, **flag) for key in ("done", "terminated", "truncated")}, shape=(n,), device=dev
         )
+
+    @property
+    def finished(self) -> torch.Tensor:
+        """``[N]`` slots whose episode ended (reached the target or ran out of steps)."""
+        return self.terminated | self.truncated
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
@@ -189,7 +193,6 @@ class WallDetourEnv(EnvBase):
         self.route = torch.where(reset, ROUTE_NONE, self.route)
         self.terminated = torch.where(reset, False, self.terminated)
         self.truncated = torch.where(reset, False, self.truncated)
-        self.finished = self.terminated | self.truncated
         out = self._observation(self.terminated.unsqueeze(-1), self.truncated.unsqueeze(-1))
         return out.set(self.group_seed_key, self.seeds.clone())
 
@@ -231,7 +234,6 @@ class WallDetourEnv(EnvBase):
         # A finished slot keeps reporting how it ended until it is reset; a waiting one, not done.
         self.terminated = self.terminated | reached
         self.truncated = self.truncated | (stepping & ~reached & (self.step_count >= self.max_steps))
-        self.finished = self.terminated | self.truncated
         out = self._observation(self.terminated.unsqueeze(-1), self.truncated.unsqueeze(-1))
         out.set("reward", reward.unsqueeze(-1))
         return out

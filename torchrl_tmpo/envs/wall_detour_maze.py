@@ -34,6 +34,7 @@ __all__ = [
     "MAZE_ROUTE_BOUNDARY",
     "POLICY_OBSERVATION_KEY",
     "make_wall_detour_maze",
+    "scripted_maze_episode",
     "wall_detour_maze_demonstrations",
     "wall_detour_maze_env",
     "wall_detour_maze_map",
@@ -91,6 +92,47 @@ def _controller(position, velocity, waypoint):
     return np.clip(2.0 * (waypoint - position) - 0.5 * velocity, -1.0, 1.0)
 
 
+def scripted_maze_episode(
+    env, route: int, *, seed: int, max_steps: int, rng: np.random.Generator | None = None,
+    action_noise: float = 0.0, waypoint_jitter: float = 0.0,
+) -> dict:
+    """One episode of a PD controller through the route's two waypoints, then to the goal.
+
+    Args:
+        env: a gymnasium maze (:func:`make_wall_detour_maze`).
+        route: :data:`ROUTE_LEFT` or :data:`ROUTE_RIGHT`.
+        seed: the reset seed; max_steps: the step limit.
+        rng: for the waypoint jitter and the action noise (needed when either is non-zero).
+
+    Returns:
+        ``{"observations": [T, 6] (position, velocity, goal before each step), "actions": [T, 2],
+        "positions": [T, 2] (after each step), "success": bool}`` as numpy arrays.
+    """
+    if (action_noise or waypoint_jitter) and rng is None:
+        raise ValueError("scripted_maze_episode needs an rng for a non-zero action_noise or waypoint_jitter.")
+    obs, _ = env.reset(seed=seed)
+    waypoints = [np.array(w) + (rng.uniform(-waypoint_jitter, waypoint_jitter, 2) if waypoint_jitter else 0.0)
+                 for w in _WAYPOINTS[route]]
+    waypoints.append(obs["desired_goal"].copy())
+    current, observations, actions, positions, success = 0, [], [], [], False
+    for _ in range(max_steps):
+        position, velocity = obs["observation"][:2], obs["observation"][2:]
+        if current < len(waypoints) - 1 and np.linalg.norm(waypoints[current] - position) < 0.4:
+            current += 1
+        action = _controller(position, velocity, waypoints[current])
+        if action_noise:
+            action = np.clip(action + action_noise * rng.normal(size=2), -1.0, 1.0)
+        observations.append(np.concatenate([obs["observation"], obs["desired_goal"]]))
+        actions.append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        positions.append(obs["observation"][:2].copy())
+        if terminated or truncated:
+            success = bool(info.get("success", False))
+            break
+    return {"observations": np.stack(observations), "actions": np.stack(actions), "positions": np.stack(positions),
+            "success": success}
+
+
 def wall_detour_maze_demonstrations(
     episodes_per_route: int, *, horizon: int, seed: int = 0, max_episode_steps: int = 250,
     action_noise: float = 0.1, waypoint_jitter: float = 0.2,
@@ -106,28 +148,14 @@ def wall_detour_maze_demonstrations(
     chunks, observations, routes = [], [], []
     for episode in range(2 * episodes_per_route):
         route = ROUTE_LEFT if episode < episodes_per_route else ROUTE_RIGHT
-        obs, _ = env.reset(seed=seed * 100_003 + episode)
-        waypoints = [np.array(w) + rng.uniform(-waypoint_jitter, waypoint_jitter, 2) for w in _WAYPOINTS[route]]
-        waypoints.append(obs["desired_goal"].copy())
-        current, steps_obs, steps_action, success = 0, [], [], False
-        for _ in range(max_episode_steps):
-            position, velocity = obs["observation"][:2], obs["observation"][2:]
-            if current < len(waypoints) - 1 and np.linalg.norm(waypoints[current] - position) < 0.4:
-                current += 1
-            action = np.clip(_controller(position, velocity, waypoints[current]) + action_noise * rng.normal(size=2),
-                             -1.0, 1.0)
-            steps_obs.append(np.concatenate([obs["observation"], obs["desired_goal"]]))
-            steps_action.append(action)
-            obs, _, terminated, truncated, info = env.step(action)
-            if terminated or truncated:
-                success = bool(info.get("success", False))
-                break
-        if not success:
+        demo = scripted_maze_episode(env, route, seed=seed * 100_003 + episode, max_steps=max_episode_steps, rng=rng,
+                                     action_noise=action_noise, waypoint_jitter=waypoint_jitter)
+        if not demo["success"]:
             continue
-        actions = np.concatenate([np.stack(steps_action), np.zeros((horizon, 2))])
-        for t in range(len(steps_action)):
+        actions = np.concatenate([demo["actions"], np.zeros((horizon, 2))])
+        for t in range(len(demo["actions"])):
             chunks.append(actions[t : t + horizon])
-            observations.append(steps_obs[t])
+            observations.append(demo["observations"][t])
             routes.append(route)
     env.close()
     count = len(chunks)
