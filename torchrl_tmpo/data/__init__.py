@@ -1,6 +1,7 @@
 """The trajectory-group TensorDict layout shared by collectors and losses."""
 
 from torchrl_tmpo.data.trajectory_groups import (
+    LOG_PROB_REDUCTION_CODES,
     MissingEntryError,
     TrajectoryGroupKeys,
     check_layout,
@@ -8,4 +9,4 @@ from torchrl_tmpo.data.trajectory_groups import (
     independent_groups,
 )
 
-__all__ = ["MissingEntryError", "TrajectoryGroupKeys", "check_layout", "group_by_id", "independent_groups"]
+__all__ = ["LOG_PROB_REDUCTION_CODES", "MissingEntryError", "TrajectoryGroupKeys", "check_layout", "group_by_id", "independent_groups"]

@@ -22,6 +22,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 
 __all__ = [
+    "LOG_PROB_REDUCTION_CODES",
     "MissingEntryError",
     "TrajectoryGroupKeys",
     "independent_groups",
@@ -37,6 +38,13 @@ class MissingEntryError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+LOG_PROB_REDUCTION_CODES = {"sum": 0, "mean": 1}
+"""How a recorded log-density reduced its event dims, as stored at
+``TrajectoryGroupKeys.sample_log_prob_reduction`` (an int8 tensor shaped like the
+recorded log-density): producers write it so that a loss scoring with another
+reduction refuses the batch instead of forming meaningless ratios."""
+
+
 @dataclass
 class TrajectoryGroupKeys:
     """Default keys of the trajectory-group layout.
@@ -45,6 +53,9 @@ class TrajectoryGroupKeys:
         transitions: sub-TensorDict of the unique stochastic transitions, batch ``[G, U]``.
         sample_log_prob: key *inside* ``transitions`` of the log-density recorded at
             sampling time, ``[G, U]``.
+        sample_log_prob_reduction: key *inside* ``transitions`` of the int8 code
+            (:data:`LOG_PROB_REDUCTION_CODES`) of the reduction the recorded
+            log-density used, ``[G, U]`` (optional: checked when present).
         episode_reward: ``[G, K]`` rewards R_i.
         path_index: ``[G, K, L]`` long indices into the U transitions.
         path_weight: ``[G, K, L]`` weights w_{i,u} (0 = padding).
@@ -53,6 +64,7 @@ class TrajectoryGroupKeys:
 
     transitions: NestedKey = "transitions"
     sample_log_prob: NestedKey = "log_prob"
+    sample_log_prob_reduction: NestedKey = "log_prob_reduction"
     episode_reward: NestedKey = ("trajectories", "episode_reward")
     path_index: NestedKey = ("trajectories", "path_index")
     path_weight: NestedKey = ("trajectories", "path_weight")
