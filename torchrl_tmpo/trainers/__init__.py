@@ -1,0 +1,19 @@
+"""Training utilities: checkpoints that resume exactly."""
+
+from torchrl_tmpo.trainers.checkpoint import (
+    CheckpointError,
+    ExperimentCheckpoint,
+    load_checkpoint,
+    random_state,
+    save_checkpoint,
+    set_random_state,
+)
+
+__all__ = [
+    "CheckpointError",
+    "ExperimentCheckpoint",
+    "load_checkpoint",
+    "random_state",
+    "save_checkpoint",
+    "set_random_state",
+]

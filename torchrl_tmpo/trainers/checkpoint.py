@@ -1,0 +1,266 @@
+"""Checkpoints that resume exactly: atomic writes, weights-only loads, random states, runs.
+
+A checkpoint holds tensors and plain Python data only (dicts, lists, tuples, numbers,
+strings, None), so :func:`load_checkpoint` reads it with ``torch.load(weights_only=True)``:
+resuming never unpickles arbitrary objects. :func:`save_checkpoint` writes a temporary
+file beside the target and renames it over the target, so a run killed mid-save leaves
+the previous checkpoint intact.
+
+:class:`ExperimentCheckpoint` is what the example scripts use: an experiment made of
+named runs (method x seed), each checkpointed every ``every`` iterations, with finished
+runs' results, cached artefacts (e.g. pre-trained weights), random states and a TorchRL
+logger's position in the same file.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+import tempfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "CheckpointError",
+    "ExperimentCheckpoint",
+    "load_checkpoint",
+    "random_state",
+    "save_checkpoint",
+    "set_random_state",
+]
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file cannot be read back as tensors and plain data."""
+
+
+def save_checkpoint(state: Mapping[str, Any], path: str | os.PathLike) -> None:
+    """Writes ``state`` to ``path`` atomically (temporary file in the same folder, then rename).
+
+    Args:
+        state: tensors and plain Python data only.
+        path: the checkpoint file; its folder is created if needed.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "run.pt"
+        >>> save_checkpoint({"iteration": 3, "weight": torch.ones(2)}, path)
+        >>> load_checkpoint(path)["iteration"]
+        3
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as file:
+            torch.save(dict(state), file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)  # atomic on POSIX and Windows: readers see old or new, never half
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Reads a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``.
+
+    Raises:
+        FileNotFoundError: if ``path`` does not exist.
+        CheckpointError: if the file is truncated, or holds objects other than tensors
+            and plain data (it is then never unpickled).
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "bad.pt"
+        >>> _ = path.write_bytes(b"not a checkpoint")
+        >>> load_checkpoint(path)
+        Traceback (most recent call last):
+        ...
+        torchrl_tmpo.trainers.checkpoint.CheckpointError: ...bad.pt cannot be loaded as a weights-only checkpoint...
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}.")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as error:
+        raise CheckpointError(
+            f"{path} cannot be loaded as a weights-only checkpoint (tensors and plain data): "
+            f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+        ) from error
+
+
+def random_state() -> dict[str, Any]:
+    """The global random states of torch (CPU and CUDA), Python's ``random`` and NumPy, as plain data.
+
+    Examples:
+        >>> state = random_state()
+        >>> first = torch.rand(3)
+        >>> set_random_state(state)
+        >>> torch.equal(torch.rand(3), first)
+        True
+    """
+    numpy_kind, numpy_keys, numpy_position, numpy_has_gauss, numpy_gauss = np.random.get_state()
+    version, python_state, gauss_next = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "python": [version, list(python_state), gauss_next],
+        "numpy": [numpy_kind, torch.from_numpy(numpy_keys.astype(np.int64)), int(numpy_position),
+                  int(numpy_has_gauss), float(numpy_gauss)],
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_random_state(state: Mapping[str, Any]) -> None:
+    """Restores the global random states saved by :func:`random_state`."""
+    torch.set_rng_state(state["torch"])
+    version, python_state, gauss_next = state["python"]
+    random.setstate((version, tuple(python_state), gauss_next))
+    kind, keys, position, has_gauss, gauss = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), position, has_gauss, gauss))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _rewrite_csv_scalars(logger, scalars: Mapping[str, list]) -> None:
+    """Makes a ``CSVLogger``'s files hold exactly the rows of a restored position.
+
+    Rows logged after the checkpoint (before the run was killed) are dropped, so a
+    resumed run does not log them twice.
+    """
+    folder = Path(logger.experiment.log_dir) / "scalars"
+    for existing in folder.rglob("*.csv"):
+        name = existing.relative_to(folder).with_suffix("").as_posix()
+        if name not in scalars:
+            existing.unlink()
+    for name, rows in scalars.items():
+        path = folder / f"{name}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_name(f".{path.name}.tmp")
+        temporary.write_text("".join(f"{step},{value}\n" for step, value in rows))
+        os.replace(temporary, path)
+
+
+class ExperimentCheckpoint:
+    """One resumable experiment made of named runs, saved atomically to ``directory/checkpoint.pt``.
+
+    A run (e.g. ``"tmpo/seed0"``) calls :meth:`save_progress` every iteration (it saves
+    every ``every`` iterations) with what it needs to continue (model, optimizer, collector
+    state, curves so far) and :meth:`finish` with its results; :meth:`cache` stores values
+    shared by runs (pre-trained weights). Each save also records the global random states
+    and the logger's position (a TorchRL ``Logger``; a ``CSVLogger``'s files are cut back to
+    that position on resume). With ``resume=True`` the last checkpoint is loaded: finished
+    runs return their results from :meth:`finished`, and the interrupted run gets its state
+    back from :meth:`progress`, after which it calls :meth:`restore_random_state` once it has
+    rebuilt its objects (building modules draws from the global generator).
+
+    Args:
+        directory: where ``checkpoint.pt`` lives (usually the example's ``--out``).
+
+    Keyword Args:
+        resume: load the existing checkpoint (a missing one starts afresh).
+        every: save a run's progress every this many iterations (>= 1).
+        logger: a TorchRL logger whose position is saved and restored.
+        stop_after_saves: exit the process (``os._exit``, as a kill would: no clean-up)
+            right after this many progress saves: how the resume tests interrupt a run.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> checkpoint = ExperimentCheckpoint(folder, every=2)
+        >>> for iteration in range(3):
+        ...     saved = checkpoint.save_progress("run", iteration + 1, {"weight": torch.full((1,), iteration + 1.0)})
+        >>> ExperimentCheckpoint(folder, resume=True).progress("run")["state"]["weight"]
+        tensor([2.])
+        >>> checkpoint.finish("run", {"reward": 0.5})
+        >>> ExperimentCheckpoint(folder, resume=True).finished("run")
+        {'reward': 0.5}
+    """
+
+    filename = "checkpoint.pt"
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        *,
+        resume: bool = False,
+        every: int = 10,
+        logger=None,
+        stop_after_saves: int | None = None,
+    ) -> None:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an int >= 1 (iterations between checkpoints), got {every!r}.")
+        if stop_after_saves is not None and (isinstance(stop_after_saves, bool) or stop_after_saves < 1):
+            raise ValueError(f"stop_after_saves must be None or an int >= 1, got {stop_after_saves!r}.")
+        self.path = Path(directory) / self.filename
+        self.every, self.logger, self.stop_after_saves = every, logger, stop_after_saves
+        self._saves = 0
+        self.state: dict[str, Any] = {"finished": {}, "cache": {}, "progress": None}
+        self.resumed = False
+        if resume and self.path.is_file():
+            self.state = load_checkpoint(self.path)
+            self.resumed = True
+            if logger is not None and "logger" in self.state:
+                logger.load_state_dict(self.state["logger"])
+                if hasattr(logger.experiment, "scalars") and hasattr(logger.experiment, "log_dir"):
+                    _rewrite_csv_scalars(logger, self.state["logger"].get("local", {}).get("scalars", {}))
+
+    def finished(self, run: str) -> Any | None:
+        """The results a finished ``run`` stored, or None."""
+        return self.state["finished"].get(run)
+
+    def finish(self, run: str, result: Any) -> None:
+        """Stores ``run``'s results (plain data) and saves; its progress is dropped."""
+        self.state["finished"][run] = result
+        if self.state["progress"] is not None and self.state["progress"]["run"] == run:
+            self.state["progress"] = None
+        self._save()
+
+    def progress(self, run: str) -> dict[str, Any] | None:
+        """``{"iteration": i, "state": ...}`` saved by an interrupted ``run``, or None."""
+        progress = self.state["progress"]
+        if progress is None or progress["run"] != run:
+            return None
+        return {"iteration": progress["iteration"], "state": progress["state"]}
+
+    def restore_random_state(self, run: str) -> None:
+        """Restores the global random states saved with ``run``'s progress (no-op without one)."""
+        progress = self.state["progress"]
+        if progress is not None and progress["run"] == run:
+            set_random_state(progress["random_state"])
+
+    def save_progress(self, run: str, iteration: int, state: Mapping[str, Any]) -> bool:
+        """Saves ``state`` (after ``iteration`` iterations) if ``iteration`` is a multiple of ``every``.
+
+        Returns:
+            Whether a checkpoint was written.
+        """
+        if iteration % self.every:
+            return False
+        self.state["progress"] = {"run": run, "iteration": iteration, "state": dict(state),
+                                  "random_state": random_state()}
+        self._save()
+        self._saves += 1
+        if self.stop_after_saves is not None and self._saves >= self.stop_after_saves:
+            os._exit(17)  # a simulated kill: no exception handlers, no atexit, no flush
+        return True
+
+    def cache(self, name: str, compute: Callable[[], Any]) -> Any:
+        """``compute()`` once per experiment: stored in the checkpoint and returned on resume."""
+        if name not in self.state["cache"]:
+            self.state["cache"][name] = compute()
+            self._save()
+        return self.state["cache"][name]
+
+    def _save(self) -> None:
+        if self.logger is not None:
+            self.state["logger"] = self.logger.state_dict()
+        save_checkpoint(self.state, self.path)
