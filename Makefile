@@ -1,6 +1,14 @@
-# Every target sets up .venv on a fresh machine: torch==2.13.0 first (a plain `torch`
-# pulls a multi-GB CUDA build), then the project with its dev extras.
+# Every target sets up .venv on a fresh machine: torch first (a plain `torch` lets the
+# resolver pull a multi-GB CUDA build), then the project with its dev extras.
+#   TORCH_SPEC       the torch requirement (default torch==2.13.0)
+#   TORCH_INDEX_URL  the index to take it from, e.g. https://download.pytorch.org/whl/cpu
+#                    (empty: pip's configured indexes; on a stock machine that is PyPI's CUDA build)
+#   USE_INSTALLED_TORCH=1  build .venv with --system-site-packages and use the torch already
+#                    installed for $(PYTHON) instead of installing one
 PYTHON ?= python3
+TORCH_SPEC ?= torch==2.13.0
+TORCH_INDEX_URL ?=
+USE_INSTALLED_TORCH ?= 0
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -11,10 +19,18 @@ OUT ?= runs
 
 install: $(STAMP)
 
+ifeq ($(USE_INSTALLED_TORCH),1)
+VENV_FLAGS := --system-site-packages
+INSTALL_TORCH := $(PY) -c "import torch; print('using the installed torch', torch.__version__)"
+else
+VENV_FLAGS :=
+INSTALL_TORCH := $(PY) -m pip install -q "$(TORCH_SPEC)" $(if $(TORCH_INDEX_URL),--index-url $(TORCH_INDEX_URL))
+endif
+
 $(STAMP): pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
+	$(INSTALL_TORCH)
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 

@@ -13,7 +13,8 @@ Gaussian, then post-trained on a five-peak reward (peaks on a circle, heights
     python examples/five_modes_flow.py --settings '[{"loss": "reward_max", "kernel": "outcome_density"}]'
 
 Writes ``metrics.json`` (``sweep.json`` with ``--sweep`` or ``--settings``), ``samples.png``,
-``mode_mass.png`` and ``reward_vs_entropy.png`` to ``--out``.
+``mode_mass.png`` and ``reward_vs_entropy.png`` to ``--out``, and ``checkpoint.pt`` every
+``--checkpoint-every`` updates: ``--resume`` continues a killed run where it stopped.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     OutcomeDensityFlow,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
+from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
 
 MODE_RADIUS = 0.35
 METHODS = {
@@ -72,6 +74,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--settings", type=str, default=None,
                         help='run these settings instead, a JSON list such as \'[{"loss": "tmpo", '
                              '"target": "anchored", "kernel": "outcome_density"}]\'')
+    ExperimentCheckpoint.add_arguments(parser, every=50)
     return parser.parse_args()
 
 
@@ -123,7 +126,8 @@ def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator) -> d
     }
 
 
-def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, progress: str = "") -> dict:
+def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, checkpoint: ExperimentCheckpoint,
+               run: str) -> dict:
     torch.manual_seed(args.seed + 1)
     sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, setting.get("score_reduction", "sum"))
     loss = make_loss(setting, sampler, args)
@@ -133,9 +137,15 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, pr
     group_size = setting.get("group_size", args.group_size)
     num_groups = max(1, args.groups * args.group_size // group_size)  # same samples per update
     history = {"update": [], "mode_mass": [], "reward": [], "mode_entropy": []}
-    snapshots = {}
-    start = time.perf_counter()
-    for update in tqdm(range(args.updates + 1), desc=progress, leave=False, disable=None):
+    snapshots, seconds, first_update = {}, 0.0, 0
+    if (saved := checkpoint.progress(run)) is not None:
+        state, first_update = saved["state"], saved["iteration"]
+        loss.load_state_dict(state["loss"]), optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"]), eval_generator.set_state(state["eval_generator"])
+        history, snapshots, seconds, result = state["history"], state["snapshots"], state["seconds"], state["result"]
+        checkpoint.restore_random_state(run)
+    start = time.perf_counter() - seconds
+    for update in tqdm(range(first_update, args.updates + 1), desc=run, leave=False, disable=None):
         if update % args.eval_every == 0 or update == args.updates:
             result = evaluate(sampler, reward, args, eval_generator)
             history["update"].append(update)
@@ -151,9 +161,21 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, pr
         optimizer.zero_grad()
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimizer.step()
+        checkpoint.save_progress(run, update + 1, {
+            "loss": loss.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
+            "eval_generator": eval_generator.get_state(), "history": history, "snapshots": snapshots,
+            "seconds": time.perf_counter() - start, "result": result})
     final = {key: value for key, value in result.items() if key != "samples"}
     return {"setting": setting, **final, "seconds": time.perf_counter() - start,
             "history": history, "snapshots": snapshots}
+
+
+def run_once(checkpoint: ExperimentCheckpoint, run: str, setting: dict, net, reward, args) -> dict:
+    """``post_train`` unless the checkpoint holds the run's results already."""
+    if (result := checkpoint.finished(run)) is None:
+        result = post_train(setting, net, reward, args, checkpoint, run)
+        checkpoint.finish(run, result)
+    return dict(result)
 
 
 def plot_comparison(results: dict, reward: FivePeakReward, out: Path) -> None:
@@ -218,13 +240,15 @@ def main() -> None:
     args = parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     reward = FivePeakReward.ring()
-    net = pretrain(args)
-    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    checkpoint = ExperimentCheckpoint.from_args(args, args.out)
+    net = MLPVelocity(event_dim=2, hidden=128)
+    net.load_state_dict(checkpoint.cache("pretrained", lambda: pretrain(args).state_dict()))
+    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k not in CHECKPOINT_ARGUMENTS}
     if args.sweep or args.settings:
         settings = json.loads(args.settings) if args.settings else sweep_settings()
         rows = []
         for index, setting in enumerate(settings):
-            result = post_train(setting, net, reward, args, progress=f"sweep {index}")
+            result = run_once(checkpoint, f"sweep {index}", setting, net, reward, args)
             result.pop("snapshots")
             rows.append(result)
             print(f"{setting['loss']:<10} {describe(setting):<90} kept {result['modes_kept']}  "
@@ -245,7 +269,7 @@ def main() -> None:
             print("  ", winner)
         return
 
-    results = {name: post_train(setting, net, reward, args, progress=name) for name, setting in METHODS.items()}
+    results = {name: run_once(checkpoint, name, setting, net, reward, args) for name, setting in METHODS.items()}
     plot_comparison(results, reward, args.out)
     plot_reward_vs_entropy(list(results.values()), args.out, lambda row: row["setting"].get("target", row["setting"]["loss"]))
     metrics = {"config": config, "peak_heights": reward.heights.tolist(), "mode_radius": MODE_RADIUS}

@@ -8,8 +8,10 @@ the population fixed point of the standardized Boltzmann target,
 ``pi ∝ exp(beta R / sigma_pi)``.
 
     python examples/five_peaks.py --out runs/five_peaks
+    python examples/five_peaks.py --out runs/five_peaks --resume   # continue a killed run
 
-Writes ``metrics.json``, ``densities.png``, ``mode_mass.png`` and TorchRL CSV logs to ``--out``.
+Writes ``metrics.json``, ``densities.png``, ``mode_mass.png``, TorchRL CSV logs and
+``checkpoint.pt`` (every ``--checkpoint-every`` updates) to ``--out``.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import normalized_entropy  # noqa: E402
 from torchrl_tmpo.objectives.functional import standardized_target_fixed_point  # noqa: E402
 from torchrl_tmpo.testing import HistogramPolicy  # noqa: E402
+from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
 
 METHODS = {"tmpo": (TrajectoryMatchingLoss, "loss_tm"), "reward_max": (FlowGRPOLoss, "loss_policy")}
 
@@ -48,6 +51,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--mode-radius", type=float, default=0.15)
     parser.add_argument("--eval-every", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
+    ExperimentCheckpoint.add_arguments(parser, every=50)
     return parser.parse_args()
 
 
@@ -55,15 +59,24 @@ def mode_masses(policy: HistogramPolicy, reward: FivePeakReward, radius: float) 
     return [policy.interval_mass(c - radius, c + radius).item() for c in reward.centers.squeeze(-1).tolist()]
 
 
-def train(name: str, args, reward: FivePeakReward, logger: CSVLogger) -> tuple[HistogramPolicy, dict]:
+def train(name: str, args, reward: FivePeakReward, logger: CSVLogger,
+          checkpoint: ExperimentCheckpoint) -> tuple[HistogramPolicy, dict]:
     loss_cls, loss_key = METHODS[name]
     kwargs = {"beta": args.beta} if name == "tmpo" else {"clip_epsilon": args.clip_epsilon}
+    torch.manual_seed(args.seed)
     policy = HistogramPolicy(num_bins=args.bins)  # uniform start, shared by both methods
     loss = loss_cls(policy, **kwargs)
     optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
     generator = torch.Generator().manual_seed(args.seed)
     history = {"step": [], "mode_mass": [], "expected_reward": [], "mode_entropy": []}
-    for step in tqdm(range(args.steps + 1), desc=name, leave=False):
+    start = 0
+    if (saved := checkpoint.progress(name)) is not None:
+        state, start = saved["state"], saved["iteration"]
+        policy.load_state_dict(state["policy"]), optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        history = state["history"]
+        checkpoint.restore_random_state(name)
+    for step in tqdm(range(start, args.steps + 1), desc=name, leave=False, disable=None):
         if step % args.eval_every == 0 or step == args.steps:
             mass = mode_masses(policy, reward, args.mode_radius)
             history["step"].append(step)
@@ -78,6 +91,8 @@ def train(name: str, args, reward: FivePeakReward, logger: CSVLogger) -> tuple[H
         optimizer.zero_grad()
         out[loss_key].backward()
         optimizer.step()
+        checkpoint.save_progress(name, step + 1, {"policy": policy.state_dict(), "optimizer": optimizer.state_dict(),
+                                                  "generator": generator.get_state(), "history": history})
     return policy, history
 
 
@@ -114,9 +129,16 @@ def main() -> None:
     torch.manual_seed(args.seed)
     reward = FivePeakReward.line()
     logger = CSVLogger(exp_name="five_peaks", log_dir=str(args.out))
+    checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     policies, histories = {}, {}
     for name in METHODS:
-        policies[name], histories[name] = train(name, args, reward, logger)
+        if (finished := checkpoint.finished(name)) is None:
+            policy, history = train(name, args, reward, logger, checkpoint)
+            checkpoint.finish(name, {"policy": policy.state_dict(), "history": history})
+        else:
+            policy, history = HistogramPolicy(num_bins=args.bins), finished["history"]
+            policy.load_state_dict(finished["policy"])
+        policies[name], histories[name] = policy, history
 
     grid = torch.linspace(-1, 1, 4001)[:-1] + 1 / 4000
     weights, sigma = standardized_target_fixed_point(reward(grid.unsqueeze(-1)), args.beta)
@@ -127,7 +149,8 @@ def main() -> None:
     plot(args, reward, policies, histories, target_density, grid)
 
     metrics = {
-        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()
+                   if k not in CHECKPOINT_ARGUMENTS},
         "peak_heights": reward.heights.tolist(),
         "target_fixed_point": {"mode_mass": target_mass, "sigma": sigma},
     }

@@ -1,6 +1,7 @@
 """Training utilities: checkpoints that resume exactly."""
 
 from torchrl_tmpo.trainers.checkpoint import (
+    CHECKPOINT_ARGUMENTS,
     CheckpointError,
     ExperimentCheckpoint,
     load_checkpoint,
@@ -10,6 +11,7 @@ from torchrl_tmpo.trainers.checkpoint import (
 )
 
 __all__ = [
+    "CHECKPOINT_ARGUMENTS",
     "CheckpointError",
     "ExperimentCheckpoint",
     "load_checkpoint",

@@ -14,6 +14,7 @@ logger's position in the same file.
 
 from __future__ import annotations
 
+import argparse
 import os
 import pickle
 import random
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 
 __all__ = [
+    "CHECKPOINT_ARGUMENTS",
     "CheckpointError",
     "ExperimentCheckpoint",
     "load_checkpoint",
@@ -33,6 +35,10 @@ __all__ = [
     "save_checkpoint",
     "set_random_state",
 ]
+
+CHECKPOINT_ARGUMENTS = ("resume", "checkpoint_every", "stop_after_checkpoints")
+"""The command-line arguments :meth:`ExperimentCheckpoint.add_arguments` adds: they change
+how a run is executed, not what it computes, so scripts leave them out of their recorded config."""
 
 
 class CheckpointError(RuntimeError):
@@ -186,6 +192,22 @@ class ExperimentCheckpoint:
     """
 
     filename = "checkpoint.pt"
+
+    @staticmethod
+    def add_arguments(parser: argparse.ArgumentParser, *, every: int = 10) -> None:
+        """Adds ``--resume``, ``--checkpoint-every`` and ``--stop-after-checkpoints`` to a script's parser."""
+        parser.add_argument("--resume", action="store_true",
+                            help="continue from the checkpoint in --out (finished runs are not rerun)")
+        parser.add_argument("--checkpoint-every", type=int, default=every,
+                            help=f"iterations between checkpoints (default {every})")
+        parser.add_argument("--stop-after-checkpoints", type=int, default=None,
+                            help="exit as if killed right after this many checkpoints (to test --resume)")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, directory: str | os.PathLike, logger=None) -> ExperimentCheckpoint:
+        """The checkpoint of a script whose parser went through :meth:`add_arguments`."""
+        return cls(directory, resume=args.resume, every=args.checkpoint_every, logger=logger,
+                   stop_after_saves=args.stop_after_checkpoints)
 
     def __init__(
         self,
