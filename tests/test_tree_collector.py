@@ -135,5 +135,5 @@ def test_bad_configuration_raises():
     with pytest.raises(ValueError, match="plans 8 steps but the policy has 6"):
         TreeCollector(sampler, None, reward_fn=lambda x: x[..., 0], scheduler=FixedScheduler([1], 8),
                       contexts_per_batch=1)
-    with pytest.raises(ValueError, match="branch levels must be non-empty"):
+    with pytest.raises(ValueError, match="branch_levels must be non-empty"):
         _collector(sampler, [1]).expand(None, [], num_groups=1)

@@ -3,12 +3,21 @@
 Every scheduler is called as ``scheduler(progress=p, iteration=i) -> list[int]`` and
 returns sorted, distinct step indices in ``[0, num_steps)``; ``progress`` runs from 0
 to 1 over training. Each owns a ``torch.Generator`` and round-trips through
-``state_dict`` / ``load_state_dict`` (generator state included).
+``state_dict`` / ``load_state_dict`` (generator state included). A custom scheduler
+must keep the same contract: :class:`~torchrl_tmpo.collectors.TreeCollector` checks
+every answer with :func:`validated_branch_levels` and refuses non-integer,
+out-of-range or repeated levels.
 """
 
 from __future__ import annotations
 
+import math
+import numbers
+from collections.abc import Sequence
+
 import torch
+
+from torchrl_tmpo.modules.flow_sampler import checked_integer
 
 __all__ = [
     "BranchScheduler",
@@ -17,22 +26,70 @@ __all__ = [
     "SlidingWindowScheduler",
     "FixedScheduler",
     "truncated_geometric_pmf",
+    "validated_branch_levels",
 ]
+
+
+def validated_branch_levels(levels: Sequence[int] | torch.Tensor, num_steps: int, *, name: str = "levels") -> list[int]:
+    """Branch levels as a sorted list of ints; refuses anything a tree cannot branch at.
+
+    Repeated levels are refused rather than merged: ``[2, 2, 5]`` would silently give
+    ``K = b^2`` leaves where the caller asked for three levels (``b^3``).
+
+    Args:
+        levels: step indices (a sequence of integers or a 1-D integer tensor), in any order.
+        num_steps: S; levels must lie in ``[0, S)``.
+        name: what the levels are called in error messages.
+
+    Raises:
+        TypeError: if a level is not an integer (floats and bools are refused).
+        ValueError: if ``levels`` is empty, repeats a level or leaves ``[0, num_steps)``.
+
+    Examples:
+        >>> validated_branch_levels([4, 0, 2], num_steps=6)
+        [0, 2, 4]
+        >>> validated_branch_levels([1, 1], num_steps=6)
+        Traceback (most recent call last):
+        ...
+        ValueError: levels must be distinct, got [1, 1].
+    """
+    if isinstance(levels, torch.Tensor):
+        if levels.ndim != 1 or levels.is_floating_point() or levels.dtype == torch.bool:
+            raise TypeError(f"{name} must be a 1-D integer tensor, got {levels.dtype} of shape {tuple(levels.shape)}.")
+        levels = levels.tolist()
+    if isinstance(levels, (str, bytes)) or not isinstance(levels, Sequence):
+        raise TypeError(f"{name} must be a sequence of integers, got {levels!r} ({type(levels).__name__}).")
+    levels = list(levels)
+    for level in levels:
+        # bool is an int subclass, but True as a step index is a bug, not step 1.
+        if isinstance(level, bool) or not isinstance(level, numbers.Integral):
+            raise TypeError(f"{name} must be integers, got {levels!r} (a {type(level).__name__}: {level!r}).")
+    levels = [int(level) for level in levels]
+    if not levels:
+        raise ValueError(f"{name} must be non-empty: a tree needs at least one branch level.")
+    if len(set(levels)) != len(levels):
+        raise ValueError(f"{name} must be distinct, got {levels}.")
+    if min(levels) < 0 or max(levels) >= num_steps:
+        raise ValueError(f"{name} must lie in [0, {num_steps}), got {levels}.")
+    return sorted(levels)
 
 
 class BranchScheduler:
     """Base: holds ``num_steps``, ``num_levels`` and a seeded generator."""
 
     def __init__(self, num_steps: int, num_levels: int, seed: int = 0) -> None:
+        num_steps = checked_integer("num_steps", num_steps, minimum=1)
+        num_levels = checked_integer("num_levels", num_levels)
         if not 1 <= num_levels <= num_steps:
             raise ValueError(f"num_levels must lie in [1, num_steps={num_steps}], got {num_levels}.")
         self.num_steps, self.num_levels = num_steps, num_levels
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(checked_integer("seed", seed))
 
     def __call__(self, progress: float = 0.0, iteration: int = 0) -> list[int]:
         raise NotImplementedError
 
     def state_dict(self) -> dict:
+        """``{"generator": ByteTensor}``: loadable with ``torch.load(..., weights_only=True)``."""
         return {"generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
@@ -40,18 +97,19 @@ class BranchScheduler:
 
 
 class FixedScheduler(BranchScheduler):
-    """Always the given levels.
+    """Always the given levels (distinct integers in ``[0, num_steps)``, in any order).
+
+    Repeated levels are refused (see :func:`validated_branch_levels`), not merged.
 
     Examples:
         >>> FixedScheduler([4, 0, 2], num_steps=6)()
         [0, 2, 4]
     """
 
-    def __init__(self, levels: list[int], num_steps: int) -> None:
-        levels = sorted(set(levels))
+    def __init__(self, levels: Sequence[int], num_steps: int) -> None:
+        num_steps = checked_integer("num_steps", num_steps, minimum=1)
+        levels = validated_branch_levels(levels, num_steps, name="FixedScheduler levels")
         super().__init__(num_steps, len(levels))
-        if levels[0] < 0 or levels[-1] >= num_steps:
-            raise ValueError(f"levels must lie in [0, {num_steps}), got {levels}.")
         self.levels = levels
 
     def __call__(self, progress: float = 0.0, iteration: int = 0) -> list[int]:
@@ -90,6 +148,12 @@ class CoarseToFineScheduler(BranchScheduler):
         super().__init__(num_steps, num_levels, seed)
         if not 0.0 <= low < high <= 1.0:
             raise ValueError(f"need 0 <= low < high <= 1, got low={low}, high={high}.")
+        # A Beta needs positive, finite parameters mean * c and (1 - mean) * c.
+        if not (math.isfinite(concentration) and concentration > 0):
+            raise ValueError(f"concentration must be finite and > 0, got {concentration!r}.")
+        for name, value in (("mean_start", mean_start), ("mean_end", mean_end)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} is a denoising position and must lie in [0, 1], got {value!r}.")
         self.allowed = [k for k in range(num_steps) if low <= (k + 0.5) / num_steps <= high]
         if len(self.allowed) < num_levels:
             raise ValueError(
@@ -161,7 +225,10 @@ class SlidingWindowScheduler(BranchScheduler):
 
     def __init__(self, num_steps: int, num_levels: int, *, shift: int = 1, every: int = 10, seed: int = 0) -> None:
         super().__init__(num_steps, num_levels, seed)
-        self.shift, self.every = shift, every
+        # every = 0 would divide by zero at the first call; a negative shift is a backwards
+        # window (use a modular start instead) and is refused to keep the contract simple.
+        self.shift = checked_integer("shift", shift, minimum=0)
+        self.every = checked_integer("every", every, minimum=1)
 
     def __call__(self, progress: float = 0.0, iteration: int = 0) -> list[int]:
         start = (iteration // self.every * self.shift) % (self.num_steps - self.num_levels + 1)

@@ -2,16 +2,26 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_tmpo.data.trajectory_groups import independent_groups
+from torchrl_tmpo.data.trajectory_groups import LOG_PROB_REDUCTION_CODES, independent_groups
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
-__all__ = ["FlowSampler", "GroupSampling", "condition_batch_size", "sample_independent_groups", "time_grid"]
+__all__ = [
+    "FlowSampler",
+    "GroupSampling",
+    "check_step_moments",
+    "checked_integer",
+    "condition_batch_size",
+    "format_time",
+    "sample_independent_groups",
+    "time_grid",
+]
 
 
 def condition_batch_size(cond, batch_size: int | None) -> int:
@@ -31,6 +41,82 @@ def condition_batch_size(cond, batch_size: int | None) -> int:
     return size
 
 
+def checked_integer(name: str, value, minimum: int | None = None) -> int:
+    """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum``; raises otherwise.
+
+    Raises:
+        TypeError: if ``value`` is not an integer (floats such as ``2.0`` and bools are refused).
+        ValueError: if ``value < minimum``.
+
+    Examples:
+        >>> checked_integer("num_steps", 4, minimum=1)
+        4
+        >>> checked_integer("num_steps", 2.5)
+        Traceback (most recent call last):
+        ...
+        TypeError: num_steps must be an integer, got 2.5 (float).
+    """
+    # bool is an Integral subclass, but True as a count or an index is almost always a bug.
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__}).")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value!r}.")
+    return int(value)
+
+
+def format_time(value: Tensor | float) -> str:
+    """A time with enough digits to tell neighbouring grid points apart.
+
+    9 significant digits identify any float32, 17 any float64 (``.4f`` would print
+    ``1e-7`` and ``1e-8`` both as ``0.0000``).
+
+    Examples:
+        >>> format_time(torch.tensor([1e-7])[0]), format_time(torch.tensor(1e-8, dtype=torch.float64))
+        ('1.00000001e-07', '1e-08')
+    """
+    digits = 17 if isinstance(value, Tensor) and value.dtype == torch.float64 else 9
+    return f"{float(value):.{digits}g}"
+
+
+def check_step_moments(
+    step: int, t: Tensor, t_next: Tensor, mean: Tensor, std: Tensor | None, kernel_name: str
+) -> None:
+    """Raises ``ValueError`` if a step's mean is not finite, or its std (when given) is not finite and > 0.
+
+    A NaN std passes a bare ``std <= 0`` test (every comparison with NaN is false), so
+    finiteness is checked first. Used by :class:`FlowSampler` and the tree collector.
+
+    Args:
+        step: index of the step in the grid (for the message).
+        t, t_next: 0-dim times of the step (for the message).
+        mean: the step's mean.
+        std: the step's std, or None for a deterministic step (only the mean is checked).
+        kernel_name: the kernel that produced the moments (for the message).
+    """
+    where = f"step {step} (t={format_time(t)} -> {format_time(t_next)})"
+    if std is not None:
+        if not torch.isfinite(std).all():
+            raise ValueError(
+                f"{where} has a non-finite std ({_bad_value(std)}) under {kernel_name}: the kernel's "
+                f"moments lost precision in {std.dtype} (e.g. alpha_bar(t) rounds to 1 near t = 0); "
+                "leave the step out of stochastic_steps, use a coarser grid, or sample in float64 (.double())."
+            )
+        if (std <= 0).any():
+            raise ValueError(
+                f"{where} has a zero std under {kernel_name}; leave it out of stochastic_steps."
+            )
+    if not torch.isfinite(mean).all():
+        raise ValueError(
+            f"{where} has a non-finite mean ({_bad_value(mean)}) under {kernel_name} "
+            f"(dtype {mean.dtype}); check the network output and the kernel's schedule at these times."
+        )
+
+
+def _bad_value(value: Tensor) -> str:
+    """The first non-finite element of a tensor, for error messages."""
+    return repr(float(value[~torch.isfinite(value)].reshape(-1)[0]))
+
+
 def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tensor:
     """Times ``t_0 = 1 > t_1 > ... > t_S = 0`` of a sampler with S steps.
 
@@ -43,8 +129,7 @@ def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tens
         >>> time_grid(2, "shifted", shift=3.0)
         tensor([1.0000, 0.7500, 0.0000])
     """
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be >= 1, got {num_steps}.")
+    num_steps = checked_integer("num_steps", num_steps, minimum=1)
     grid = torch.linspace(1.0, 0.0, num_steps + 1)
     if kind == "uniform":
         return grid
@@ -81,22 +166,36 @@ class FlowSampler(GroupSampling, nn.Module):
 
     Recorded transitions (batch ``[B, number of stochastic steps]``)::
 
-        "x", "x_next"   [B, n, *event]   state before / after the step
-        "t", "t_next"   [B, n]           times of the step
-        "step"          [B, n] long      index of the step in the grid
-        "cond"          [B, n, ...]      the condition (if any), broadcast along n
-        "log_prob"      [B, n]           log-density at sampling time (``reduction``)
+        "x", "x_next"          [B, n, *event]   state before / after the step
+        "t", "t_next"          [B, n]           times of the step
+        "step"                 [B, n] long      index of the step in the grid
+        "cond"                 [B, n, ...]      the condition (if any), broadcast along n
+        "log_prob"             [B, n]           log-density at sampling time (``reduction``)
+        "log_prob_reduction"   [B, n] int8      code of that reduction
+                                                (:data:`~torchrl_tmpo.data.LOG_PROB_REDUCTION_CODES`)
+
+    The time grid is stored as a float32 buffer ``times`` (a float64 grid is cast, and
+    must stay strictly decreasing after the cast); noise is drawn, and transitions are
+    recorded, in that buffer's dtype and on its device, so ``sampler.double()`` samples
+    and scores entirely in float64.
 
     Args:
         velocity_net: ``(x [N, *event], t [N], cond [N, ...] | None) -> [N, *event]``
             (a velocity ``noise - x_data`` for flow kernels, epsilon for DDIM).
         kernel: the stochastic :class:`~torchrl_tmpo.modules.TransitionKernel`.
         event_shape: shape of one sample.
-        num_steps: S.
+        num_steps: S, an integer >= 1.
         solver: the deterministic step (default :class:`EulerODE`).
-        stochastic_steps: grid indices that use ``kernel`` (default: all).
-        grid: ``"uniform"`` or ``"shifted"`` (with ``shift``), or an explicit 1-D tensor.
-        reduction: how the recorded ``log_prob`` reduces event dims (``"sum"``: exact).
+        stochastic_steps: distinct integer grid indices in ``[0, S)`` that use ``kernel``
+            (default: all), in any order; duplicates are refused.
+        grid: ``"uniform"`` or ``"shifted"`` (with ``shift``), or an explicit 1-D tensor of
+            S + 1 finite, strictly decreasing times.
+        reduction: how the recorded ``log_prob`` reduces event dims (``"sum"``: exact, or ``"mean"``).
+
+    Raises:
+        TypeError: if ``num_steps`` or a stochastic step is not an integer.
+        ValueError: on a bad kernel/solver pair, grid, step index or reduction (the message
+            names the argument and the value).
 
     Examples:
         >>> from torchrl_tmpo.modules import FlowSDE, MLPVelocity
@@ -106,6 +205,11 @@ class FlowSampler(GroupSampling, nn.Module):
         (torch.Size([3, 2]), torch.Size([3, 4]))
         >>> torch.allclose(sampler.log_prob(transitions), transitions["log_prob"], atol=1e-5)
         True
+        >>> transitions["log_prob_reduction"][0].tolist()  # LOG_PROB_REDUCTION_CODES["sum"]
+        [0, 0, 0, 0]
+        >>> x64, transitions64 = sampler.double().sample(batch_size=3)
+        >>> x64.dtype, transitions64["log_prob"].dtype
+        (torch.float64, torch.float64)
     """
 
     def __init__(
@@ -129,14 +233,39 @@ class FlowSampler(GroupSampling, nn.Module):
             raise ValueError(f"kernel must be stochastic; {type(kernel).__name__} is deterministic (use solver=).")
         if self.solver.stochastic:
             raise ValueError(f"solver must be deterministic; {type(self.solver).__name__} is stochastic.")
-        times = grid if isinstance(grid, Tensor) else time_grid(num_steps, grid, shift)
-        if times.ndim != 1 or times.numel() != num_steps + 1 or (times[1:] >= times[:-1]).any():
-            raise ValueError(f"the time grid must be {num_steps + 1} strictly decreasing times, got {times}.")
-        self.register_buffer("times", times.float())
-        steps = range(num_steps) if stochastic_steps is None else sorted(set(stochastic_steps))
+        num_steps = checked_integer("num_steps", num_steps, minimum=1)
+        if reduction not in LOG_PROB_REDUCTION_CODES:
+            raise ValueError(f"reduction must be one of {sorted(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
+        if isinstance(grid, Tensor):
+            if not (grid.is_floating_point() or grid.dtype in (torch.int32, torch.int64)):
+                raise TypeError(f"grid must be a real tensor of times, got dtype {grid.dtype}.")
+            times = grid.detach().float()
+        else:
+            times = time_grid(num_steps, grid, shift)
+        # Checked after the cast to float32: two float64 times closer than float32's spacing
+        # become equal, and a zero-length step makes dt = 0 (FlowSDE, DDIM divide by it).
+        if times.ndim != 1 or times.numel() != num_steps + 1:
+            raise ValueError(
+                f"grid must hold num_steps + 1 = {num_steps + 1} times in a 1-D tensor, got shape {tuple(times.shape)}."
+            )
+        if not torch.isfinite(times).all() or (times[1:] >= times[:-1]).any():
+            shown = [format_time(value) for value in times]
+            raise ValueError(
+                f"grid must be {num_steps + 1} finite, strictly decreasing times after the cast to float32, "
+                f"got [{', '.join(shown)}]."
+            )
+        self.register_buffer("times", times)
+        if stochastic_steps is None:
+            steps = list(range(num_steps))
+        else:
+            steps = [checked_integer(f"stochastic_steps[{i}]", k) for i, k in enumerate(stochastic_steps)]
+            if len(set(steps)) != len(steps):
+                # Deduplicating silently would change how many transitions (and step_noise entries) a sample has.
+                raise ValueError(f"stochastic_steps must be distinct, got {steps}.")
+            steps = sorted(steps)
         if any(not 0 <= k < num_steps for k in steps):
-            raise ValueError(f"stochastic_steps must lie in [0, {num_steps}), got {list(steps)}.")
-        self.stochastic_steps = list(steps)
+            raise ValueError(f"stochastic_steps must lie in [0, {num_steps}), got {steps}.")
+        self.stochastic_steps = steps
         self.event_shape = tuple(event_shape)
         self.num_steps = num_steps
         self.reduction = reduction
@@ -147,6 +276,16 @@ class FlowSampler(GroupSampling, nn.Module):
         """Mean and std of one step from ``x`` at ``t`` to ``t_next`` (batch ``[N]``)."""
         kernel = self.kernel if stochastic else self.solver
         return kernel.moments(x, t, t_next, self.velocity_net(x, t, cond), cond)
+
+    def _check_given_noise(self, name: str, value: Tensor, shape: tuple[int, ...]) -> None:
+        """Given noise must match the shape, dtype and device the sampler would draw."""
+        if tuple(value.shape) != shape:
+            raise ValueError(f"{name} has shape {tuple(value.shape)}, expected {shape}.")
+        if value.dtype != self.times.dtype or value.device != self.times.device:
+            raise TypeError(
+                f"{name} has dtype {value.dtype} on {value.device}, but the sampler runs in "
+                f"{self.times.dtype} on {self.times.device} (the dtype/device of its times buffer)."
+            )
 
     @torch.no_grad()
     def sample(
@@ -163,44 +302,56 @@ class FlowSampler(GroupSampling, nn.Module):
         Args:
             cond: ``[B, ...]`` tensor or TensorDict of batch ``[B]`` (or None).
             batch_size: B when there is no condition.
-            noise: the initial noise ``[B, *event]`` (default: drawn from ``generator``).
+            noise: the initial noise ``[B, *event]`` (default: drawn from ``generator``), in the
+                sampler's dtype and on its device.
             generator: makes the whole trajectory deterministic.
-            step_noise: the standard-normal noise of each stochastic step, in order
-                (default: drawn from ``generator``); replays a given path.
+            step_noise: the standard-normal noise ``[B, *event]`` of each stochastic step, in
+                order (default: drawn from ``generator``); replays a given path.
 
         Returns:
-            ``(x_final, transitions)`` with transitions of batch ``[B, n_stochastic]``.
+            ``(x_final, transitions)`` with transitions of batch ``[B, n_stochastic]`` (schema in
+            the class docstring).
+
+        Raises:
+            ValueError: if a step has a non-finite mean, or a stochastic step a non-finite or
+                zero std (the message gives the step and its times), or on a shape mismatch.
+            TypeError: if ``noise`` / ``step_noise`` have another dtype or device than ``times``.
         """
         size = condition_batch_size(cond, batch_size)
-        device = self.times.device
+        dtype, device = self.times.dtype, self.times.device
         shape = (size, *self.event_shape)
-        x = noise if noise is not None else torch.randn(shape, generator=generator, device=device)
-        if tuple(x.shape) != shape:
-            raise ValueError(f"noise has shape {tuple(x.shape)}, expected {shape}.")
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, dtype=dtype, device=device)
+        self._check_given_noise("noise", noise, shape)
+        if step_noise is not None:
+            if len(step_noise) != len(self.stochastic_steps):
+                raise ValueError(
+                    f"step_noise has {len(step_noise)} entries for {len(self.stochastic_steps)} stochastic steps."
+                )
+            for index, value in enumerate(step_noise):
+                self._check_given_noise(f"step_noise[{index}]", value, shape)
+        x = noise
         records = []
         stochastic = set(self.stochastic_steps)
-        if step_noise is not None and len(step_noise) != len(self.stochastic_steps):
-            raise ValueError(
-                f"step_noise has {len(step_noise)} entries for {len(self.stochastic_steps)} stochastic steps."
-            )
+        reduction_code = LOG_PROB_REDUCTION_CODES[self.reduction]
         for k in range(self.num_steps):
             t = self.times[k].expand(size)
             t_next = self.times[k + 1].expand(size)
-            mean, std = self.step_moments(x, t, t_next, cond, stochastic=k in stochastic)
-            if k not in stochastic:
+            is_stochastic = k in stochastic
+            mean, std = self.step_moments(x, t, t_next, cond, stochastic=is_stochastic)
+            kernel_name = type(self.kernel if is_stochastic else self.solver).__name__
+            check_step_moments(k, self.times[k], self.times[k + 1], mean, std if is_stochastic else None,
+                               kernel_name)
+            if not is_stochastic:
                 x = mean
                 continue
-            if (std <= 0).any():
-                raise ValueError(
-                    f"step {k} (t={self.times[k]:.4f} -> {self.times[k + 1]:.4f}) has a zero std under "
-                    f"{type(self.kernel).__name__}; leave it out of stochastic_steps."
-                )
             eps = (step_noise[len(records)] if step_noise is not None
-                   else torch.randn(mean.shape, generator=generator, device=device))
+                   else torch.randn(mean.shape, generator=generator, dtype=dtype, device=device))
             x_next = mean + std * eps
             step = {"x": x, "x_next": x_next, "t": t, "t_next": t_next,
                     "step": torch.full((size,), k, dtype=torch.long, device=device),
-                    "log_prob": gaussian_log_prob(x_next, mean, std, len(self.event_shape), self.reduction)}
+                    "log_prob": gaussian_log_prob(x_next, mean, std, len(self.event_shape), self.reduction),
+                    "log_prob_reduction": torch.full((size,), reduction_code, dtype=torch.int8, device=device)}
             if cond is not None:
                 step["cond"] = cond
             records.append(TensorDict(step, batch_size=[size]))

@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_tmpo.data.trajectory_groups import LOG_PROB_REDUCTION_CODES
 from torchrl_tmpo.modules.flow_sampler import GroupSampling, condition_batch_size, time_grid
 
 __all__ = ["OutcomeDensityFlow"]
@@ -36,8 +37,15 @@ _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 class OutcomeDensityFlow(GroupSampling, nn.Module):
     """A deterministic flow policy whose score is the exact log-density of the outcome.
 
-    Transitions hold one entry per trajectory (``U = K``, ``L = 1``): ``"x_next"`` the
-    outcome ``[B, D]``, ``"cond"`` (if any) and ``"log_prob"``.
+    Transitions hold one entry per trajectory (``U = K``, ``L = 1``), batch ``[B, 1]``::
+
+        "x_next"               [B, 1, D]     the outcome
+        "cond"                 [B, 1, ...]   the condition (if any)
+        "log_prob"             [B, 1]        log pi(x_next | cond), summed over the D dims
+        "log_prob_reduction"   [B, 1] int8   LOG_PROB_REDUCTION_CODES["sum"] (= 0)
+
+    Noise is drawn in the dtype and on the device of the ``times`` buffer, so
+    ``policy.double()`` samples and scores in float64.
 
     Args:
         velocity_net: ``(x [N, D], t [N], cond) -> [N, D]``, e.g. a BC-trained :class:`MLPVelocity`.
@@ -55,6 +63,8 @@ class OutcomeDensityFlow(GroupSampling, nn.Module):
         >>> x, transitions = policy.sample(batch_size=4, generator=torch.Generator().manual_seed(0))
         >>> torch.allclose(policy.log_prob(transitions), transitions["log_prob"])
         True
+        >>> transitions["log_prob_reduction"].squeeze(1).tolist()
+        [0, 0, 0, 0]
     """
 
     def __init__(
@@ -157,17 +167,36 @@ class OutcomeDensityFlow(GroupSampling, nn.Module):
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, TensorDict]:
-        """Samples ``[B, D]`` outcomes; transitions of batch ``[B, 1]``."""
+        """Samples ``[B, D]`` outcomes; transitions of batch ``[B, 1]`` (schema in the class docstring).
+
+        Args:
+            cond: ``[B, ...]`` condition (or None).
+            batch_size: B when there is no condition.
+            noise: ``[B, D]`` initial noise in the policy's dtype, on its device (default: drawn).
+            generator: for reproducible noise.
+        """
         size = condition_batch_size(cond, batch_size)
-        z = noise if noise is not None else torch.randn(size, self.event_dim, generator=generator,
-                                                         device=self.times.device)
+        dtype, device = self.times.dtype, self.times.device
+        if noise is None:
+            noise = torch.randn(size, self.event_dim, generator=generator, dtype=dtype, device=device)
+        if tuple(noise.shape) != (size, self.event_dim):
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {(size, self.event_dim)}.")
+        if noise.dtype != dtype or noise.device != device:
+            raise TypeError(
+                f"noise has dtype {noise.dtype} on {noise.device}, but the policy runs in {dtype} on {device}."
+            )
+        z = noise
         x, residual = self.decode(z, cond)
         if not residual <= self.tolerance:
             raise RuntimeError(
                 f"OutcomeDensityFlow could not invert its Euler map (Newton residual {residual:.2e} > "
                 f"tolerance {self.tolerance:.0e}); raise num_steps or newton_iterations."
             )
-        record = {"x_next": x, "log_prob": self.outcome_log_prob(x, cond)}
+        log_prob = self.outcome_log_prob(x, cond)
+        # The recorded density is the full (summed) outcome density; log_prob(reduction="mean")
+        # divides by D, so a loss scoring with "mean" must be told this record used "sum".
+        reduction = torch.full_like(log_prob, LOG_PROB_REDUCTION_CODES["sum"], dtype=torch.int8)
+        record = {"x_next": x, "log_prob": log_prob, "log_prob_reduction": reduction}
         if cond is not None:
             record["cond"] = cond
         return x, TensorDict(record, batch_size=[size]).unsqueeze(1)

@@ -211,7 +211,10 @@ class DDIM(TransitionKernel):
         std  = eta * sqrt((1 - a') / (1 - a) * (1 - a / a'))
         mean = sqrt(a') x0 + sqrt(1 - a' - std^2) eps
 
-    ``eta = 0`` is the deterministic DDIM step (``stochastic = False``).
+    ``eta = 0`` is the deterministic DDIM step (``stochastic = False``, ``std = 0`` without
+    evaluating the variance). In float32, ``alpha_bar(t)`` rounds to 1 for ``t`` below about
+    ``1e-7`` (with :func:`vp_alpha_bar`), so a stochastic step there has a NaN std;
+    :class:`~torchrl_tmpo.modules.FlowSampler` refuses it (sample in float64 instead).
 
     Args:
         eta: stochasticity (DDPO uses 1.0).
@@ -226,8 +229,8 @@ class DDIM(TransitionKernel):
 
     def __init__(self, eta: float = 1.0, alpha_bar: Callable[[Tensor], Tensor] = vp_alpha_bar) -> None:
         super().__init__()
-        if eta < 0:
-            raise ValueError(f"DDIM needs eta >= 0, got {eta!r}.")
+        if not (math.isfinite(eta) and eta >= 0):
+            raise ValueError(f"DDIM needs a finite eta >= 0, got {eta!r}.")
         self.eta = eta
         self.alpha_bar = alpha_bar
         self.stochastic = eta > 0
@@ -235,7 +238,12 @@ class DDIM(TransitionKernel):
     def moments(self, x, t, t_next, model_output, cond=None):
         a, a_next = (_per_sample(self.alpha_bar(time), x) for time in (t, t_next))
         x0 = (x - torch.sqrt(1 - a) * model_output) / torch.sqrt(a)
-        variance = (1 - a_next) / (1 - a) * (1 - a / a_next)
-        std = self.eta * torch.sqrt(variance.clamp_min(0))
+        if self.eta == 0:
+            # The deterministic step needs no variance: near t = 0, 1 - alpha_bar(t) can round to 0
+            # and the variance to 0 / 0 = NaN, which eta * NaN would carry into the mean.
+            std = torch.zeros_like(a)
+        else:
+            variance = (1 - a_next) / (1 - a) * (1 - a / a_next)
+            std = self.eta * torch.sqrt(variance.clamp_min(0))
         direction = torch.sqrt((1 - a_next - std**2).clamp_min(0)) * model_output
         return torch.sqrt(a_next) * x0 + direction, std
