@@ -9,7 +9,8 @@ progress-conditioned ``CoarseToFineScheduler`` and once with TreeGRPO's
     python examples/tree_toy.py --out runs/tree_toy
 
 Writes ``metrics.json``, ``branch_levels.png`` (where branches were placed over training)
-and ``curves.png`` to ``--out``.
+and ``curves.png`` to ``--out``, and ``checkpoint.pt`` every ``--checkpoint-every``
+iterations: ``--resume`` continues a killed run where it stopped.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
 from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
+from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
 
 MODE_RADIUS = 0.35
 
@@ -50,6 +52,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--eval-every", type=int, default=25)
     parser.add_argument("--eval-samples", type=int, default=2000)
     parser.add_argument("--seed", type=int, default=0)
+    ExperimentCheckpoint.add_arguments(parser, every=25)
     return parser.parse_args()
 
 
@@ -68,7 +71,9 @@ def evaluate(sampler: FlowSampler, reward: FivePeakReward, args) -> dict:
             "reward": reward(samples).mean().item()}
 
 
-def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args) -> dict:
+def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args,
+          checkpoint: ExperimentCheckpoint) -> dict:
+    torch.manual_seed(args.seed)
     sampler = FlowSampler(copy.deepcopy(net), FlowSDE(0.7), event_shape=(2,), num_steps=args.steps)
     collector = TreeCollector(sampler, None, reward_fn=reward, branch_factor=args.branch_factor, scheduler=scheduler,
                               contexts_per_batch=args.trees, total_iterations=args.iterations,
@@ -77,7 +82,15 @@ def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args) 
     optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
     history = {"iteration": [], "branch_levels": [], "nfe": [], "eval_iteration": [], "mode_mass": [],
                "mode_entropy": [], "reward": []}
-    for iteration, groups in enumerate(tqdm(collector, desc=name, leave=False, disable=None)):
+    start = 0
+    if (saved := checkpoint.progress(name)) is not None:
+        state, start = saved["state"], saved["iteration"]
+        loss.load_state_dict(state["loss"]), optimizer.load_state_dict(state["optimizer"])
+        collector.load_state_dict(state["collector"])  # generator, scheduler and iteration counter
+        history = state["history"]
+        checkpoint.restore_random_state(name)
+    progress = tqdm(collector, total=args.iterations, initial=start, desc=name, leave=False, disable=None)
+    for iteration, groups in enumerate(progress, start):
         if iteration % args.eval_every == 0:
             result = evaluate(sampler, reward, args)
             history["eval_iteration"].append(iteration)
@@ -90,6 +103,8 @@ def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args) 
         optimizer.zero_grad()
         out["loss_tm"].backward()
         optimizer.step()
+        checkpoint.save_progress(name, iteration + 1, {"loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
+                                                       "collector": collector.state_dict(), "history": history})
     final = evaluate(sampler, reward, args)
     for key, value in final.items():
         history[key].append(value)
@@ -127,12 +142,24 @@ def main() -> None:
     args = parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     reward = FivePeakReward.ring()
-    torch.manual_seed(args.seed)
+    checkpoint = ExperimentCheckpoint.from_args(args, args.out)
+
+    def pretrain() -> dict:
+        torch.manual_seed(args.seed)
+        net = MLPVelocity(event_dim=2, hidden=128)
+        fit_flow_matching(net, lambda n: 0.8 * torch.randn(n, 2), updates=args.pretrain_updates, progress=True)
+        return net.state_dict()
+
     net = MLPVelocity(event_dim=2, hidden=128)
-    fit_flow_matching(net, lambda n: 0.8 * torch.randn(n, 2), updates=args.pretrain_updates, progress=True)
-    results = {name: train(name, scheduler, net, reward, args) for name, scheduler in schedulers(args).items()}
+    net.load_state_dict(checkpoint.cache("pretrained", pretrain))
+    results = {}
+    for name, scheduler in schedulers(args).items():
+        if (result := checkpoint.finished(name)) is None:
+            result = train(name, scheduler, net, reward, args, checkpoint)
+            checkpoint.finish(name, result)
+        results[name] = result
     plot(results, args)
-    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
+    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k not in CHECKPOINT_ARGUMENTS}
     (args.out / "metrics.json").write_text(json.dumps({"config": config, **results}, indent=1))
     print(f"tree toy: {args.trees} trees x {args.branch_factor}^{args.levels} leaves, {args.iterations} iterations")
     for name, result in results.items():
