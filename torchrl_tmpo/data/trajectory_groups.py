@@ -5,6 +5,7 @@ Both collectors emit, and both losses consume, one layout (``docs/architecture.m
     td                                 batch [G]       one entry per group (context)
     td["transitions"]                  batch [G, U]    every stochastic transition, once
         "log_prob"                     [G, U]          log-density at sampling time
+        "log_prob_reduction"           [G, U]          int8 code of its event-dim reduction (optional)
         (state before/after, times, condition: whatever the policy's log_prob reads)
     td["trajectories", "episode_reward"]   [G, K]      R_i, detached
     td["trajectories", "path_index"]       [G, K, L]   long, transitions of trajectory i
@@ -16,6 +17,7 @@ and regrouped by :func:`group_by_id`.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -36,6 +38,73 @@ class MissingEntryError(KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else ""
+
+
+DeferredCheck = tuple[torch.Tensor, Callable[[], str]]
+"""A value check whose verdict is still on the device: ``(bad, message)``, where ``bad``
+is a boolean tensor (any true element fails the check) and ``message()`` builds the
+error text, called only on failure."""
+
+
+def _raise_first_failure(checks: Sequence[DeferredCheck], flags: Sequence[torch.Tensor] = ()) -> list[bool]:
+    """Runs deferred checks and reads extra boolean flags with a single host sync.
+
+    Every ``bool(tensor)`` on an accelerator waits for it; a batch validated entry by
+    entry would stall once per check. Here all verdicts are stacked and read at once;
+    the messages (which sync again) are built only on the error path.
+
+    Args:
+        checks: ``(bad, message)`` pairs; the first whose ``bad`` has a true element raises.
+        flags: scalar boolean tensors to read back along with the verdicts.
+
+    Returns:
+        The flags as Python bools.
+
+    Raises:
+        ValueError: with the message of the first failing check.
+
+    Examples:
+        >>> values = torch.tensor([1.0, -2.0])
+        >>> _raise_first_failure([(values < -5, lambda: "too small")], [values.gt(0).all()])
+        [False]
+        >>> _raise_first_failure([(values < 0, lambda: "negative value")])
+        Traceback (most recent call last):
+        ...
+        ValueError: negative value
+    """
+    verdicts = [bad.any() for bad, _ in checks] + [flag.reshape(()).bool() for flag in flags]
+    if not verdicts:
+        return []
+    device = verdicts[0].device
+    read = torch.stack([verdict.to(device) for verdict in verdicts]).tolist()
+    for failed, (_, message) in zip(read, checks):
+        if failed:
+            raise ValueError(message())
+    return read[len(checks):]
+
+
+def _first_index(mask: torch.Tensor) -> tuple[int, ...]:
+    return tuple(int(i) for i in mask.nonzero()[0].tolist())
+
+
+def _non_finite_message(tensor: torch.Tensor, name: str, requirement: str) -> str:
+    bad = ~torch.isfinite(tensor)
+    first = _first_index(bad)
+    return (
+        f"{name} has {int(bad.sum())} non-finite value(s) out of {tensor.numel()} "
+        f"(first at index {first}: {tensor.detach()[first].item()}); {requirement}."
+    )
+
+
+def _non_finite_check(tensor: torch.Tensor, name: str, requirement: str) -> DeferredCheck:
+    """A deferred check that ``tensor`` holds no NaN or infinity (see :func:`_raise_first_failure`).
+
+    Examples:
+        >>> bad, message = _non_finite_check(torch.tensor([0.0, float("nan")]), "'reward'", "rewards must be finite")
+        >>> bool(bad.any()), message()
+        (True, "'reward' has 1 non-finite value(s) out of 2 (first at index (1,): nan); rewards must be finite.")
+    """
+    return ~torch.isfinite(tensor), lambda: _non_finite_message(tensor, name, requirement)
 
 
 LOG_PROB_REDUCTION_CODES = {"sum": 0, "mean": 1}
@@ -128,7 +197,8 @@ def group_by_id(flat: TensorDictBase, *, keys: TrajectoryGroupKeys | None = None
     stably sorted by group id, so members keep their relative order.
 
     Raises:
-        ValueError: if the groups have different sizes, or a group has one member.
+        ValueError: if there are no rows, the groups have different sizes, or a group
+            has one member.
 
     Examples:
         >>> flat = TensorDict({
@@ -144,6 +214,11 @@ def group_by_id(flat: TensorDictBase, *, keys: TrajectoryGroupKeys | None = None
     if flat.batch_dims != 1:
         raise ValueError(
             f"A flat layout with '{keys.group_id}' must have batch [N], got {tuple(flat.batch_size)}."
+        )
+    if flat.batch_size[0] == 0:
+        raise ValueError(
+            "The flat layout has no rows (N = 0), so the batch holds no groups (G = 0): "
+            "skip empty batches before calling the loss."
         )
     group_id = flat.get(keys.group_id)
     if group_id.shape[:1] != flat.batch_size:
@@ -186,20 +261,43 @@ def check_layout(
 ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Reads and validates the group layout; returns its four core entries.
 
+    ``episode_reward`` may carry TorchRL's trailing singleton (``[*groups, K, 1]``): it is
+    squeezed to ``[*groups, K]``. Integer and boolean rewards are cast to the default
+    float dtype. Every trajectory needs at least one transition with a positive
+    ``path_weight`` (padding, e.g. a whole padded query, has weight 0; a whole
+    trajectory cannot), and weights must be finite and ``>= 0``.
+
     Returns:
         ``(transitions, episode_reward, path_index, path_weight)``. ``path_weight``
         defaults to ones when absent.
 
     Raises:
         KeyError: if a required entry is missing (the message names the key).
-        ValueError: if shapes disagree or indices fall outside ``[0, U)``.
+        ValueError: if the batch holds no groups, shapes disagree, a path is empty,
+            indices fall outside ``[0, U)``, or a path weight is negative, NaN or
+            infinite, or all zero for a trajectory. The message names the key and the
+            first offending index.
 
     Examples:
         >>> td = independent_groups(TensorDict({}, [2, 3, 1]), torch.rand(2, 3))
         >>> [tuple(x.shape) for x in check_layout(td)[1:]]
         [(2, 3), (2, 3, 1), (2, 3, 1)]
+        >>> td["trajectories", "path_weight"][1, 2, 0] = -0.5
+        >>> check_layout(td)
+        Traceback (most recent call last):
+        ...
+        ValueError: ('trajectories', 'path_weight') has 1 negative value(s) (first at index (1, 2, 0): -0.5); ...
     """
-    keys = keys or TrajectoryGroupKeys()
+    *entries, checks = _read_layout(td, keys or TrajectoryGroupKeys())
+    _raise_first_failure(checks)
+    return tuple(entries)
+
+
+def _read_layout(
+    td: TensorDictBase, keys: TrajectoryGroupKeys
+) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor, torch.Tensor, list[DeferredCheck]]:
+    """:func:`check_layout` without its value checks: they are returned, to be run
+    together with the caller's own in one host sync (:func:`_raise_first_failure`)."""
     entries = {}
     for name in ("transitions", "episode_reward", "path_index"):
         key = getattr(keys, name)
@@ -212,23 +310,42 @@ def check_layout(
             )
         entries[name] = value
     transitions, reward, path_index = (entries[n] for n in ("transitions", "episode_reward", "path_index"))
-    path_weight = td.get(keys.path_weight, None)
-    if path_weight is None:
-        path_weight = torch.ones(path_index.shape, dtype=reward.dtype, device=reward.device)
     if not isinstance(transitions, TensorDictBase):
         raise ValueError(f"{keys.transitions!r} must be a TensorDict of batch [G, U].")
-    group_shape = reward.shape[:-1]
-    if transitions.batch_size[:-1] != group_shape or transitions.batch_dims != reward.ndim:
+    if not isinstance(reward, torch.Tensor):
+        raise ValueError(f"{keys.episode_reward!r} must be a tensor [*groups, K], got {type(reward).__name__}.")
+    # TorchRL stores per-trajectory scalars with a trailing singleton ([*groups, K, 1]).
+    if reward.ndim == transitions.batch_dims + 1 and reward.shape[-1] == 1:
+        reward = reward.squeeze(-1)
+    if not reward.is_floating_point():
+        reward = reward.to(torch.get_default_dtype())
+    if reward.ndim == transitions.batch_dims and reward.ndim >= 1 and reward.shape[:-1].numel() == 0:
         raise ValueError(
-            f"{keys.transitions!r} has batch {tuple(transitions.batch_size)} and {keys.episode_reward!r} "
-            f"has shape {tuple(reward.shape)}: expected batch [*groups, U] and [*groups, K]."
+            f"The batch holds no groups (G = 0): {keys.episode_reward!r} has shape {tuple(reward.shape)}. "
+            "Skip empty batches before calling the loss."
+        )
+    group_shape = tuple(transitions.batch_size[:-1])
+    if reward.ndim != transitions.batch_dims or tuple(reward.shape[:-1]) != group_shape:
+        raise ValueError(
+            f"{keys.episode_reward!r} has shape {tuple(reward.shape)}, but {keys.transitions!r} has batch "
+            f"{tuple(transitions.batch_size)}: expected one reward per trajectory, [*groups, K] with "
+            f"*groups = {group_shape} (a trailing singleton [*groups, K, 1] is accepted)."
         )
     if path_index.shape[:-1] != reward.shape:
         raise ValueError(
-            f"{keys.path_index!r} has shape {tuple(path_index.shape)}, expected "
-            f"[*groups, K, L] with [*groups, K] = {tuple(reward.shape)} from {keys.episode_reward!r}."
+            f"{keys.episode_reward!r} has shape {tuple(reward.shape)} but {keys.path_index!r} has shape "
+            f"{tuple(path_index.shape)}: expected [*groups, K] and [*groups, K, L] with the same "
+            "[*groups, K] (one reward per trajectory)."
         )
-    if path_weight.shape != path_index.shape:
+    if path_index.shape[-1] == 0:
+        raise ValueError(
+            f"{keys.path_index!r} has shape {tuple(path_index.shape)}: the paths are empty (L = 0), "
+            "but every trajectory needs at least one scored transition."
+        )
+    path_weight = td.get(keys.path_weight, None)
+    if path_weight is None:
+        path_weight = torch.ones(path_index.shape, dtype=reward.dtype, device=reward.device)
+    elif path_weight.shape != path_index.shape:
         raise ValueError(
             f"{keys.path_weight!r} has shape {tuple(path_weight.shape)} but {keys.path_index!r} "
             f"has shape {tuple(path_index.shape)}; they must match."
@@ -236,9 +353,36 @@ def check_layout(
     if path_index.dtype != torch.long:
         raise ValueError(f"{keys.path_index!r} must be torch.long, got {path_index.dtype}.")
     num_transitions = transitions.batch_size[-1]
-    if path_index.numel() and (path_index.min() < 0 or path_index.max() >= num_transitions):
-        raise ValueError(
-            f"{keys.path_index!r} holds indices in [{int(path_index.min())}, {int(path_index.max())}] "
-            f"but {keys.transitions!r} has U={num_transitions} transitions per group."
-        )
-    return transitions, reward, path_index, path_weight
+    checks = [
+        (
+            (path_index < 0) | (path_index >= num_transitions),
+            lambda: (
+                f"{keys.path_index!r} holds indices in [{int(path_index.min())}, {int(path_index.max())}] "
+                f"but {keys.transitions!r} has U={num_transitions} transitions per group."
+            ),
+        ),
+        _non_finite_check(path_weight, repr(keys.path_weight), "path weights must be finite and >= 0"),
+        (path_weight < 0, lambda: _negative_weight_message(path_weight, keys)),
+        # Padding may zero whole queries, never a whole trajectory: it would have no score.
+        (~(path_weight > 0).any(-1), lambda: _unscored_trajectory_message(path_weight, keys)),
+    ]
+    return transitions, reward, path_index, path_weight, checks
+
+
+def _negative_weight_message(path_weight: torch.Tensor, keys: TrajectoryGroupKeys) -> str:
+    negative = path_weight < 0
+    first = _first_index(negative)
+    return (
+        f"{keys.path_weight!r} has {int(negative.sum())} negative value(s) (first at index {first}: "
+        f"{path_weight[first].item()}); path weights must be >= 0 (0 marks padding)."
+    )
+
+
+def _unscored_trajectory_message(path_weight: torch.Tensor, keys: TrajectoryGroupKeys) -> str:
+    unscored = ~(path_weight > 0).any(-1)
+    first = _first_index(unscored)
+    return (
+        f"{keys.path_weight!r} is 0 on every transition of {int(unscored.sum())} trajectory(ies) "
+        f"(first: [*groups, K] index {first}): every trajectory needs at least one transition with "
+        "path_weight > 0 (only padding may have weight 0), or it has no score."
+    )

@@ -3,24 +3,63 @@
 from __future__ import annotations
 
 import inspect
+import warnings
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
 
-from torchrl_tmpo.data.trajectory_groups import TrajectoryGroupKeys, check_layout, group_by_id
+from torchrl_tmpo.data.trajectory_groups import (
+    LOG_PROB_REDUCTION_CODES,
+    DeferredCheck,
+    MissingEntryError,
+    TrajectoryGroupKeys,
+    _non_finite_check,
+    _raise_first_failure,
+    _read_layout,
+    group_by_id,
+)
 from torchrl_tmpo.objectives.functional import (
-    check_group_inputs,
+    _check_eps,
     gaussian_kl,
+    indistinguishable_groups,
     masked_mean,
     used_transitions,
 )
 
-__all__ = ["TrajectoryGroupLoss"]
+__all__ = ["GroupBatch", "TrajectoryGroupLoss"]
 
 _SCORE_REDUCTIONS = ("sum", "mean")
+
+_IDENTICAL_TRAJECTORIES = (
+    "{loss}: every group of this batch is uninformative because its K trajectories are identical "
+    "(equal rewards and equal scores), so the loss and its gradient are 0. Is the policy sampling "
+    "deterministically? A TorchRL ProbabilisticActor left in a deterministic exploration mode "
+    "(ExplorationType.DETERMINISTIC / MODE / MEAN, e.g. inside set_exploration_type) returns its mode "
+    "K times; collect under set_exploration_type(ExplorationType.RANDOM). (Warned once per loss.)"
+)
+
+
+class GroupBatch(NamedTuple):
+    """The validated entries of one trajectory-group batch (:meth:`TrajectoryGroupLoss._read_groups`).
+
+    Attributes:
+        transitions: sub-TensorDict of batch ``[*groups, U]``.
+        reward: ``[*groups, K]`` floating-point rewards, detached.
+        path_index: ``[*groups, K, L]`` long.
+        path_weight: ``[*groups, K, L]``, finite, ``>= 0``, positive somewhere on every path.
+        sample_log_prob: ``[*groups, U]`` recorded log-densities, detached and finite
+            (None unless the loss reads them).
+    """
+
+    transitions: TensorDictBase
+    reward: torch.Tensor
+    path_index: torch.Tensor
+    path_weight: torch.Tensor
+    sample_log_prob: torch.Tensor | None
 
 
 class TrajectoryGroupLoss(LossModule):
@@ -32,6 +71,17 @@ class TrajectoryGroupLoss(LossModule):
     KL additionally needs ``transition_moments(transitions) -> (mean, std)`` on
     both the actor and the reference actor (Gaussian kernels).
 
+    Every batch is validated once, at the boundary (:meth:`_read_groups`, with one
+    host sync for all value checks, and :meth:`_check_scores` once the scores are
+    known): a ``ValueError`` naming the key, shape or value is raised for an empty
+    batch (G = 0), groups of fewer than two trajectories, non-finite rewards, scores
+    or recorded log-densities, negative or non-finite path weights, empty paths, a
+    trajectory whose weights are all 0, or a recorded log-density reduced differently
+    from ``score_reduction``. Integer and boolean rewards are cast to float and a
+    trailing singleton (``[*groups, K, 1]``) is squeezed. A batch whose every group
+    holds K identical trajectories (a policy sampling deterministically) triggers a
+    ``UserWarning``, once per loss.
+
     Args:
         actor: the policy being trained.
         score_reduction: ``"sum"`` (exact density over event dims, the paper) or
@@ -41,6 +91,8 @@ class TrajectoryGroupLoss(LossModule):
             frozen in place (``requires_grad_(False)``) and not returned by
             :meth:`parameters`.
         ref_kl_coef: coefficient of ``loss_ref_kl`` (None: no KL term).
+        reward_eps: informative-group threshold epsilon_R: a group enters the loss
+            only if ``max R - min R > reward_eps``.
     """
 
     @dataclass
@@ -50,10 +102,18 @@ class TrajectoryGroupLoss(LossModule):
         Attributes:
             transitions: sub-TensorDict of unique transitions, batch ``[G, U]``.
             sample_log_prob: key *inside* ``transitions`` of the sampling-time
-                log-density ``[G, U]``.
-            episode_reward: ``[G, K]`` rewards.
+                log-density ``[G, U]`` (TorchRL's ``ProbabilisticActor`` writes
+                ``"action_log_prob"``: ``set_keys(sample_log_prob="action_log_prob")``).
+            sample_log_prob_reduction: key *inside* ``transitions`` of the int8 code
+                (:data:`~torchrl_tmpo.data.LOG_PROB_REDUCTION_CODES`) of the reduction
+                the recorded log-density used (optional). When present, a loss that
+                reads the recorded log-density refuses a batch whose code differs
+                from its ``score_reduction``.
+            episode_reward: ``[G, K]`` rewards (``[G, K, 1]`` is squeezed; integer or
+                boolean rewards are cast to float).
             path_index: ``[G, K, L]`` long indices into the U transitions.
-            path_weight: ``[G, K, L]`` weights (0 = padding); ones when absent.
+            path_weight: ``[G, K, L]`` weights, finite and ``>= 0`` (0 = padding; every
+                trajectory needs at least one weight > 0); ones when absent.
             group_id: ``[N]`` group label; when present the input is the flat layout.
         """
 
@@ -66,6 +126,7 @@ class TrajectoryGroupLoss(LossModule):
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
         ref_kl_coef: float | None = None,
+        reward_eps: float = 1e-6,
     ) -> None:
         super().__init__()
         if not callable(getattr(actor, "log_prob", None)):
@@ -81,9 +142,12 @@ class TrajectoryGroupLoss(LossModule):
                 f"score_reduction={score_reduction!r} needs actor.log_prob to accept reduction=; "
                 f"{type(actor).__name__}.log_prob does not."
             )
+        _check_eps(reward_eps, "reward_eps")
+        self.reward_eps = reward_eps
         self.actor_network = actor
         self.score_reduction = score_reduction
         self._log_prob_kwargs = {"reduction": score_reduction} if takes_reduction else {}
+        self._warned_identical_trajectories = False
         self._set_reference(actor, reference_actor, ref_kl_coef)
 
     def _set_reference(
@@ -131,16 +195,133 @@ class TrajectoryGroupLoss(LossModule):
         keys = self.tensor_keys
         return [keys.transitions, keys.episode_reward, keys.path_index, keys.path_weight]
 
-    def _read_groups(self, tensordict: TensorDictBase):
-        """Returns ``(transitions, episode_reward, path_index, path_weight)``, validated."""
+    def _read_groups(self, tensordict: TensorDictBase, *, read_sample_log_prob: bool = False) -> GroupBatch:
+        """Reads and validates one batch; every value check costs one host sync in all.
+
+        Args:
+            tensordict: the trajectory-group TensorDict (or its flat layout).
+            read_sample_log_prob: the loss uses the recorded log-density: require it,
+                check it is finite and, when a reduction code is recorded, that it
+                matches ``score_reduction``.
+        """
         keys = self.tensor_keys
         reward = tensordict.get(keys.episode_reward, None)
-        # Flat layout: one row per trajectory (rewards [N] on a batch [N]) with a group id.
-        if keys.group_id in tensordict.keys(True) and reward is not None and reward.shape == tensordict.batch_size:
+        # Flat layout: one row per trajectory (rewards [N] or [N, 1] on a batch [N]) with a group id.
+        if (
+            keys.group_id in tensordict.keys(True)
+            and reward is not None
+            and tuple(reward.shape) in (tuple(tensordict.batch_size), (*tensordict.batch_size, 1))
+        ):
             tensordict = group_by_id(tensordict, keys=keys)
-        transitions, reward, path_index, path_weight = check_layout(tensordict, keys=keys)
-        check_group_inputs(reward, reward_name=repr(keys.episode_reward))
-        return transitions, reward.detach(), path_index, path_weight
+        transitions, reward, path_index, path_weight, checks = _read_layout(tensordict, keys)
+        reward_name = repr(keys.episode_reward)
+        if reward.ndim == 0 or reward.shape[-1] < 2:
+            raise ValueError(
+                f"{reward_name} has shape {tuple(reward.shape)}: a group needs K >= 2 "
+                "members along the last dimension."
+            )
+        checks.append(_non_finite_check(reward, reward_name, "rewards and scores must be finite"))
+        sample_log_prob = None
+        if read_sample_log_prob:
+            sample_log_prob = self._recorded_log_prob(transitions)
+            checks.append(
+                _non_finite_check(
+                    sample_log_prob,
+                    f"{keys.sample_log_prob!r} inside {keys.transitions!r} (the sampling-time log-density)",
+                    "recorded log-densities must be finite",
+                )
+            )
+            checks.extend(self._reduction_checks(transitions))
+        checks.extend(self._coefficient_checks())
+        _raise_first_failure(checks)
+        return GroupBatch(transitions, reward.detach(), path_index, path_weight, sample_log_prob)
+
+    def _recorded_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
+        keys = self.tensor_keys
+        sample_log_prob = transitions.get(keys.sample_log_prob, None)
+        if sample_log_prob is None:
+            present = ", ".join(sorted(map(str, transitions.keys(True, True))))
+            raise MissingEntryError(
+                f"{type(self).__name__} needs the sampling-time log-density at {keys.sample_log_prob!r} inside "
+                f"{keys.transitions!r}, whose entries are: {present}. Point to it with "
+                "loss.set_keys(sample_log_prob=...); TorchRL's ProbabilisticActor writes it as "
+                "'action_log_prob' (set_keys(sample_log_prob='action_log_prob'))."
+            )
+        # Like the rewards, a trailing singleton ([*groups, U, 1]) is accepted.
+        if sample_log_prob.ndim == transitions.batch_dims + 1 and sample_log_prob.shape[-1] == 1:
+            sample_log_prob = sample_log_prob.squeeze(-1)
+        if sample_log_prob.shape != transitions.batch_size:
+            raise ValueError(
+                f"{keys.sample_log_prob!r} inside {keys.transitions!r} has shape {tuple(sample_log_prob.shape)}, "
+                f"expected one log-density per transition, {tuple(transitions.batch_size)}."
+            )
+        return sample_log_prob.detach()
+
+    def _reduction_checks(self, transitions: TensorDictBase) -> list[DeferredCheck]:
+        """The recorded reduction code (when present) must be the loss's ``score_reduction``."""
+        keys = self.tensor_keys
+        code = transitions.get(keys.sample_log_prob_reduction, None)
+        if code is None:
+            return []
+        expected = LOG_PROB_REDUCTION_CODES[self.score_reduction]
+        mismatch = code != expected
+
+        def message() -> str:
+            recorded_code = int(code.reshape(-1)[mismatch.reshape(-1).nonzero()[0, 0]])
+            names = {value: name for name, value in LOG_PROB_REDUCTION_CODES.items()}
+            recorded = (
+                repr(names[recorded_code])
+                if recorded_code in names
+                else f"unknown code {recorded_code} (known: {LOG_PROB_REDUCTION_CODES})"
+            )
+            return (
+                f"{keys.sample_log_prob_reduction!r} inside {keys.transitions!r} records that "
+                f"{keys.sample_log_prob!r} was reduced over the event dims with {recorded}, but "
+                f"{type(self).__name__} has score_reduction={self.score_reduction!r}: the ratios of recomputed "
+                "to recorded log-densities would compare different quantities. Build the loss with the "
+                "recorded reduction, or sample with the loss's."
+            )
+
+        return [(mismatch, message)]
+
+    def _coefficient_checks(self) -> list[DeferredCheck]:
+        """Checks of schedulable coefficients, run with the batch's (subclasses extend)."""
+        return []
+
+    def _check_scores(
+        self,
+        scores: torch.Tensor,
+        reward: torch.Tensor,
+        reference_scores: torch.Tensor | None = None,
+    ) -> None:
+        """Scores (and reference scores) must be finite; warns once on K identical trajectories.
+
+        One host sync for all of it.
+        """
+        actor_name = type(self.actor_network).__name__
+        transitions_key = self.tensor_keys.transitions
+        checks = [
+            _non_finite_check(
+                scores,
+                f"the trajectory scores (from {actor_name}.log_prob on {transitions_key!r})",
+                "rewards and scores must be finite",
+            )
+        ]
+        if reference_scores is not None:
+            checks.append(
+                _non_finite_check(
+                    reference_scores,
+                    f"the reference scores (from {type(self.reference_actor).__name__}.log_prob on "
+                    f"{transitions_key!r})",
+                    "rewards and scores must be finite",
+                )
+            )
+        flags = [] if self._warned_identical_trajectories else [
+            indistinguishable_groups(scores, reward, self.reward_eps).all()
+        ]
+        if any(_raise_first_failure(checks, flags)):
+            self._warned_identical_trajectories = True
+            warnings.warn(_IDENTICAL_TRAJECTORIES.format(loss=type(self).__name__), UserWarning, stacklevel=3)
 
     def _transition_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
         log_prob = self.actor_network.log_prob(transitions, **self._log_prob_kwargs)
@@ -171,14 +352,3 @@ class TrajectoryGroupLoss(LossModule):
         used = used_transitions(path_index, path_weight, transitions.batch_size[-1])
         ref_kl = masked_mean(self._transition_reference_kl(transitions), used)
         return {"loss_ref_kl": self.ref_kl_coef * ref_kl, "ref_kl": ref_kl.detach()}
-
-    def _check_scores(self, scores: torch.Tensor, reward: torch.Tensor) -> None:
-        check_group_inputs(
-            reward,
-            scores,
-            reward_name=repr(self.tensor_keys.episode_reward),
-            score_name=(
-                f"the trajectory scores (from {type(self.actor_network).__name__}.log_prob on "
-                f"{self.tensor_keys.transitions!r})"
-            ),
-        )

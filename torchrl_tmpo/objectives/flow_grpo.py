@@ -6,13 +6,15 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from torchrl_tmpo.data.trajectory_groups import MissingEntryError
 from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
-    clipped_surrogate,
-    gather_path,
-    group_standardize,
+    _check_eps,
+    group_advantage,
+    group_relative_policy_loss,
     informative_groups,
+    masked_mean,
+    path_scores,
+    statistics_dtype,
     used_transitions,
 )
 
@@ -23,26 +25,33 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
     """Group-relative PPO-clipped policy gradient over stochastic transitions.
 
     The paper's "Reward Maximization" baseline: each trajectory's advantage is its
-    group-standardized reward ``A_i = (R_i - mean) / (std + eps)`` (the same
-    :func:`~torchrl_tmpo.objectives.functional.group_standardize` as the
-    matching target), applied with a clipped importance ratio to every stochastic
-    transition on its path::
+    group-standardized reward ``A_i = (R_i - mean) / (std + advantage_eps)`` (the same
+    standardization as the matching target,
+    :func:`~torchrl_tmpo.objectives.functional.group_advantage`), applied with a
+    clipped importance ratio to every stochastic transition on its path::
 
         loss = mean_i [ sum_l w_il * max(-A_i r_il, -A_i clip(r_il, 1-e, 1+e)) / sum_l w_il ]
 
     with ``r = exp(log_prob - sample_log_prob)``. The mean runs over all K
-    trajectories of all groups (constant-reward groups have zero advantage).
+    trajectories of all groups. Uninformative groups (``max R - min R <= reward_eps``,
+    the matching loss's rule) have advantage exactly 0, so a constant group whose mean
+    is not representable pushes nothing. Statistics and ratios are computed in float32
+    or wider whatever the input dtype. Inputs are validated as described in
+    :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss` (the recorded log-density
+    included).
 
     Args:
         actor: module with ``log_prob(transitions) -> Tensor[transitions.batch_size]``.
 
     Keyword Args:
         clip_epsilon: PPO clip range (Flow-GRPO uses 1e-4 for images, pi_RL 0.2).
-        advantage_eps: standardization epsilon.
-        reward_eps: threshold of the ``frac_informative`` diagnostic.
+        advantage_eps: standardization epsilon, added to each group's reward std.
+        reward_eps: informative-group threshold: groups with ``max R - min R <= reward_eps``
+            get advantage 0 (and count as uninformative in ``frac_informative``).
         score_reduction, reference_actor, ref_kl_coef: as in
             :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The recorded
-            ``sample_log_prob`` must use the same ``score_reduction``.
+            ``sample_log_prob`` must use the same ``score_reduction``: a batch whose
+            recorded reduction code (``sample_log_prob_reduction``) differs is refused.
 
     Returns (from ``forward``):
         TensorDict with ``loss_policy`` (+ ``loss_ref_kl``) and detached
@@ -77,12 +86,13 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             score_reduction=score_reduction,
             reference_actor=reference_actor,
             ref_kl_coef=ref_kl_coef,
+            reward_eps=reward_eps,
         )
         if not clip_epsilon > 0:
             raise ValueError(f"clip_epsilon must be > 0, got {clip_epsilon!r}.")
+        _check_eps(advantage_eps, "advantage_eps")
         self.register_coeff_buffer("clip_epsilon", clip_epsilon)
         self.advantage_eps = advantage_eps
-        self.reward_eps = reward_eps
 
     @property
     def in_keys(self) -> list:
@@ -95,35 +105,31 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         return keys + (["loss_ref_kl", "ref_kl"] if self.ref_kl_coef is not None else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        transitions, reward, path_index, path_weight = self._read_groups(tensordict)
-        log_prob_key = self.tensor_keys.sample_log_prob
-        sample_log_prob = transitions.get(log_prob_key, None)
-        if sample_log_prob is None:
-            raise MissingEntryError(
-                f"FlowGRPOLoss needs the sampling-time log-density at {log_prob_key!r} inside "
-                f"{self.tensor_keys.transitions!r}; set_keys(sample_log_prob=...) renames it."
-            )
+        batch = self._read_groups(tensordict, read_sample_log_prob=True)
+        transitions, path_index, path_weight = batch.transitions, batch.path_index, batch.path_weight
         log_prob = self._transition_log_prob(transitions)
-        advantage = group_standardize(reward, self.advantage_eps)
-        terms, _ = clipped_surrogate(
-            gather_path(log_prob, path_index),
-            gather_path(sample_log_prob, path_index),
-            advantage.unsqueeze(-1),
-            self.clip_epsilon,
-        )
-        total_weight = path_weight.sum(-1)
-        per_trajectory = (terms * path_weight).sum(-1) / torch.where(
-            total_weight == 0, torch.ones_like(total_weight), total_weight
-        )
-        out = {"loss_policy": per_trajectory.mean()}
+        self._check_scores(path_scores(log_prob.detach(), path_index, path_weight), batch.reward)
+        advantage = group_advantage(batch.reward, self.advantage_eps, self.reward_eps)
+        out = {
+            "loss_policy": group_relative_policy_loss(
+                log_prob, batch.sample_log_prob, advantage, path_index, path_weight, self.clip_epsilon
+            )
+        }
         out.update(self._reference_kl_terms(transitions, path_index, path_weight))
         used = used_transitions(path_index, path_weight, transitions.batch_size[-1])
         with torch.no_grad():
-            log_ratio = (log_prob - sample_log_prob)[used]
+            dtype = statistics_dtype(log_prob, batch.sample_log_prob)
+            log_ratio = log_prob.detach().to(dtype) - batch.sample_log_prob.to(dtype)
             ratio = log_ratio.exp()
-            out["ratio_mean"] = ratio.mean()
-            out["clip_fraction"] = ((ratio - 1).abs() > self.clip_epsilon).to(ratio.dtype).mean()
-            out["approx_kl"] = ((ratio - 1) - log_ratio).mean()
+            # Means over the transitions some path uses, without a host sync.
+            out["ratio_mean"] = masked_mean(ratio, used)
+            out["clip_fraction"] = masked_mean(((ratio - 1).abs() > self.clip_epsilon).to(dtype), used)
+            out["approx_kl"] = masked_mean((ratio - 1) - log_ratio, used)
             out["advantage_abs_mean"] = advantage.abs().mean()
-            out["frac_informative"] = informative_groups(reward, self.reward_eps).to(reward.dtype).mean()
+            out["frac_informative"] = informative_groups(batch.reward, self.reward_eps).to(dtype).mean()
         return TensorDict(out, batch_size=[])
+
+    def _coefficient_checks(self):
+        # clip_epsilon is schedulable: checked with the batch, in the same host sync.
+        clip = self.clip_epsilon.detach()
+        return [(~(clip > 0), lambda: f"clip_epsilon must be > 0, got {clip.item()}.")]

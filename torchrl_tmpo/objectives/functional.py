@@ -12,19 +12,30 @@ The trajectory-matching objective of Uni-TMPO, for one group::
     KL(q || p),  d KL / d s_i = p_i - q_i
 
 averaged over the *informative* groups (``max R - min R > reward_eps``).
+
+Group statistics (standardization, softmaxes, KL, surrogate ratios) are computed in
+float32 or wider whatever the input dtype: half-precision inputs are upcast inside,
+and gradients flow back to them in their own dtype. Integer and boolean rewards are
+treated as floats.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from torchrl_tmpo.data.trajectory_groups import _non_finite_check, _raise_first_failure
+
 __all__ = [
     "check_group_inputs",
+    "statistics_dtype",
     "group_standardize",
+    "group_advantage",
     "informative_groups",
+    "indistinguishable_groups",
     "boltzmann_log_target",
     "boltzmann_target",
     "trajectory_matching_kl",
@@ -36,22 +47,41 @@ __all__ = [
     "used_transitions",
     "masked_mean",
     "clipped_surrogate",
+    "group_relative_policy_loss",
     "gaussian_kl",
     "categorical_entropy",
     "matching_diagnostics",
+    "MatchingTerms",
+    "matching_terms",
+    "credit_from_terms",
+    "diagnostics_from_terms",
     "standardized_target_fixed_point",
 ]
 
 
-def _check_finite(tensor: Tensor, name: str) -> None:
-    bad = ~torch.isfinite(tensor)
-    if bad.any():
-        first = tuple(int(i) for i in bad.nonzero()[0].tolist())
-        raise ValueError(
-            f"{name} has {int(bad.sum())} non-finite value(s) out of {tensor.numel()} "
-            f"(first at index {first}: {tensor.detach()[first].item()}); "
-            "rewards and scores must be finite."
-        )
+def statistics_dtype(*tensors: Tensor | None) -> torch.dtype:
+    """The dtype group statistics are computed in: float32 or wider.
+
+    Half precision breaks them: ``1e-8`` underflows to 0 in float16, so a constant
+    group's ``std + eps`` is 0, and bfloat16 keeps 8 bits of mantissa. Integer and bool
+    tensors count as the default float dtype.
+
+    Examples:
+        >>> statistics_dtype(torch.zeros(2, dtype=torch.float16), torch.zeros(2, dtype=torch.bfloat16))
+        torch.float32
+        >>> statistics_dtype(torch.zeros(2, dtype=torch.float64), None)
+        torch.float64
+    """
+    dtype = torch.float32
+    for tensor in tensors:
+        if tensor is not None:
+            dtype = torch.promote_types(
+                dtype, tensor.dtype if tensor.is_floating_point() else torch.get_default_dtype()
+            )
+    return dtype
+
+
+_FINITE_INPUTS = "rewards and scores must be finite"
 
 
 def check_group_inputs(
@@ -91,9 +121,10 @@ def check_group_inputs(
             f"{score_name} has shape {tuple(scores.shape)} but {reward_name} has shape "
             f"{tuple(rewards.shape)}; both must be [*groups, K]."
         )
-    _check_finite(rewards, reward_name)
+    checks = [_non_finite_check(rewards, reward_name, _FINITE_INPUTS)]
     if scores is not None:
-        _check_finite(scores, score_name)
+        checks.append(_non_finite_check(scores, score_name, _FINITE_INPUTS))
+    _raise_first_failure(checks)  # one host sync for both tensors
 
 
 def _check_prior(log_prior: Tensor | None, rewards: Tensor) -> None:
@@ -103,7 +134,7 @@ def _check_prior(log_prior: Tensor | None, rewards: Tensor) -> None:
         raise ValueError(
             f"target_log_prior has shape {tuple(log_prior.shape)} but rewards has shape {tuple(rewards.shape)}."
         )
-    _check_finite(log_prior, "target_log_prior")
+    _raise_first_failure([_non_finite_check(log_prior, "target_log_prior", "the target's log-prior must be finite")])
 
 
 def _check_beta(beta: float | Tensor) -> None:
@@ -112,27 +143,76 @@ def _check_beta(beta: float | Tensor) -> None:
         raise ValueError(f"beta must be a finite scalar >= 0, got {beta!r}.")
 
 
+def _check_eps(value: float, name: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}.")
+
+
 def group_standardize(rewards: Tensor, eps: float = 1e-8) -> Tensor:
     """Standardizes rewards within each group: ``(R - mean) / (std + eps)``.
 
     The standard deviation is the population one (``correction=0``), as in the
-    paper and Flow-GRPO. A constant group maps to zeros.
+    paper and Flow-GRPO. A constant group maps to exact zeros, even when its mean
+    is not representable (computed naively, a one-ulp rounding error of the mean
+    divided by ``0 + eps`` would give values of order 1). Computed in float32 or
+    wider (:func:`statistics_dtype`).
 
     Args:
         rewards: shape ``[*groups, K]``.
         eps: added to the standard deviation.
 
     Returns:
-        Tensor of the same shape.
+        Tensor of the same shape, in the rewards' dtype (the default float dtype for
+        integer or boolean rewards).
 
     Examples:
         >>> group_standardize(torch.tensor([[1.0, 3.0], [2.0, 2.0]]))
         tensor([[-1.,  1.],
                 [ 0.,  0.]])
+        >>> group_standardize(torch.full((1, 4), 0.7)).abs().max().item()
+        0.0
     """
-    mean = rewards.mean(-1, keepdim=True)
-    std = rewards.std(-1, correction=0, keepdim=True)
-    return (rewards - mean) / (std + eps)
+    standardized = _standardize(rewards, eps)
+    return standardized.to(rewards.dtype) if rewards.is_floating_point() else standardized
+
+
+def _standardize(rewards: Tensor, eps: float) -> Tensor:
+    """:func:`group_standardize` in :func:`statistics_dtype`."""
+    rewards = rewards.to(statistics_dtype(rewards))
+    # Deviations from one member first: they are exactly 0 in a constant group, so its mean
+    # and std are exactly 0 too (no rounding error left to blow up), and large common
+    # offsets cancel before the sums.
+    shifted = rewards - rewards[..., :1]
+    centered = shifted - shifted.mean(-1, keepdim=True)
+    denominator = shifted.std(-1, correction=0, keepdim=True) + eps
+    # eps = 0 on a constant group: 0 / 1, not 0 / 0.
+    return centered / torch.where(denominator > 0, denominator, torch.ones_like(denominator))
+
+
+def group_advantage(rewards: Tensor, eps: float = 1e-8, reward_eps: float = 1e-6) -> Tensor:
+    """Standardized rewards of informative groups, exactly 0 on the others.
+
+    The group-relative advantage both losses use: ``group_standardize(R)`` where
+    ``max R - min R > reward_eps`` (:func:`informative_groups`) and 0 elsewhere, so a
+    group whose rewards differ only by rounding noise pushes nothing. In
+    :func:`statistics_dtype`.
+
+    Args:
+        rewards: shape ``[*groups, K]``.
+        eps: standardization epsilon, added to the standard deviation.
+        reward_eps: informative-group threshold.
+
+    Returns:
+        Tensor of shape ``[*groups, K]``.
+
+    Examples:
+        >>> group_advantage(torch.tensor([[1.0, 3.0], [2.0, 2.0 + 1e-7]]))
+        tensor([[-1.,  1.],
+                [ 0.,  0.]])
+    """
+    standardized = _standardize(rewards, eps)
+    informative = informative_groups(rewards, reward_eps).unsqueeze(-1)
+    return torch.where(informative, standardized, torch.zeros_like(standardized))
 
 
 def informative_groups(rewards: Tensor, reward_eps: float = 1e-6) -> Tensor:
@@ -148,8 +228,42 @@ def informative_groups(rewards: Tensor, reward_eps: float = 1e-6) -> Tensor:
     Examples:
         >>> informative_groups(torch.tensor([[0.0, 1.0], [0.5, 0.5]]))
         tensor([ True, False])
+        >>> informative_groups(torch.tensor([[0, 1], [1, 1]]))  # integer rewards count as floats
+        tensor([ True, False])
     """
+    rewards = rewards.to(statistics_dtype(rewards))
     return (rewards.amax(-1) - rewards.amin(-1)) > reward_eps
+
+
+def indistinguishable_groups(
+    scores: Tensor, rewards: Tensor, reward_eps: float = 1e-6, score_rtol: float = 1e-5
+) -> Tensor:
+    """Groups whose K trajectories look like copies of one another.
+
+    Uninformative (``max R - min R <= reward_eps``) *and* with scores equal up to
+    ``score_rtol`` relative to their magnitude (at least 1). K stochastic trajectories
+    are never that alike; K copies of one are what a policy sampling deterministically
+    produces (e.g. a TorchRL ``ProbabilisticActor`` left in a deterministic exploration
+    mode), and such groups carry no learning signal.
+
+    Args:
+        scores: trajectory scores ``[*groups, K]``.
+        rewards: rewards ``[*groups, K]``.
+        reward_eps: informative-group threshold.
+        score_rtol: relative tolerance on the within-group score spread.
+
+    Returns:
+        Boolean tensor of shape ``[*groups]``.
+
+    Examples:
+        >>> rewards = torch.ones(2, 3)
+        >>> indistinguishable_groups(torch.tensor([[-4.0, -4.0, -4.0], [-4.0, -3.0, -5.0]]), rewards)
+        tensor([ True, False])
+    """
+    scores = scores.detach().to(statistics_dtype(scores))
+    spread = scores.amax(-1) - scores.amin(-1)
+    scale = scores.abs().amax(-1).clamp_min(1.0)
+    return ~informative_groups(rewards, reward_eps) & (spread <= score_rtol * scale)
 
 
 def boltzmann_log_target(
@@ -165,15 +279,36 @@ def boltzmann_log_target(
     (``[*groups, K]``, optional) tilts the target, e.g. ``s_ref - s_old`` for a
     target anchored to a reference policy. ``standardize=False`` uses the raw
     rewards, ``softmax(beta * R)``: beta is then an explicit inverse temperature in
-    reward units instead of one relative to the group's spread.
+    reward units instead of one relative to the group's spread. In
+    :func:`statistics_dtype`.
 
     Examples:
         >>> boltzmann_log_target(torch.tensor([0.0, 0.0]), beta=3.0).exp()
         tensor([0.5000, 0.5000])
     """
-    logits = beta * (group_standardize(rewards.detach(), eps) if standardize else rewards.detach())
+    return _log_target(rewards, beta, eps, log_prior, standardize)
+
+
+def _log_target(
+    rewards: Tensor,
+    beta: float | Tensor,
+    eps: float,
+    log_prior: Tensor | None,
+    standardize: bool,
+    reward_eps: float | None = None,
+    dtype: torch.dtype | None = None,
+) -> Tensor:
+    """:func:`boltzmann_log_target`; with ``reward_eps``, uninformative groups get reward
+    logits 0 (a target equal to the prior alone): the losses' rule, as in :func:`group_advantage`."""
+    dtype = dtype or statistics_dtype(rewards, log_prior)
+    rewards = rewards.detach().to(dtype)
+    reward_logits = _standardize(rewards, eps) if standardize else rewards
+    if reward_eps is not None:
+        informative = informative_groups(rewards, reward_eps).unsqueeze(-1)
+        reward_logits = torch.where(informative, reward_logits, torch.zeros_like(reward_logits))
+    logits = beta * reward_logits
     if log_prior is not None:
-        logits = logits + log_prior.detach()
+        logits = logits + log_prior.detach().to(dtype)
     return torch.log_softmax(logits, dim=-1)
 
 
@@ -186,7 +321,8 @@ def boltzmann_target(rewards: Tensor, beta: float | Tensor, eps: float = 1e-8) -
         eps: standardization epsilon.
 
     Returns:
-        Tensor ``q`` of shape ``[*groups, K]``, rows summing to one.
+        Tensor ``q`` of shape ``[*groups, K]``, rows summing to one, in
+        :func:`statistics_dtype`.
 
     Examples:
         >>> q = boltzmann_target(torch.tensor([0.0, 1.0]), beta=1.0)
@@ -196,6 +332,72 @@ def boltzmann_target(rewards: Tensor, beta: float | Tensor, eps: float = 1e-8) -
     return boltzmann_log_target(rewards, beta, eps).exp()
 
 
+class MatchingTerms(NamedTuple):
+    """Per-group pieces of the matching objective, computed once (:func:`matching_terms`).
+
+    Attributes:
+        kl: ``[*groups]`` KL(q || p).
+        informative: ``[*groups]`` boolean mask of the groups that enter the loss.
+        log_target: ``[*groups, K]`` log q (detached).
+        log_policy: ``[*groups, K]`` log p = log_softmax(scores).
+    """
+
+    kl: Tensor
+    informative: Tensor
+    log_target: Tensor
+    log_policy: Tensor
+
+
+def matching_terms(
+    scores: Tensor,
+    rewards: Tensor,
+    beta: float | Tensor = 1.0,
+    reward_eps: float = 1e-6,
+    target_log_prior: Tensor | None = None,
+    standardize: bool = True,
+    *,
+    standardize_eps: float = 1e-8,
+    uniform_uninformative: bool = False,
+) -> MatchingTerms:
+    """The matching objective's per-group terms, *without input validation*.
+
+    For callers that validated their inputs once already (the losses); the public
+    functions below validate, then call this. Everything is computed in
+    :func:`statistics_dtype`; gradients flow back to ``scores`` in their own dtype.
+
+    Args:
+        scores, rewards, beta, reward_eps, target_log_prior, standardize: as in
+            :func:`trajectory_matching_kl`.
+        standardize_eps: standardization epsilon (added to the group's std).
+        uniform_uninformative: give uninformative groups the reward-free target
+            (``softmax(target_log_prior)``, uniform without a prior), as the losses do;
+            such groups never enter the loss either way.
+
+    Returns:
+        :class:`MatchingTerms`.
+
+    Examples:
+        >>> terms = matching_terms(torch.zeros(1, 2), torch.tensor([[0.0, 1.0]]))
+        >>> round(terms.kl.item(), 4), terms.informative.tolist()
+        (0.3278, [True])
+    """
+    dtype = statistics_dtype(scores, rewards, target_log_prior)
+    log_target = _log_target(
+        rewards, beta, standardize_eps, target_log_prior, standardize,
+        reward_eps if uniform_uninformative else None, dtype,
+    )
+    log_policy = torch.log_softmax(scores.to(dtype), dim=-1)
+    # exp(log_target) underflows to exactly 0 at extreme beta; 0 * finite stays 0.
+    kl = (log_target.exp() * (log_target - log_policy)).sum(-1)
+    return MatchingTerms(kl, informative_groups(rewards, reward_eps), log_target, log_policy)
+
+
+def _validate_matching_inputs(scores, rewards, beta, target_log_prior) -> None:
+    check_group_inputs(rewards, scores)
+    _check_prior(target_log_prior, rewards)
+    _check_beta(beta)
+
+
 def trajectory_matching_kl(
     scores: Tensor,
     rewards: Tensor,
@@ -203,11 +405,14 @@ def trajectory_matching_kl(
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
     standardize: bool = True,
+    *,
+    standardize_eps: float = 1e-8,
 ) -> tuple[Tensor, Tensor]:
     """Per-group forward KL(q || softmax(scores)) and the informative mask.
 
-    Computed with log-softmax on both sides, so it stays finite for any finite
-    scores and temperatures (tested up to ``beta=1e4`` and scores of ``1e6``).
+    Computed with log-softmax on both sides in float32 or wider, so it stays finite
+    for any finite scores and temperatures in every input dtype (tested up to
+    ``beta=1e4`` and scores of ``1e6``, 6e4 in float16).
 
     Args:
         scores: trajectory scores ``s``, shape ``[*groups, K]`` (differentiable).
@@ -216,6 +421,7 @@ def trajectory_matching_kl(
         reward_eps: informative-group threshold.
         target_log_prior: optional ``[*groups, K]`` added to the target's logits.
         standardize: standardize rewards within groups (the paper) or use them raw.
+        standardize_eps: standardization epsilon (added to the group's std).
 
     Returns:
         ``(kl, informative)``, both of shape ``[*groups]``.
@@ -229,14 +435,11 @@ def trajectory_matching_kl(
         >>> round(kl.item(), 4), informative.tolist()
         (0.3278, [True])
     """
-    check_group_inputs(rewards, scores)
-    _check_prior(target_log_prior, rewards)
-    _check_beta(beta)
-    log_target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior, standardize=standardize)
-    log_policy = torch.log_softmax(scores, dim=-1)
-    # exp(log_target) underflows to exactly 0 at extreme beta; 0 * finite stays 0.
-    kl = (log_target.exp() * (log_target - log_policy)).sum(-1)
-    return kl, informative_groups(rewards, reward_eps)
+    _validate_matching_inputs(scores, rewards, beta, target_log_prior)
+    terms = matching_terms(
+        scores, rewards, beta, reward_eps, target_log_prior, standardize, standardize_eps=standardize_eps
+    )
+    return terms.kl, terms.informative
 
 
 def trajectory_matching_loss(
@@ -246,10 +449,12 @@ def trajectory_matching_loss(
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
     standardize: bool = True,
+    *,
+    standardize_eps: float = 1e-8,
 ) -> Tensor:
     """Mean KL(q || p) over the informative groups (the paper's L_TM).
 
-    Exactly 0, with a zero gradient, when no group is informative.
+    Exactly 0, with a zero gradient, when no group is informative, in every dtype.
 
     Examples:
         >>> scores = torch.zeros(2, 3, requires_grad=True)
@@ -258,7 +463,9 @@ def trajectory_matching_loss(
         >>> loss.item(), scores.grad.abs().sum().item()
         (0.0, 0.0)
     """
-    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior, standardize)
+    kl, informative = trajectory_matching_kl(
+        scores, rewards, beta, reward_eps, target_log_prior, standardize, standardize_eps=standardize_eps
+    )
     return masked_mean(kl, informative)
 
 
@@ -269,6 +476,8 @@ def trajectory_credit(
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
     standardize: bool = True,
+    *,
+    standardize_eps: float = 1e-8,
 ) -> Tensor:
     """Closed-form gradient of :func:`trajectory_matching_loss` w.r.t. the scores.
 
@@ -278,17 +487,23 @@ def trajectory_credit(
         >>> trajectory_credit(torch.zeros(1, 2), torch.tensor([[0.0, 1.0]]))
         tensor([[ 0.3808, -0.3808]])
     """
-    check_group_inputs(rewards, scores)
-    _check_prior(target_log_prior, rewards)
-    _check_beta(beta)
-    scores = scores.detach()
-    informative = informative_groups(rewards, reward_eps)
-    target = boltzmann_log_target(rewards, beta, log_prior=target_log_prior, standardize=standardize).exp()
-    difference = torch.softmax(scores, -1) - target
-    difference = torch.where(
-        informative.unsqueeze(-1), difference, torch.zeros_like(difference)
+    _validate_matching_inputs(scores, rewards, beta, target_log_prior)
+    terms = matching_terms(
+        scores.detach(), rewards, beta, reward_eps, target_log_prior, standardize, standardize_eps=standardize_eps
     )
-    return difference / informative.sum().clamp_min(1)
+    return credit_from_terms(terms)
+
+
+def credit_from_terms(terms: MatchingTerms) -> Tensor:
+    """``(p - q) / |valid|`` on informative groups, 0 elsewhere, from :func:`matching_terms`. Detached.
+
+    Examples:
+        >>> credit_from_terms(matching_terms(torch.zeros(1, 2), torch.tensor([[0.0, 1.0]])))
+        tensor([[ 0.3808, -0.3808]])
+    """
+    difference = (terms.log_policy.detach().exp() - terms.log_target.exp())
+    difference = torch.where(terms.informative.unsqueeze(-1), difference, torch.zeros_like(difference))
+    return difference / terms.informative.sum().clamp_min(1)
 
 
 def transition_credit(
@@ -336,7 +551,8 @@ def path_scores(
         path_weight: ``[*groups, K, L]``.
 
     Returns:
-        Tensor of shape ``[*groups, K]``.
+        Tensor of shape ``[*groups, K]``, accumulated in :func:`statistics_dtype` (a sum
+        of half-precision log-densities overflows and rounds early).
 
     Examples:
         >>> log_prob = torch.tensor([[-1.0, -2.0, -3.0]])
@@ -344,7 +560,8 @@ def path_scores(
         >>> path_scores(log_prob, index, torch.ones(1, 2, 2))
         tensor([[-3., -4.]])
     """
-    return (gather_path(transition_log_prob, path_index) * path_weight).sum(-1)
+    dtype = statistics_dtype(transition_log_prob, path_weight)
+    return (gather_path(transition_log_prob, path_index).to(dtype) * path_weight.to(dtype)).sum(-1)
 
 
 def gather_path(transition_values: Tensor, path_index: Tensor) -> Tensor:
@@ -412,6 +629,54 @@ def clipped_surrogate(
     return -torch.minimum(unclipped, clipped), ratio
 
 
+def group_relative_policy_loss(
+    log_prob: Tensor,
+    sample_log_prob: Tensor,
+    advantage: Tensor,
+    path_index: Tensor,
+    path_weight: Tensor,
+    clip_epsilon: float | Tensor,
+) -> Tensor:
+    """Flow-GRPO's objective: the path-weighted clipped surrogate, averaged over trajectories.
+
+    ``mean_i [ sum_l w_il * max(-A_i r_il, -A_i clip(r_il, 1-e, 1+e)) / sum_l w_il ]`` with
+    ``r_il = exp(log_prob[u] - sample_log_prob[u])`` for the transition ``u = path_index[i, l]``.
+    Ratios and surrogate are computed in :func:`statistics_dtype`; gradients flow back
+    to ``log_prob`` in its own dtype.
+
+    Args:
+        log_prob: ``[*groups, U]`` log-densities under the current parameters.
+        sample_log_prob: ``[*groups, U]`` log-densities recorded at sampling time (detached).
+        advantage: ``[*groups, K]``, e.g. from :func:`group_advantage`.
+        path_index: ``[*groups, K, L]`` long.
+        path_weight: ``[*groups, K, L]``; every trajectory needs a positive total weight
+            (one without contributes 0).
+        clip_epsilon: the clip range e.
+
+    Returns:
+        Scalar loss.
+
+    Examples:
+        >>> index, weight = torch.tensor([[[0], [1]]]), torch.ones(1, 2, 1)
+        >>> group_relative_policy_loss(torch.zeros(1, 2), torch.zeros(1, 2), torch.tensor([[1.0, -1.0]]),
+        ...                            index, weight, 0.2)  # on-policy: -mean A = 0
+        tensor(0.)
+    """
+    dtype = statistics_dtype(log_prob, sample_log_prob, advantage, path_weight)
+    terms, _ = clipped_surrogate(
+        gather_path(log_prob, path_index).to(dtype),
+        gather_path(sample_log_prob, path_index).to(dtype),
+        advantage.to(dtype).unsqueeze(-1),
+        clip_epsilon,
+    )
+    weight = path_weight.to(dtype)
+    total_weight = weight.sum(-1)
+    per_trajectory = (terms * weight).sum(-1) / torch.where(
+        total_weight > 0, total_weight, torch.ones_like(total_weight)
+    )
+    return per_trajectory.mean()
+
+
 def gaussian_kl(mean: Tensor, std: Tensor, ref_mean: Tensor, ref_std: Tensor) -> Tensor:
     """Elementwise KL(N(mean, std^2) || N(ref_mean, ref_std^2)).
 
@@ -442,6 +707,8 @@ def matching_diagnostics(
     reward_eps: float = 1e-6,
     target_log_prior: Tensor | None = None,
     standardize: bool = True,
+    *,
+    standardize_eps: float = 1e-8,
 ) -> dict[str, Tensor]:
     """Detached summaries of how the policy distribution p compares to the target q.
 
@@ -458,21 +725,35 @@ def matching_diagnostics(
         >>> round(d["policy_entropy"].item(), 4) == round(math.log(4), 4), d["frac_informative"].item()
         (True, 1.0)
     """
-    scores, rewards = scores.detach(), rewards.detach()
-    kl, informative = trajectory_matching_kl(scores, rewards, beta, reward_eps, target_log_prior, standardize)
-    selected = informative if bool(informative.any()) else torch.ones_like(informative)
-    log_policy = torch.log_softmax(scores, -1)
+    _validate_matching_inputs(scores, rewards, beta, target_log_prior)
+    scores = scores.detach()
+    terms = matching_terms(
+        scores, rewards, beta, reward_eps, target_log_prior, standardize, standardize_eps=standardize_eps
+    )
+    return diagnostics_from_terms(terms, scores)
+
+
+def diagnostics_from_terms(terms: MatchingTerms, scores: Tensor) -> dict[str, Tensor]:
+    """:func:`matching_diagnostics` from precomputed :func:`matching_terms` (no host sync).
+
+    Examples:
+        >>> scores, rewards = torch.zeros(1, 4), torch.tensor([[0.0, 0.0, 0.0, 1.0]])
+        >>> diagnostics_from_terms(matching_terms(scores, rewards), scores)["frac_informative"].item()
+        1.0
+    """
+    informative = terms.informative
+    # The informative groups, or every group when none is: selected without a host sync.
+    selected = informative | ~informative.any()
+    log_policy, log_target = terms.log_policy.detach(), terms.log_target.detach()
     per_group = {
-        "target_entropy": categorical_entropy(
-            boltzmann_log_target(rewards, beta, log_prior=target_log_prior, standardize=standardize)
-        ),
+        "target_entropy": categorical_entropy(log_target),
         "policy_entropy": categorical_entropy(log_policy),
         "policy_max_prob": log_policy.amax(-1).exp(),
-        "score_std": scores.std(-1, correction=0),
+        "score_std": scores.detach().to(log_policy.dtype).std(-1, correction=0),
     }
-    out = {name: value[selected].mean() for name, value in per_group.items()}
-    out["kl"] = masked_mean(kl, informative)
-    out["frac_informative"] = informative.to(scores.dtype).mean()
+    out = {name: masked_mean(value, selected) for name, value in per_group.items()}
+    out["kl"] = masked_mean(terms.kl.detach(), informative)
+    out["frac_informative"] = informative.to(log_policy.dtype).mean()
     return out
 
 

@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import numbers
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from torchrl_tmpo.data.trajectory_groups import MissingEntryError
-from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
+from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
+    MatchingTerms,
     _check_beta,
+    _check_eps,
+    credit_from_terms,
+    diagnostics_from_terms,
     masked_mean,
-    matching_diagnostics,
+    matching_terms,
     path_scores,
-    trajectory_credit,
-    trajectory_matching_loss,
     transition_credit,
     used_transitions,
 )
@@ -34,7 +37,11 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
     scores trajectory i from the log-densities of its recorded stochastic
     transitions, recomputed under the current parameters. ``loss_tm`` is the mean
     KL(q || p) over informative groups (``max R - min R > reward_eps``); it is exactly
-    zero with a zero gradient when no group is informative.
+    zero with a zero gradient when no group is informative, and an uninformative
+    group's target ignores its rewards (uniform, or the anchor alone). Group
+    statistics are computed in float32 or wider whatever the dtype of the rewards and
+    log-densities. Inputs are validated as described in
+    :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`.
 
     Args:
         actor: module with ``log_prob(transitions) -> Tensor[transitions.batch_size]``.
@@ -43,7 +50,11 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         beta: inverse temperature of the target, a schedulable buffer
             (``loss.beta = 0.5`` updates it in place).
         reward_eps: informative-group threshold epsilon_R.
+        standardize_eps: added to each group's reward std when standardizing
+            (``(R - mean) / (std + standardize_eps)``).
         score_reduction: ``"sum"`` (exact density, the paper) or ``"mean"`` over event dims.
+            With ``target="anchored"`` the recorded ``sample_log_prob`` must use the same
+            reduction (checked when its reduction code is recorded).
         reference_actor: frozen reference policy for a separate ``loss_ref_kl`` term.
         ref_kl_coef: its coefficient (mean per-transition Gaussian KL over used transitions).
         target: ``"paper"`` (default): ``q = softmax(beta R~)``, ``p = softmax(s)``.
@@ -54,10 +65,12 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             ``pi ∝ pi_ref exp(beta R~)``; see ``docs/architecture.md``.
         standardize_rewards: ``True`` (the paper) standardizes rewards within each group;
             ``False`` uses ``q ∝ exp(beta R)`` with beta an explicit inverse temperature.
-        micro_batch: if set, the two-pass exact gradient: the forward pass builds no
-            graph and ``backward()`` recomputes at most ``micro_batch`` transitions at
-            a time. Same gradient, memory flat in K and U. Gradients then reach only
-            the actor's parameters (not tensors upstream of the input).
+        micro_batch: if set (a positive int), the two-pass exact gradient: the forward
+            pass builds no graph and ``backward()`` recomputes at most ``micro_batch``
+            transitions at a time. Same gradient, memory flat in K and U. Gradients then
+            reach only the actor's parameters (not tensors upstream of the input). As
+            with an ordinary graph, a second ``backward()`` raises unless the first
+            passed ``retain_graph=True``.
 
     Returns (from ``forward``):
         TensorDict with ``loss_tm`` (+ ``loss_ref_kl``) and detached diagnostics
@@ -92,27 +105,44 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         micro_batch: int | None = None,
         target: str = "paper",
         standardize_rewards: bool = True,
+        standardize_eps: float = 1e-8,
     ) -> None:
         super().__init__(
             actor,
             score_reduction=score_reduction,
             reference_actor=reference_actor,
             ref_kl_coef=ref_kl_coef,
+            reward_eps=reward_eps,
         )
         _check_beta(beta)
+        _check_eps(standardize_eps, "standardize_eps")
         if target not in _TARGETS:
             raise ValueError(f"target must be one of {_TARGETS}, got {target!r}.")
         if target == "anchored" and reference_actor is None:
             raise ValueError("target='anchored' needs a reference_actor (the policy to anchor to).")
         if target == "paper" and reference_actor is not None and ref_kl_coef is None:
             raise ValueError("reference_actor is unused: give ref_kl_coef or target='anchored'.")
-        if micro_batch is not None and (not isinstance(micro_batch, int) or micro_batch < 1):
-            raise ValueError(f"micro_batch must be a positive int or None, got {micro_batch!r}.")
+        if micro_batch is not None:
+            # bool is an int subclass: micro_batch=True would silently mean chunks of 1.
+            if isinstance(micro_batch, bool) or not isinstance(micro_batch, numbers.Integral):
+                raise TypeError(
+                    f"micro_batch must be a positive int (transitions per chunk) or None, got {micro_batch!r}."
+                )
+            if micro_batch < 1:
+                raise ValueError(f"micro_batch must be a positive int or None, got {micro_batch!r}.")
+            micro_batch = int(micro_batch)
         self.register_coeff_buffer("beta", beta)
-        self.reward_eps = reward_eps
         self.micro_batch = micro_batch
         self.target = target
         self.standardize_rewards = standardize_rewards
+        self.standardize_eps = standardize_eps
+
+    @property
+    def in_keys(self) -> list:
+        keys = super().in_keys
+        if self.target == "anchored":
+            keys.append((self.tensor_keys.transitions, self.tensor_keys.sample_log_prob))
+        return keys
 
     @property
     def out_keys(self) -> list[str]:
@@ -121,56 +151,55 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         return keys + (["loss_ref_kl", "ref_kl"] if self.ref_kl_coef is not None else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        transitions, reward, path_index, path_weight = self._read_groups(tensordict)
+        batch = self._read_groups(tensordict, read_sample_log_prob=self.target == "anchored")
         if self.micro_batch is None:
-            scores = path_scores(self._transition_log_prob(transitions), path_index, path_weight)
-            self._check_scores(scores, reward)
-            scores, prior = self._anchor(scores, transitions, path_index, path_weight)
-            loss = trajectory_matching_loss(scores, reward, *self._target_args(prior))
-            out = {"loss_tm": loss}
-            out.update(self._reference_kl_terms(transitions, path_index, path_weight))
+            scores = path_scores(self._transition_log_prob(batch.transitions), batch.path_index, batch.path_weight)
+            terms, scores = self._terms(scores, batch)
+            out = {"loss_tm": masked_mean(terms.kl, terms.informative)}
+            out.update(self._reference_kl_terms(batch.transitions, batch.path_index, batch.path_weight))
         else:
-            out, scores, prior = self._two_pass_forward(transitions, reward, path_index, path_weight)
-        out.update(matching_diagnostics(scores, reward, *self._target_args(prior)))
+            out, terms, scores = self._two_pass_forward(batch)
+        out.update(diagnostics_from_terms(terms, scores))
         return TensorDict(out, batch_size=[])
 
-    def _target_args(self, prior):
-        return self.beta.detach(), self.reward_eps, prior, self.standardize_rewards
+    def _coefficient_checks(self):
+        # beta is schedulable (loss.beta = ...): checked with the batch, in the same host sync.
+        beta = self.beta.detach()
+        return [(~torch.isfinite(beta) | (beta < 0), lambda: f"beta must be a finite scalar >= 0, got {beta.item()}.")]
 
-    def _anchor(self, scores, transitions, path_index, path_weight):
-        """``(policy scores, target log-prior)``: unchanged for the paper's target.
+    def _terms(self, scores: torch.Tensor, batch: GroupBatch) -> tuple[MatchingTerms, torch.Tensor]:
+        """Validates the scores, anchors them if asked, and computes the matching terms.
 
-        The anchored target matches ``pi_ref * exp(beta R~)`` with importance weights
-        against the sampling policy: ``log q = beta R~ + s_ref - s_old + c`` and
-        ``log p = s - s_old + c``.
+        Returns ``(terms, policy scores)``: unchanged scores for the paper's target. The
+        anchored target matches ``pi_ref * exp(beta R~)`` with importance weights against
+        the sampling policy: ``log q = beta R~ + s_ref - s_old + c`` and ``log p = s - s_old + c``.
         """
-        if self.target == "paper":
-            return scores, None
-        sample_log_prob = transitions.get(self.tensor_keys.sample_log_prob, None)
-        if sample_log_prob is None:
-            raise MissingEntryError(
-                f"target='anchored' needs the sampling-time log-density at {self.tensor_keys.sample_log_prob!r} "
-                f"inside {self.tensor_keys.transitions!r}."
-            )
-        with torch.no_grad():
-            reference_log_prob = self._maybe_chunked(self._reference_log_prob, transitions)
-        old_scores = path_scores(sample_log_prob, path_index, path_weight)
-        reference_scores = path_scores(reference_log_prob, path_index, path_weight)
-        return scores - old_scores, reference_scores - old_scores
+        prior, reference_scores = None, None
+        if self.target == "anchored":
+            with torch.no_grad():
+                reference_log_prob = self._maybe_chunked(self._reference_log_prob, batch.transitions)
+            reference_scores = path_scores(reference_log_prob, batch.path_index, batch.path_weight)
+        self._check_scores(scores, batch.reward, reference_scores)
+        if self.target == "anchored":
+            old_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
+            scores, prior = scores - old_scores, reference_scores - old_scores
+        terms = matching_terms(
+            scores, batch.reward, self.beta.detach(), self.reward_eps, prior, self.standardize_rewards,
+            standardize_eps=self.standardize_eps, uniform_uninformative=True,
+        )
+        return terms, scores
 
     def _reference_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
         return self.reference_actor.log_prob(transitions, **self._log_prob_kwargs)
 
-    def _two_pass_forward(self, transitions, reward, path_index, path_weight):
+    def _two_pass_forward(self, batch: GroupBatch):
+        transitions, path_index, path_weight = batch.transitions, batch.path_index, batch.path_weight
         num_transitions = transitions.batch_size[-1]
         with torch.no_grad():
             log_prob = self._maybe_chunked(self._transition_log_prob, transitions)
-            scores = path_scores(log_prob, path_index, path_weight)
-            self._check_scores(scores, reward)
-            scores, prior = self._anchor(scores, transitions, path_index, path_weight)
-            loss_value = trajectory_matching_loss(scores, reward, *self._target_args(prior))
-            credit = trajectory_credit(scores, reward, *self._target_args(prior))
-            log_prob_coef = transition_credit(credit, path_index, path_weight, num_transitions)
+            terms, scores = self._terms(path_scores(log_prob, path_index, path_weight), batch)
+            loss_value = masked_mean(terms.kl, terms.informative)
+            log_prob_coef = transition_credit(credit_from_terms(terms), path_index, path_weight, num_transitions)
             values, kl_coef = [loss_value], None
             if self.ref_kl_coef is not None:
                 used = used_transitions(path_index, path_weight, num_transitions)
@@ -188,7 +217,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         out = {"loss_tm": losses[0]}
         if self.ref_kl_coef is not None:
             out["loss_ref_kl"], out["ref_kl"] = losses[1], ref_kl
-        return out, scores, prior
+        return out, terms, scores
 
     def _maybe_chunked(self, per_transition_fn, transitions: TensorDictBase) -> torch.Tensor:
         """``per_transition_fn`` over at most ``micro_batch`` transitions at a time (if set)."""

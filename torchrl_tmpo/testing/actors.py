@@ -17,11 +17,23 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from torchrl_tmpo.data.trajectory_groups import independent_groups
+from torchrl_tmpo.data.trajectory_groups import LOG_PROB_REDUCTION_CODES, TrajectoryGroupKeys, independent_groups
 
 __all__ = ["GaussianStepActor", "HistogramPolicy", "random_groups"]
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def _record_log_prob(step: TensorDict, log_prob: torch.Tensor, reduction: str) -> None:
+    """Writes the sampling-time log-density and the code of its reduction (the layout's contract)."""
+    if reduction not in LOG_PROB_REDUCTION_CODES:
+        raise ValueError(f"reduction must be one of {tuple(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
+    keys = TrajectoryGroupKeys()
+    step.set(keys.sample_log_prob, log_prob)
+    step.set(
+        keys.sample_log_prob_reduction,
+        torch.full(log_prob.shape, LOG_PROB_REDUCTION_CODES[reduction], dtype=torch.int8, device=log_prob.device),
+    )
 
 
 def _reduce_event(value: torch.Tensor, reduction: str) -> torch.Tensor:
@@ -47,6 +59,8 @@ class GaussianStepActor(nn.Module):
         >>> step = actor.sample(torch.zeros(5, 3), torch.ones(5))
         >>> torch.allclose(actor.log_prob(step), step["log_prob"])
         True
+        >>> step["log_prob_reduction"].tolist()  # LOG_PROB_REDUCTION_CODES["sum"]
+        [0, 0, 0, 0, 0]
     """
 
     def __init__(
@@ -87,12 +101,16 @@ class GaussianStepActor(nn.Module):
         generator: torch.Generator | None = None,
         reduction: str = "sum",
     ) -> TensorDict:
-        """One step from ``x`` (``[*batch, D]``) at time ``t`` (``[*batch]``)."""
+        """One step from ``x`` (``[*batch, D]``) at time ``t`` (``[*batch]``).
+
+        Records ``"log_prob"`` (reduced over D with ``reduction``) and its int8 code
+        ``"log_prob_reduction"`` (:data:`~torchrl_tmpo.data.LOG_PROB_REDUCTION_CODES`).
+        """
         step = TensorDict({self.in_key: x, self.time_key: t}, batch_size=t.shape)
         mean, std = self.transition_moments(step)
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         step.set(self.sample_key, mean + std * noise)
-        step.set("log_prob", self.log_prob(step, reduction=reduction))
+        _record_log_prob(step, self.log_prob(step, reduction=reduction), reduction)
         return step
 
 
@@ -109,12 +127,15 @@ def random_groups(
     """Rolls out ``steps`` chained Gaussian steps per trajectory into the group layout.
 
     Every trajectory of a group starts from the group's own random state; the
-    reward defaults to the first coordinate of the final state.
+    reward defaults to the first coordinate of the final state. The transitions
+    record ``"log_prob"`` with ``reduction`` and its code ``"log_prob_reduction"``.
 
     Examples:
-        >>> td = random_groups(GaussianStepActor(), num_groups=2, group_size=4, steps=3)
+        >>> td = random_groups(GaussianStepActor(), num_groups=2, group_size=4, steps=3, reduction="mean")
         >>> td["transitions"].batch_size, td["trajectories", "path_index"].shape
         (torch.Size([2, 12]), torch.Size([2, 4, 3]))
+        >>> td["transitions", "log_prob_reduction"].unique().tolist()  # LOG_PROB_REDUCTION_CODES["mean"]
+        [1]
     """
     start = torch.randn(num_groups, 1, actor.event_dim, generator=generator)
     x = start.expand(num_groups, group_size, actor.event_dim)
@@ -133,7 +154,9 @@ class HistogramPolicy(nn.Module):
 
     ``x = low + (bin + u) * width`` with ``bin ~ Categorical(softmax(logits))`` and
     ``u ~ U(0, 1)``; ``log_prob(x) = log_softmax(logits)[bin] - log(width)``.
-    Transitions hold ``sample_key`` ``[*batch, 1]`` and ``"log_prob"``.
+    Transitions hold ``sample_key`` ``[*batch, 1]``, ``"log_prob"`` and its reduction
+    code ``"log_prob_reduction"`` (with one event dim ``"sum"`` and ``"mean"`` agree;
+    the code records the reduction the sampler was asked for).
 
     Args:
         num_bins: number of bins.
@@ -170,13 +193,16 @@ class HistogramPolicy(nn.Module):
         return torch.log_softmax(self.logits, -1)[self._bin_of(x)] - math.log(self.width)
 
     @torch.no_grad()
-    def sample(self, num_samples: int, generator: torch.Generator | None = None) -> TensorDict:
+    def sample(
+        self, num_samples: int, generator: torch.Generator | None = None, *, reduction: str = "sum"
+    ) -> TensorDict:
+        """``num_samples`` one-step transitions, recording ``"log_prob"`` and ``"log_prob_reduction"``."""
         probs = torch.softmax(self.logits, -1)
         bins = torch.multinomial(probs, num_samples, replacement=True, generator=generator)
         jitter = torch.rand(num_samples, generator=generator)
         x = self.low + (bins + jitter) * self.width
         step = TensorDict({self.sample_key: x.unsqueeze(-1)}, batch_size=[num_samples])
-        step.set("log_prob", self.log_prob(step))
+        _record_log_prob(step, self.log_prob(step, reduction=reduction), reduction)
         return step
 
     @torch.no_grad()
@@ -186,17 +212,22 @@ class HistogramPolicy(nn.Module):
         group_size: int,
         reward_fn: Callable[[torch.Tensor], torch.Tensor],
         generator: torch.Generator | None = None,
+        *,
+        reduction: str = "sum",
     ) -> TensorDict:
         """Samples G x K one-step trajectories into the trajectory-group layout.
 
-        ``reward_fn`` maps samples ``[..., 1]`` to rewards ``[...]``.
+        ``reward_fn`` maps samples ``[..., 1]`` to rewards ``[...]``; ``reduction`` is
+        recorded as in :meth:`sample`.
 
         Examples:
             >>> td = HistogramPolicy().sample_groups(3, 4, lambda x: x[..., 0])
             >>> td["trajectories", "episode_reward"].shape, td["transitions"].batch_size
             (torch.Size([3, 4]), torch.Size([3, 4]))
         """
-        transitions = self.sample(num_groups * group_size, generator).reshape(num_groups, group_size, 1)
+        transitions = self.sample(num_groups * group_size, generator, reduction=reduction).reshape(
+            num_groups, group_size, 1
+        )
         reward = reward_fn(transitions.get(self.sample_key).squeeze(-2))
         return independent_groups(transitions, reward)
 
