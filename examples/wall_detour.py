@@ -27,7 +27,8 @@ After training, each policy is evaluated in distribution (ID) and with LEFT bloc
 
 Writes ``metrics.json`` (per method: ID success, LEFT/RIGHT mass, normalized route entropy,
 Block-Left success; mean and spread over seeds), ``rollouts.png`` (ID and Block-Left
-rollouts per method), ``route_mass.png``, ``training_curves.png`` and TorchRL CSV logs.
+rollouts per method), ``route_mass.png``, ``training_curves.png``, TorchRL CSV logs and
+``checkpoint.pt`` (every ``--checkpoint-every`` updates; ``--resume`` continues a killed run).
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     NoiseHead,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
+from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
 
 METHODS = {
     "tmpo": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True},
@@ -108,6 +110,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--sft-updates", type=int, default=1500)
     parser.add_argument("--eval-batches", type=int, default=4, help="evaluation batches of G x K episodes")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates")
+    ExperimentCheckpoint.add_arguments(parser, every=25)
     args = parser.parse_args()
     if args.settings:
         METHODS.update(json.loads(args.settings))
@@ -128,21 +131,28 @@ def make_env(args, num_envs: int, block_left: bool = False):
     return WallDetourEnv(num_envs, block_left=block_left, max_steps=args.max_steps)
 
 
-def sft_velocity(args, seed: int) -> ChunkVelocity:
-    """Flow-matching BC on scripted LEFT and RIGHT demonstrations."""
-    torch.manual_seed(seed)
-    if args.env == "pointmaze":
-        data = wall_detour_maze_demonstrations(args.demos, horizon=args.horizon, seed=seed,
-                                               max_episode_steps=args.max_steps)
-    else:
-        data = wall_detour_demonstrations(args.demos, horizon=args.horizon, seed=seed, max_steps=args.max_steps)
-    net = ChunkVelocity(args.horizon, 2, observation_dim=data["cond", "observation"].shape[-1], hidden=128)
-    generator = torch.Generator().manual_seed(seed)
+def sft_velocity(args, seed: int, checkpoint: ExperimentCheckpoint) -> ChunkVelocity:
+    """Flow-matching BC on scripted LEFT and RIGHT demonstrations (once per seed, then from the checkpoint)."""
+    def fit() -> dict:
+        torch.manual_seed(seed)
+        if args.env == "pointmaze":
+            data = wall_detour_maze_demonstrations(args.demos, horizon=args.horizon, seed=seed,
+                                                   max_episode_steps=args.max_steps)
+        else:
+            data = wall_detour_demonstrations(args.demos, horizon=args.horizon, seed=seed, max_steps=args.max_steps)
+        observation_dim = data["cond", "observation"].shape[-1]
+        net = ChunkVelocity(args.horizon, 2, observation_dim=observation_dim, hidden=128)
+        generator = torch.Generator().manual_seed(seed)
 
-    def batch(size: int):
-        return data[torch.randint(len(data), (size,), generator=generator)]
+        def batch(size: int):
+            return data[torch.randint(len(data), (size,), generator=generator)]
 
-    fit_flow_matching(net, batch, updates=args.sft_updates, batch_size=512, lr=2e-3, progress=True)
+        fit_flow_matching(net, batch, updates=args.sft_updates, batch_size=512, lr=2e-3, progress=True)
+        return {"observation_dim": observation_dim, "weights": net.state_dict()}
+
+    fitted = checkpoint.cache(f"sft/seed{seed}", fit)
+    net = ChunkVelocity(args.horizon, 2, observation_dim=fitted["observation_dim"], hidden=128)
+    net.load_state_dict(fitted["weights"])
     return net
 
 
@@ -202,15 +212,25 @@ def evaluate(args, policy, seed: int, block_left: bool) -> dict:
     return out
 
 
-def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger: CSVLogger) -> tuple:
+def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger: CSVLogger,
+          checkpoint: ExperimentCheckpoint) -> tuple:
+    run = f"{name}/seed{seed}"
+    torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
     policy = make_policy(args, net, setting["kernel"], seed)
     loss_module, loss_key = make_loss(setting, policy)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
     env = make_env(args, args.groups * args.group_size)
-    curve = []
-    progress = tqdm(collector(args, policy, env, 1000 * seed + 17, args.iterations),
-                    total=args.iterations, desc=f"{name} seed {seed}", leave=False, disable=None)
-    for iteration, batch in enumerate(progress):
+    data = collector(args, policy, env, 1000 * seed + 17, args.iterations)
+    curve, start = [], 0
+    if (saved := checkpoint.progress(run)) is not None:
+        state, start = saved["state"], saved["iteration"]
+        loss_module.load_state_dict(state["loss"]), optimizer.load_state_dict(state["optimizer"])
+        data.load_state_dict(state["collector"])
+        curve = state["curve"]
+        checkpoint.restore_random_state(run)
+    progress = tqdm(data, total=args.iterations, initial=start, desc=f"{name} seed {seed}", leave=False,
+                    disable=None)
+    for iteration, batch in enumerate(progress, start):
         loss = loss_module(batch)
         optimizer.zero_grad()
         loss[loss_key].backward()
@@ -221,6 +241,9 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
         curve.append(row)
         for key, value in row.items():
             logger.log_scalar(f"{name}/seed{seed}/{key}", value, step=iteration)
+        checkpoint.save_progress(run, iteration + 1, {"loss": loss_module.state_dict(),
+                                                      "optimizer": optimizer.state_dict(),
+                                                      "collector": data.state_dict(), "curve": curve})
     env.close()
     return policy, curve
 
@@ -309,23 +332,31 @@ def main() -> None:
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     logger = CSVLogger(exp_name="wall_detour", log_dir=str(args.out))
-    started = time.perf_counter()
+    checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
+    started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
     results = {name: {"setting": METHODS.get(name), "runs": []} for name in ["sft", *args.methods]}
     for seed in range(args.seeds):
-        net = sft_velocity(args, seed)
-        sft_policy = make_policy(args, net, "flow_sde", seed)
-        results["sft"]["runs"].append({"id": evaluate(args, sft_policy, 10_000 + seed, False),
-                                       "block_left": evaluate(args, sft_policy, 10_000 + seed, True), "curve": []})
+        net = sft_velocity(args, seed, checkpoint)
+        if (run := checkpoint.finished(f"sft/seed{seed}")) is None:
+            sft_policy = make_policy(args, net, "flow_sde", seed)
+            run = {"id": evaluate(args, sft_policy, 10_000 + seed, False),
+                   "block_left": evaluate(args, sft_policy, 10_000 + seed, True), "curve": []}
+            checkpoint.finish(f"sft/seed{seed}", run)
+        results["sft"]["runs"].append(run)
         for name in args.methods:
-            policy, curve = train(args, name, METHODS[name], net, seed, logger)
-            results[name]["runs"].append({"id": evaluate(args, policy, 10_000 + seed, False),
-                                          "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve})
+            if (run := checkpoint.finished(f"{name}/seed{seed}")) is None:
+                policy, curve = train(args, name, METHODS[name], net, seed, logger, checkpoint)
+                run = {"id": evaluate(args, policy, 10_000 + seed, False),
+                       "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve}
+                checkpoint.finish(f"{name}/seed{seed}", run)
+            results[name]["runs"].append(run)
     results["sft"]["setting"] = {"loss": "flow-matching BC only", "kernel": "flow_sde"}
     for result in results.values():
         result["summary"] = summarize(result["runs"])
     plot(args, results)
     metrics = {
-        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()
+                   if k not in CHECKPOINT_ARGUMENTS},
         "seconds": time.perf_counter() - started,
         "methods": {name: {"setting": r["setting"], **r["summary"]} for name, r in results.items()},
     }

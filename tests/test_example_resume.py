@@ -1,0 +1,63 @@
+"""Every example resumes exactly: killed after a checkpoint and resumed, it writes the same metrics.json.
+
+A run is interrupted with ``--stop-after-checkpoints k`` (the process exits with ``os._exit``
+right after its k-th checkpoint, as a kill would), resumed with ``--resume`` in the same
+``--out``, and compared with an uninterrupted run of the same configuration. Wall-clock
+times and the output folder are the only entries allowed to differ.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+KILLED_EXIT_CODE = 17  # ExperimentCheckpoint's simulated kill
+
+QUICK_CONFIGS = {
+    "five_peaks.py": ["--steps", "12", "--eval-every", "4", "--checkpoint-every", "5"],
+    "five_modes_flow.py": ["--updates", "6", "--pretrain-updates", "20", "--eval-samples", "200",
+                           "--eval-every", "3", "--checkpoint-every", "2"],
+    "tree_toy.py": ["--iterations", "6", "--pretrain-updates", "10", "--eval-every", "2", "--eval-samples", "100",
+                    "--checkpoint-every", "2"],
+    "wall_detour.py": ["--quick", "--iterations", "4", "--checkpoint-every", "2"],
+}
+# Checkpoints to let through before the kill: inside a later run, so that finished runs,
+# cached pre-training and an interrupted run are all restored.
+STOP_AFTER = {"five_peaks.py": 3, "five_modes_flow.py": 4, "tree_toy.py": 4, "wall_detour.py": 3}
+
+
+def _without_run_specifics(value, key=None):
+    """Drops wall-clock times and the output folder: they differ between any two runs."""
+    if isinstance(value, dict):
+        return {k: _without_run_specifics(v, k) for k, v in value.items()
+                if k not in ("seconds", "out") and not k.endswith("_seconds")}
+    if isinstance(value, list):
+        return [_without_run_specifics(v) for v in value]
+    return value
+
+
+def _run(script: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, str(ROOT / "examples" / script), "--out", str(out), *QUICK_CONFIGS[script], *extra]
+    return subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+
+
+@pytest.mark.parametrize("script", sorted(QUICK_CONFIGS))
+def test_killed_and_resumed_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path, script):
+    uninterrupted = _run(script, tmp_path / "uninterrupted")
+    assert uninterrupted.returncode == 0, uninterrupted.stderr[-3000:]
+    killed = _run(script, tmp_path / "resumed", "--stop-after-checkpoints", str(STOP_AFTER[script]))
+    assert killed.returncode == KILLED_EXIT_CODE, killed.stderr[-3000:]
+    assert not (tmp_path / "resumed" / "metrics.json").exists()
+    assert (tmp_path / "resumed" / "checkpoint.pt").is_file()
+    resumed = _run(script, tmp_path / "resumed", "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    expected = json.loads((tmp_path / "uninterrupted" / "metrics.json").read_text())
+    actual = json.loads((tmp_path / "resumed" / "metrics.json").read_text())
+    assert _without_run_specifics(actual) == _without_run_specifics(expected)
+    # The logger's position is restored too: the CSV curves hold every row exactly once.
+    logs = {run: {path.relative_to(tmp_path / run).as_posix(): path.read_text()
+                  for path in (tmp_path / run).glob("**/scalars/**/*.csv")} for run in ("uninterrupted", "resumed")}
+    assert logs["resumed"] == logs["uninterrupted"]
