@@ -100,16 +100,16 @@ def make_sampler(net: MLPVelocity, kernel: str, args, reduction: str):
 def make_loss(setting: dict, sampler: FlowSampler, args):
     reduction = setting.get("score_reduction", "sum")
     reference = copy.deepcopy(sampler)
-    ref_kl_coef = setting.get("ref_kl_coef") or None
+    kl_to_ref_coeff = setting.get("kl_to_ref_coeff") or None
     if setting["loss"] == "reward_max":
         return FlowGRPOLoss(sampler, clip_epsilon=0.2, score_reduction=reduction,
-                            reference_actor=reference if ref_kl_coef else None, ref_kl_coef=ref_kl_coef)
+                            reference_actor=reference if kl_to_ref_coeff else None, kl_to_ref_coeff=kl_to_ref_coeff)
     target = setting.get("target", "paper")
-    use_reference = ref_kl_coef is not None or target == "anchored"
+    use_reference = kl_to_ref_coeff is not None or target == "anchored"
     return TrajectoryMatchingLoss(
         sampler, beta=setting.get("beta", args.beta), score_reduction=reduction, target=target,
         standardize_rewards=setting.get("standardize", True),
-        reference_actor=reference if use_reference else None, ref_kl_coef=ref_kl_coef,
+        reference_actor=reference if use_reference else None, kl_to_ref_coeff=kl_to_ref_coeff,
     )
 
 
@@ -225,9 +225,9 @@ def sweep_settings() -> list[dict]:
     settings = [{"loss": "reward_max", "kernel": kernel} for kernel in ("flow_sde", "flow_noise")]
     grid = itertools.product(("paper", "anchored"), (0.3, 1.0, 3.0), ("flow_sde", "flow_noise"),
                              ("sum", "mean"), (0.0, 1.0), (8, 32))
-    for target, beta, kernel, reduction, ref_kl_coef, group_size in grid:
+    for target, beta, kernel, reduction, kl_to_ref_coeff, group_size in grid:
         settings.append({"loss": "tmpo", "target": target, "beta": beta, "kernel": kernel,
-                         "score_reduction": reduction, "ref_kl_coef": ref_kl_coef, "group_size": group_size})
+                         "score_reduction": reduction, "kl_to_ref_coeff": kl_to_ref_coeff, "group_size": group_size})
     return settings
 
 

@@ -35,7 +35,7 @@ from torchrl_tmpo.objectives.functional import standardized_target_fixed_point  
 from torchrl_tmpo.testing import HistogramPolicy  # noqa: E402
 from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
 
-METHODS = {"tmpo": (TrajectoryMatchingLoss, "loss_tm"), "reward_max": (FlowGRPOLoss, "loss_policy")}
+METHODS = {"tmpo": (TrajectoryMatchingLoss, "loss_tm"), "reward_max": (FlowGRPOLoss, "loss_objective")}
 
 
 def parse_args() -> argparse.Namespace:

@@ -169,7 +169,7 @@ def make_policy(args, net: ChunkVelocity, kernel: str, seed: int) -> ActionChunk
 
 def make_loss(setting: dict, policy: ActionChunkPolicy):
     if setting["loss"] == "reward_max":
-        return FlowGRPOLoss(policy, clip_epsilon=0.2), "loss_policy"
+        return FlowGRPOLoss(policy, clip_epsilon=0.2), "loss_objective"
     target = setting.get("target", "paper")
     reference = copy.deepcopy(policy) if target == "anchored" else None  # the SFT policy, frozen
     loss = TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"],

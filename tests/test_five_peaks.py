@@ -41,7 +41,7 @@ def test_trajectory_matching_keeps_all_five_modes_ordered_by_height(seed):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_reward_maximization_collapses_onto_the_top_mode(seed):
-    mass, _ = _train(FlowGRPOLoss, "loss_policy", steps=300, seed=seed, clip_epsilon=0.2)
+    mass, _ = _train(FlowGRPOLoss, "loss_objective", steps=300, seed=seed, clip_epsilon=0.2)
     assert mass[0] >= 0.8, mass
 
 

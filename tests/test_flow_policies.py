@@ -122,7 +122,7 @@ def test_reference_kl_of_the_loss_matches_the_closed_form(name):
             p.add_(0.2 * torch.randn_like(p))
     td = sampler.sample_groups(num_groups=3, group_size=4, reward_fn=lambda x: x[..., 0],
                                generator=torch.Generator().manual_seed(4))
-    out = TrajectoryMatchingLoss(sampler, reference_actor=reference, ref_kl_coef=1.0)(td)
+    out = TrajectoryMatchingLoss(sampler, reference_actor=reference, kl_to_ref_coeff=1.0)(td)
     transitions = td["transitions"]
     mean, std = sampler.transition_moments(transitions)
     ref_mean, ref_std = reference.transition_moments(transitions)
@@ -133,7 +133,7 @@ def test_reference_kl_of_the_loss_matches_the_closed_form(name):
         expected = torch.distributions.kl_divergence(
             torch.distributions.Normal(mean, std), torch.distributions.Normal(ref_mean, ref_std)
         ).sum(-1).mean()
-    torch.testing.assert_close(out["ref_kl"], expected.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["kl_to_ref"], expected.detach(), rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", KERNELS)

@@ -48,7 +48,7 @@ def _grads(module):
 
 def _loss_value(loss, td):
     out = loss(td)
-    return out["loss_tm"] if "loss_tm" in out.keys() else out["loss_policy"]
+    return out["loss_tm"] if "loss_tm" in out.keys() else out["loss_objective"]
 
 
 def _both_losses(actor, **kwargs):
@@ -110,9 +110,9 @@ def test_flow_grpo_on_constant_groups_gives_exact_zero_loss_and_gradient(dtype):
     td[REWARD] = torch.full((4, 8), 0.7, dtype=dtype)
     loss = FlowGRPOLoss(actor)
     out = loss(td)
-    out["loss_policy"].backward()
+    out["loss_objective"].backward()
     # Zero advantage: -min(r * 0, clip(r) * 0) = 0 for every transition.
-    assert out["loss_policy"].item() == 0.0
+    assert out["loss_objective"].item() == 0.0
     assert out["advantage_abs_mean"].item() == 0.0
     assert all(g.abs().max().item() == 0.0 for g in _grads(actor))
 
@@ -135,7 +135,7 @@ def test_near_constant_group_gets_zero_advantage_while_others_keep_theirs():
     td = _groups(actor, num_groups=2, group_size=4, steps=2)
     rewards = torch.tensor([[0.0, 1.0, 3.0, 2.0], [0.7, 0.7, 0.7 + 5e-7, 0.7]])
     td[REWARD] = rewards
-    FlowGRPOLoss(actor, reward_eps=1e-6)(td)["loss_policy"].backward()
+    FlowGRPOLoss(actor, reward_eps=1e-6)(td)["loss_objective"].backward()
     got = _grads(actor)
     actor.zero_grad()
     # On policy the GRPO gradient is -mean_i A_i mean_l grad log pi (as in test_losses), with
@@ -611,7 +611,7 @@ def _reference_kwargs(actor):
     with torch.no_grad():
         for p in reference.parameters():
             p.add_(0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(1)))
-    return {"reference_actor": reference, "ref_kl_coef": 0.5}
+    return {"reference_actor": reference, "kl_to_ref_coeff": 0.5}
 
 
 @pytest.mark.parametrize("micro_batch", [None, 5], ids=["one-pass", "micro"])
@@ -650,7 +650,7 @@ def test_micro_batch_terms_can_be_differentiated_separately():
     actor.zero_grad()
     out = TrajectoryMatchingLoss(actor, micro_batch=5, **_reference_kwargs(actor))(td)
     out["loss_tm"].backward()
-    out["loss_ref_kl"].backward()
+    out["loss_kl_to_ref"].backward()
     for g, want in zip(_grads(actor), expected):
         torch.testing.assert_close(g, want, atol=1e-6, rtol=1e-5)
 

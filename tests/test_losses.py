@@ -75,7 +75,7 @@ def test_micro_batch_gradient_equals_one_pass(group_size, with_reference, float6
     td = _groups(actor, num_groups=3, group_size=group_size, steps=4)
     kwargs = {}
     if with_reference:
-        kwargs = {"reference_actor": _perturbed_copy(actor), "ref_kl_coef": 0.5}
+        kwargs = {"reference_actor": _perturbed_copy(actor), "kl_to_ref_coeff": 0.5}
     one_pass = TrajectoryMatchingLoss(actor, beta=2.0, **kwargs)
     out = one_pass(td)
     sum(v for k, v in out.items() if k.startswith("loss_")).backward()
@@ -157,42 +157,42 @@ def test_flat_layout_with_unequal_groups_raises():
 
 def test_state_dict_round_trip():
     actor = _actor()
-    loss = TrajectoryMatchingLoss(actor, beta=0.3, reference_actor=_perturbed_copy(actor), ref_kl_coef=0.1)
+    loss = TrajectoryMatchingLoss(actor, beta=0.3, reference_actor=_perturbed_copy(actor), kl_to_ref_coeff=0.1)
     loss.beta = 2.5  # schedulable buffer, updated in place
     state = loss.state_dict()
-    assert {"beta", "ref_kl_coef"} <= set(state)
+    assert {"beta", "kl_to_ref_coeff"} <= set(state)
     other_actor = _actor(seed=1)
     other = TrajectoryMatchingLoss(other_actor, beta=1.0, reference_actor=copy.deepcopy(other_actor),
-                                   ref_kl_coef=0.5)
+                                   kl_to_ref_coeff=0.5)
     other.load_state_dict(state)
-    assert other.beta.item() == 2.5 and other.ref_kl_coef.item() == pytest.approx(0.1)
+    assert other.beta.item() == 2.5 and other.kl_to_ref_coeff.item() == pytest.approx(0.1)
     td = _groups(actor)
-    for key in ("loss_tm", "loss_ref_kl"):
+    for key in ("loss_tm", "loss_kl_to_ref"):
         torch.testing.assert_close(other(td)[key], loss(td)[key])
 
 
 def test_reference_is_frozen_and_not_a_trainable_parameter():
     actor = _actor()
     reference = _perturbed_copy(actor)
-    loss = TrajectoryMatchingLoss(actor, reference_actor=reference, ref_kl_coef=1.0)
+    loss = TrajectoryMatchingLoss(actor, reference_actor=reference, kl_to_ref_coeff=1.0)
     assert {id(p) for p in loss.parameters()} == {id(p) for p in actor.parameters()}
     assert not any(p.requires_grad for p in reference.parameters())
     with pytest.raises(ValueError, match="shares parameters"):
-        TrajectoryMatchingLoss(actor, reference_actor=actor, ref_kl_coef=1.0)
+        TrajectoryMatchingLoss(actor, reference_actor=actor, kl_to_ref_coeff=1.0)
 
 
 def test_reference_kl_matches_closed_form():
     actor = _actor()
     reference = _perturbed_copy(actor)
     td = _groups(actor)
-    out = TrajectoryMatchingLoss(actor, reference_actor=reference, ref_kl_coef=0.2)(td)
+    out = TrajectoryMatchingLoss(actor, reference_actor=reference, kl_to_ref_coeff=0.2)(td)
     transitions = td["transitions"]
     mean, std = actor.transition_moments(transitions)
     ref_mean, _ = reference.transition_moments(transitions)
     # Equal fixed stds: KL = |mu - mu_ref|^2 / (2 std^2), summed over the event dims.
     expected = ((mean - ref_mean) ** 2 / (2 * std**2)).sum(-1).mean()
-    torch.testing.assert_close(out["ref_kl"], expected.detach())
-    torch.testing.assert_close(out["loss_ref_kl"], 0.2 * expected)
+    torch.testing.assert_close(out["kl_to_ref"], expected.detach())
+    torch.testing.assert_close(out["loss_kl_to_ref"], 0.2 * expected)
 
 
 def test_score_reduction_mean_divides_by_event_dim():
@@ -248,7 +248,7 @@ def test_flow_grpo_ratio_is_one_on_policy_and_gradient_is_policy_gradient():
     out = FlowGRPOLoss(actor, clip_epsilon=0.2)(td)
     assert out["ratio_mean"].item() == pytest.approx(1.0, abs=1e-6)
     assert out["clip_fraction"].item() == 0.0
-    out["loss_policy"].backward()
+    out["loss_objective"].backward()
     got = _grads(actor)
     actor.zero_grad()
     # Plain policy gradient, written independently: -mean_i A_i * mean_l grad log pi(u_il).
@@ -266,7 +266,7 @@ def test_flow_grpo_clips_off_policy_ratios():
     td["transitions", "log_prob"] -= 1.0  # ratio e > 1 + eps everywhere
     out = FlowGRPOLoss(actor, clip_epsilon=0.2)(td)
     assert out["clip_fraction"].item() == 1.0
-    out["loss_policy"].backward()
+    out["loss_objective"].backward()
     # Clipped with positive advantage -> no gradient from those; negative advantage keeps it.
     reward = td["trajectories", "episode_reward"]
     assert (F.group_standardize(reward) < 0).any()
@@ -277,9 +277,9 @@ def test_flow_grpo_shares_reference_kl_with_tmpo():
     actor = _actor()
     reference = _perturbed_copy(actor)
     td = _groups(actor)
-    grpo = FlowGRPOLoss(actor, reference_actor=reference, ref_kl_coef=0.3)(td)
-    tm = TrajectoryMatchingLoss(actor, reference_actor=copy.deepcopy(reference), ref_kl_coef=0.3)(td)
-    torch.testing.assert_close(grpo["loss_ref_kl"], tm["loss_ref_kl"])
+    grpo = FlowGRPOLoss(actor, reference_actor=reference, kl_to_ref_coeff=0.3)(td)
+    tm = TrajectoryMatchingLoss(actor, reference_actor=copy.deepcopy(reference), kl_to_ref_coeff=0.3)(td)
+    torch.testing.assert_close(grpo["loss_kl_to_ref"], tm["loss_kl_to_ref"])
 
 
 def test_flow_grpo_requires_sample_log_prob():

@@ -90,7 +90,7 @@ class TrajectoryGroupLoss(LossModule):
         reference_actor: a frozen copy of the initial policy (optional). It is
             frozen in place (``requires_grad_(False)``) and not returned by
             :meth:`parameters`.
-        ref_kl_coef: coefficient of ``loss_ref_kl`` (None: no KL term).
+        kl_to_ref_coeff: coefficient of ``loss_kl_to_ref`` (None: no KL term).
         reward_eps: informative-group threshold epsilon_R: a group enters the loss
             only if ``max R - min R > reward_eps``.
     """
@@ -125,7 +125,7 @@ class TrajectoryGroupLoss(LossModule):
         *,
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
-        ref_kl_coef: float | None = None,
+        kl_to_ref_coeff: float | None = None,
         reward_eps: float = 1e-6,
     ) -> None:
         super().__init__()
@@ -148,16 +148,16 @@ class TrajectoryGroupLoss(LossModule):
         self.score_reduction = score_reduction
         self._log_prob_kwargs = {"reduction": score_reduction} if takes_reduction else {}
         self._warned_identical_trajectories = False
-        self._set_reference(actor, reference_actor, ref_kl_coef)
+        self._set_reference(actor, reference_actor, kl_to_ref_coeff)
 
     def _set_reference(
-        self, actor: nn.Module, reference_actor: nn.Module | None, ref_kl_coef: float | None
+        self, actor: nn.Module, reference_actor: nn.Module | None, kl_to_ref_coeff: float | None
     ) -> None:
         if reference_actor is None:
-            if ref_kl_coef:
-                raise ValueError("ref_kl_coef was given but reference_actor is None.")
+            if kl_to_ref_coeff:
+                raise ValueError("kl_to_ref_coeff was given but reference_actor is None.")
             self.reference_actor = None
-            self.ref_kl_coef = None
+            self.kl_to_ref_coeff = None
             return
         if reference_actor is actor or {id(p) for p in actor.parameters()} & {
             id(p) for p in reference_actor.parameters()
@@ -167,8 +167,8 @@ class TrajectoryGroupLoss(LossModule):
                 "(copy.deepcopy(actor))."
             )
         self.reference_actor = reference_actor.requires_grad_(False)
-        if ref_kl_coef is None:  # a reference used only by a subclass (e.g. an anchored target)
-            self.ref_kl_coef = None
+        if kl_to_ref_coeff is None:  # a reference used only by a subclass (e.g. an anchored target)
+            self.kl_to_ref_coeff = None
             return
         for module in (actor, reference_actor):
             if not callable(getattr(module, "transition_moments", None)):
@@ -176,7 +176,7 @@ class TrajectoryGroupLoss(LossModule):
                     "The reference KL needs transition_moments(transitions) -> (mean, std) on "
                     f"both actors; {type(module).__name__} has none."
                 )
-        self.register_coeff_buffer("ref_kl_coef", ref_kl_coef)
+        self.register_coeff_buffer("kl_to_ref_coeff", kl_to_ref_coeff)
 
     @property
     def functional(self) -> bool:
@@ -346,9 +346,9 @@ class TrajectoryGroupLoss(LossModule):
         return kl.sum(event_dims) if self.score_reduction == "sum" else kl.mean(event_dims)
 
     def _reference_kl_terms(self, transitions, path_index, path_weight) -> dict[str, torch.Tensor]:
-        """``loss_ref_kl`` and the detached ``ref_kl`` diagnostic (empty without a KL term)."""
-        if self.ref_kl_coef is None:
+        """``loss_kl_to_ref`` and the detached ``kl_to_ref`` diagnostic (empty without a KL term)."""
+        if self.kl_to_ref_coeff is None:
             return {}
         used = used_transitions(path_index, path_weight, transitions.batch_size[-1])
-        ref_kl = masked_mean(self._transition_reference_kl(transitions), used)
-        return {"loss_ref_kl": self.ref_kl_coef * ref_kl, "ref_kl": ref_kl.detach()}
+        kl_to_ref = masked_mean(self._transition_reference_kl(transitions), used)
+        return {"loss_kl_to_ref": self.kl_to_ref_coeff * kl_to_ref, "kl_to_ref": kl_to_ref.detach()}

@@ -48,27 +48,27 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         advantage_eps: standardization epsilon, added to each group's reward std.
         reward_eps: informative-group threshold: groups with ``max R - min R <= reward_eps``
             get advantage 0 (and count as uninformative in ``frac_informative``).
-        score_reduction, reference_actor, ref_kl_coef: as in
+        score_reduction, reference_actor, kl_to_ref_coeff: as in
             :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The recorded
             ``sample_log_prob`` must use the same ``score_reduction``: a batch whose
             recorded reduction code (``sample_log_prob_reduction``) differs is refused.
 
     Returns (from ``forward``):
-        TensorDict with ``loss_policy`` (+ ``loss_ref_kl``) and detached
-        diagnostics ``ratio_mean``, ``clip_fraction``, ``approx_kl``,
-        ``advantage_abs_mean``, ``frac_informative`` (+ ``ref_kl``).
+        TensorDict with ``loss_objective`` (+ ``loss_kl_to_ref``) and detached
+        diagnostics ``ratio_mean``, ``clip_fraction``, ``kl_approx``,
+        ``advantage_abs_mean``, ``frac_informative`` (+ ``kl_to_ref``).
 
     Examples:
         >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = FlowGRPOLoss(actor, clip_epsilon=0.2)
         >>> out = loss(random_groups(actor, num_groups=4, group_size=8, steps=3))
-        >>> out["loss_policy"].backward()
+        >>> out["loss_objective"].backward()
         >>> round(out["ratio_mean"].item(), 5)  # on-policy: the ratio is exactly 1
         1.0
     """
 
-    _schedulable_buffers = frozenset({"clip_epsilon", "ref_kl_coef"})
+    _schedulable_buffers = frozenset({"clip_epsilon", "kl_to_ref_coeff"})
 
     def __init__(
         self,
@@ -79,13 +79,13 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         reward_eps: float = 1e-6,
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
-        ref_kl_coef: float | None = None,
+        kl_to_ref_coeff: float | None = None,
     ) -> None:
         super().__init__(
             actor,
             score_reduction=score_reduction,
             reference_actor=reference_actor,
-            ref_kl_coef=ref_kl_coef,
+            kl_to_ref_coeff=kl_to_ref_coeff,
             reward_eps=reward_eps,
         )
         if not clip_epsilon > 0:
@@ -100,9 +100,9 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
 
     @property
     def out_keys(self) -> list[str]:
-        keys = ["loss_policy", "ratio_mean", "clip_fraction", "approx_kl",
+        keys = ["loss_objective", "ratio_mean", "clip_fraction", "kl_approx",
                 "advantage_abs_mean", "frac_informative"]
-        return keys + (["loss_ref_kl", "ref_kl"] if self.ref_kl_coef is not None else [])
+        return keys + (["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         batch = self._read_groups(tensordict, read_sample_log_prob=True)
@@ -111,7 +111,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         self._check_scores(path_scores(log_prob.detach(), path_index, path_weight), batch.reward)
         advantage = group_advantage(batch.reward, self.advantage_eps, self.reward_eps)
         out = {
-            "loss_policy": group_relative_policy_loss(
+            "loss_objective": group_relative_policy_loss(
                 log_prob, batch.sample_log_prob, advantage, path_index, path_weight, self.clip_epsilon
             )
         }
@@ -124,7 +124,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             # Means over the transitions some path uses, without a host sync.
             out["ratio_mean"] = masked_mean(ratio, used)
             out["clip_fraction"] = masked_mean(((ratio - 1).abs() > self.clip_epsilon).to(dtype), used)
-            out["approx_kl"] = masked_mean((ratio - 1) - log_ratio, used)
+            out["kl_approx"] = masked_mean((ratio - 1) - log_ratio, used)
             out["advantage_abs_mean"] = advantage.abs().mean()
             out["frac_informative"] = informative_groups(batch.reward, self.reward_eps).to(dtype).mean()
         return TensorDict(out, batch_size=[])

@@ -55,8 +55,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         score_reduction: ``"sum"`` (exact density, the paper) or ``"mean"`` over event dims.
             With ``target="anchored"`` the recorded ``sample_log_prob`` must use the same
             reduction (checked when its reduction code is recorded).
-        reference_actor: frozen reference policy for a separate ``loss_ref_kl`` term.
-        ref_kl_coef: its coefficient (mean per-transition Gaussian KL over used transitions).
+        reference_actor: frozen reference policy for a separate ``loss_kl_to_ref`` term.
+        kl_to_ref_coeff: its coefficient (mean per-transition Gaussian KL over used transitions).
         target: ``"paper"`` (default): ``q = softmax(beta R~)``, ``p = softmax(s)``.
             ``"anchored"``: match ``pi_ref * exp(beta R~)`` through importance weights
             against the sampling policy, ``q ∝ exp(beta R~ + s_ref - s_old)`` and
@@ -73,9 +73,9 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             passed ``retain_graph=True``.
 
     Returns (from ``forward``):
-        TensorDict with ``loss_tm`` (+ ``loss_ref_kl``) and detached diagnostics
+        TensorDict with ``loss_tm`` (+ ``loss_kl_to_ref``) and detached diagnostics
         ``kl``, ``frac_informative``, ``target_entropy``, ``policy_entropy``,
-        ``policy_max_prob``, ``score_std`` (+ ``ref_kl``).
+        ``policy_max_prob``, ``score_std`` (+ ``kl_to_ref``).
 
     Examples:
         >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
@@ -91,7 +91,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         ('trajectories', 'reward')
     """
 
-    _schedulable_buffers = frozenset({"beta", "ref_kl_coef"})
+    _schedulable_buffers = frozenset({"beta", "kl_to_ref_coeff"})
 
     def __init__(
         self,
@@ -101,7 +101,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         reward_eps: float = 1e-6,
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
-        ref_kl_coef: float | None = None,
+        kl_to_ref_coeff: float | None = None,
         micro_batch: int | None = None,
         target: str = "paper",
         standardize_rewards: bool = True,
@@ -111,7 +111,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             actor,
             score_reduction=score_reduction,
             reference_actor=reference_actor,
-            ref_kl_coef=ref_kl_coef,
+            kl_to_ref_coeff=kl_to_ref_coeff,
             reward_eps=reward_eps,
         )
         _check_beta(beta)
@@ -120,8 +120,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             raise ValueError(f"target must be one of {_TARGETS}, got {target!r}.")
         if target == "anchored" and reference_actor is None:
             raise ValueError("target='anchored' needs a reference_actor (the policy to anchor to).")
-        if target == "paper" and reference_actor is not None and ref_kl_coef is None:
-            raise ValueError("reference_actor is unused: give ref_kl_coef or target='anchored'.")
+        if target == "paper" and reference_actor is not None and kl_to_ref_coeff is None:
+            raise ValueError("reference_actor is unused: give kl_to_ref_coeff or target='anchored'.")
         if micro_batch is not None:
             # bool is an int subclass: micro_batch=True would silently mean chunks of 1.
             if isinstance(micro_batch, bool) or not isinstance(micro_batch, numbers.Integral):
@@ -148,7 +148,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
     def out_keys(self) -> list[str]:
         keys = ["loss_tm", "kl", "frac_informative", "target_entropy", "policy_entropy",
                 "policy_max_prob", "score_std"]
-        return keys + (["loss_ref_kl", "ref_kl"] if self.ref_kl_coef is not None else [])
+        return keys + (["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         batch = self._read_groups(tensordict, read_sample_log_prob=self.target == "anchored")
@@ -201,11 +201,11 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             loss_value = masked_mean(terms.kl, terms.informative)
             log_prob_coef = transition_credit(credit_from_terms(terms), path_index, path_weight, num_transitions)
             values, kl_coef = [loss_value], None
-            if self.ref_kl_coef is not None:
+            if self.kl_to_ref_coeff is not None:
                 used = used_transitions(path_index, path_weight, num_transitions)
-                ref_kl = masked_mean(self._maybe_chunked(self._transition_reference_kl, transitions), used)
-                kl_coef = self.ref_kl_coef * used.to(ref_kl.dtype) / used.sum().clamp_min(1)
-                values.append(self.ref_kl_coef * ref_kl)
+                kl_to_ref = masked_mean(self._maybe_chunked(self._transition_reference_kl, transitions), used)
+                kl_coef = self.kl_to_ref_coeff * used.to(kl_to_ref.dtype) / used.sum().clamp_min(1)
+                values.append(self.kl_to_ref_coeff * kl_to_ref)
         params = [p for p in self.actor_network.parameters() if p.requires_grad]
 
         def backward_fn(grad_outputs):
@@ -215,8 +215,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
 
         losses = two_pass_loss(values, params, backward_fn)
         out = {"loss_tm": losses[0]}
-        if self.ref_kl_coef is not None:
-            out["loss_ref_kl"], out["ref_kl"] = losses[1], ref_kl
+        if self.kl_to_ref_coeff is not None:
+            out["loss_kl_to_ref"], out["kl_to_ref"] = losses[1], kl_to_ref
         return out, terms, scores
 
     def _maybe_chunked(self, per_transition_fn, transitions: TensorDictBase) -> torch.Tensor:
