@@ -90,7 +90,7 @@ def test_chunk_accounting_masks_and_weights():
 
 def test_bad_input_raises():
     policy = _policy(3)
-    with pytest.raises(ValueError, match="group_size must be >= 2"):
+    with pytest.raises(ValueError, match="group_size must be an integer >= 2"):
         GroupedCollector(SerialEnv(3, lambda: GymEnv("Pendulum-v1")), policy, num_groups=3, group_size=1, max_steps=4)
     with pytest.raises(ValueError, match=r"env batch is \(4,\) but G x K = 3 x 2 needs \(6,\)"):
         GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, num_groups=3, group_size=2, max_steps=4)
@@ -195,10 +195,9 @@ def test_an_env_error_names_the_slot_and_leaves_no_worker(backend):
 
     env = grouped_env(FailingEnv, num_groups=2, group_size=2, backend=backend)
     collector = GroupedCollector(env, _policy(2), num_groups=2, group_size=2, max_steps=6, total_groups=2)
-    # SerialEnv re-raises the slot's own error; ParallelEnv reports the failed worker (one per slot)
-    # and its log carries the slot's message.
-    expected = r"slot [23] raised during a step.*simulator exploded" if backend == "serial" else r"worker [23]"
-    with pytest.raises(Exception, match=expected):
+    # SerialEnv re-raises the slot's own error; for ParallelEnv, whose failed worker (one per slot)
+    # only prints it, the collector adds the slot's reported error to TorchRL's "worker i dead".
+    with pytest.raises(RuntimeError, match=r"slot [23] raised during a step: ValueError\('simulator exploded'\)"):
         next(iter(collector))
     assert not [p for p in multiprocessing.active_children() if p.is_alive()]
 
@@ -219,11 +218,12 @@ def test_works_as_the_collector_class_of_multi_sync_collector():
     collector = MultiSyncCollector(
         [_pendulum_groups, _pendulum_groups], policy,
         collector_class=functools.partial(GroupedCollector, num_groups=2, group_size=2, max_steps=4),
-        frames_per_batch=8, total_frames=16, cat_results=0, use_buffers=True,
+        # Frames are trajectory groups: a batch is 2 workers x 2 groups, 12 groups are 3 batches.
+        frames_per_batch=4, total_frames=12, cat_results=0, use_buffers=True,
     )
     batches = [batch.clone() for batch in collector]
     collector.shutdown()
-    assert len(batches) >= 2 and all(batch.batch_size == (4,) for batch in batches)  # 2 workers x 2 groups
+    assert len(batches) == 3 and all(batch.batch_size == (4,) for batch in batches)  # 2 workers x 2 groups
     for batch in batches:
         first = batch["transitions", "cond", "observation"].reshape(4, 2, -1, 2, 3)[:, :, 0, 0]
         assert torch.equal(first[:, 0], first[:, 1])  # a group never spans workers
@@ -252,13 +252,14 @@ def test_works_with_ray_collector():
         collector = RayCollector(
             [make_env, make_env], policy, collector_class=GroupedCollector,
             collector_kwargs={"num_groups": 2, "group_size": 2, "max_steps": 4},
-            remote_configs={"num_cpus": 1, "memory": 1024**3}, frames_per_batch=4, total_frames=16, sync=False,
+            # sync=False yields one worker's batch (2 groups) at a time: 8 groups are 4 batches.
+            remote_configs={"num_cpus": 1, "memory": 1024**3}, frames_per_batch=2, total_frames=8, sync=False,
         )
         batches = [batch.clone() for batch in collector]
         collector.shutdown()
     finally:
         ray.shutdown()
-    assert len(batches) >= 2 and all(batch.batch_size == (2,) for batch in batches)
+    assert len(batches) == 4 and all(batch.batch_size == (2,) for batch in batches)
     starts = set()
     for batch in batches:
         first = batch["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 3)[:, :, 0, 0]

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import numbers
+import sys
+import time
+import traceback
+import warnings
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -11,30 +18,117 @@ from torchrl.envs import EnvBase
 from torchrl.envs.batched_envs import BatchedEnvBase
 
 from torchrl_tmpo.data.trajectory_groups import independent_groups
+from torchrl_tmpo.envs.shared_reset import pop_error_reports, static_attribute
+from torchrl_tmpo.modules.action_chunk_policy import GENERATOR_STATE_KEY
 
-__all__ = ["GroupedCollector"]
+__all__ = ["GroupedCollector", "GroupedCollectorWorkerError", "GROUPED_STATE_KEY"]
 
 _EPISODE_REWARDS = ("sum", "terminal")
 PARTIAL_STEP_KEY = "_step"  # TorchRL's partial-step mask
 STEP_REWARD_KEY = "reward"  # the compacted per-step rewards inside the recorded steps
 DONE_NAME = "done"  # the last element of the env's done key that is the union of terminated/truncated
 WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
+GROUPED_STATE_KEY = "grouped_collector"  # GroupedCollector.state_dict()'s own entry
+# TorchRL's multi-process worker loop (torchrl/collectors/_runner.py) and its output queue.
+_RUNNER_FUNCTION, _RUNNER_QUEUE = "_main_async_collector_impl", "queue_out"
+# A failing worker stays alive this long after sending its error, so that the parent, which
+# polls the queue and checks its workers in turn, reads the error before it sees a dead worker.
+_FAILURE_GRACE_S = 0.5
 
 
 def _group_seed_source(env: EnvBase) -> tuple[str, NestedKey | None] | None:
     """How the env under any transforms shares resets.
 
     ``("list_of_kwargs", None)`` for a SerialEnv/ParallelEnv, ``("group_seed", key)`` for an env
-    with a ``group_seed_key``, None when it cannot.
+    with a ``group_seed_key``, None when it cannot. Attributes are read statically: TorchRL's
+    ``TransformedEnv`` and batched envs forward unknown attributes (an unstarted ``SerialEnv``
+    recurses).
     """
-    while True:
+    while env is not None:
         if isinstance(env, BatchedEnvBase):
             return "list_of_kwargs", None
-        if getattr(env, "group_seed_key", None) is not None:
-            return "group_seed", env.group_seed_key
-        if not hasattr(env, "base_env"):
-            return None
-        env = env.base_env
+        key = static_attribute(env, "group_seed_key")
+        if key is not None:
+            return "group_seed", key
+        env = static_attribute(env, "base_env")
+    return None
+
+
+_PLAIN_LEAVES = (torch.Tensor, bool, int, float, str, bytes, type(None))
+_DROPPED = object()  # marks a non-plain entry that _plain_state leaves out
+
+
+def _plain_state(value: Any, key: str) -> Any:
+    """``value`` as tensors and plain containers (what ``torch.load(weights_only=True)`` reads).
+
+    TensorDicts become dicts; any other object (an env's non-tensor state) is left out with
+    a warning naming its key: every batch starts from seeded resets, so none is needed.
+    """
+    if isinstance(value, TensorDictBase):
+        value = value.to_dict()
+    if isinstance(value, torch.Size):
+        return tuple(value)
+    if isinstance(value, dict):
+        items = ((name, _plain_state(item, f"{key}[{name!r}]")) for name, item in value.items())
+        plain = (OrderedDict if isinstance(value, OrderedDict) else dict)(
+            (name, item) for name, item in items if item is not _DROPPED)
+        if hasattr(value, "_metadata"):  # nn.Module.state_dict's version info, read by load_state_dict
+            plain._metadata = value._metadata
+        return plain
+    if isinstance(value, (list, tuple)):
+        items = [_plain_state(item, f"{key}[{index}]") for index, item in enumerate(value)]
+        kept = [item for item in items if item is not _DROPPED]
+        return tuple(kept) if isinstance(value, tuple) else kept
+    if isinstance(value, _PLAIN_LEAVES):
+        return value
+    warnings.warn(
+        f"GroupedCollector.state_dict leaves out {key} ({type(value).__name__}): only tensors and plain Python "
+        "data are saved (torch.load(..., weights_only=True)).",
+        stacklevel=3,
+    )
+    return _DROPPED
+
+
+def _check_positive_int(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
+
+
+class GroupedCollectorWorkerError(RuntimeError):
+    """A GroupedCollector failed inside a TorchRL multi-process worker (raised in the parent).
+
+    Its message holds the worker's error and traceback.
+    """
+
+
+def _raise_worker_error(message: str) -> None:
+    raise GroupedCollectorWorkerError(message)
+
+
+class _WorkerFailure:
+    """Unpickles as a raised :class:`GroupedCollectorWorkerError`.
+
+    TorchRL's parent process reads its workers' batches with ``queue_out.get()`` and lets
+    any exception other than a timeout through: a failure put into that queue surfaces as
+    the parent's exception, with the worker's message.
+    """
+
+    def __init__(self, message: str) -> None:
+        self.message = message
+
+    def __reduce__(self):
+        return _raise_worker_error, (self.message,)
+
+
+def _runner_queue() -> Any | None:
+    """The output queue of the TorchRL worker loop running this collector, or None."""
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_code.co_name == _RUNNER_FUNCTION:
+            queue = frame.f_locals.get(_RUNNER_QUEUE)
+            return queue if hasattr(queue, "put") else None
+        frame = frame.f_back
+    return None
 
 
 class GroupedCollector(Collector):
@@ -42,9 +136,10 @@ class GroupedCollector(Collector):
 
     The env has batch ``[G * K]`` (slot ``g * K + k``). Every iteration, the K slots of
     group g are reset with the same seed: through ``list_of_kwargs`` on a ``SerialEnv`` /
-    ``ParallelEnv``, or through the reset entry named by the env's ``group_seed_key``
-    (natively batched envs such as :class:`~torchrl_tmpo.envs.WallDetourEnv` and the adapters
-    of :mod:`torchrl_tmpo.envs`, which may clone a simulator state instead of re-seeding). The policy (an
+    ``ParallelEnv`` (possibly inside a ``TransformedEnv``), or through the reset entry named by
+    the env's ``group_seed_key`` (natively batched envs such as
+    :class:`~torchrl_tmpo.envs.WallDetourEnv` and the adapters of :mod:`torchrl_tmpo.envs`,
+    which may clone a simulator state instead of re-seeding). The policy (an
     :class:`~torchrl_tmpo.modules.ActionChunkPolicy`) is queried, the first ``H'`` actions
     of its chunk are executed one env step at a time (fewer when the episode ends inside the
     chunk or the step budget ``max_steps`` runs out), then it re-observes. A finished slot
@@ -57,14 +152,51 @@ class GroupedCollector(Collector):
     ``("trajectories", "num_queries" | "env_steps" | "ended_inside_chunk")`` ``[G, K]`` and the
     per-query data ``("queries", "valid" | "executed")`` ``[G, K, T]``.
 
+    **Frames are trajectory groups.** A batch's env steps vary (episodes end early, finished
+    slots wait), so an env-step budget cannot fit the group structure; and TorchRL counts a
+    batch's frames as its ``numel``, which is G here. So the run is bounded by
+    ``total_groups``, and this collector refuses ``total_frames`` (naming ``total_groups``)
+    and any ``frames_per_batch`` other than ``num_groups``. Under TorchRL's multi-process
+    runners, which count frames the same way, one frame is one group: each worker must be
+    handed ``frames_per_batch == num_groups`` (``MultiSyncCollector`` and
+    ``RayCollector(sync=True)``: ``frames_per_batch = num_groups * num_workers``;
+    ``MultiaSyncCollector`` and ``RayCollector(sync=False)``: ``frames_per_batch =
+    num_groups``), and their ``total_frames`` counts groups: ``MultiSyncCollector`` with W
+    workers yields exactly ``total_frames / (num_groups * W)`` batches.
+    ``collector.frames`` / the ``"frames"`` of :meth:`state_dict` count groups too.
+
+    **Failures.** An env error names its slot when the env is built with
+    :func:`~torchrl_tmpo.envs.grouped_env` (:class:`~torchrl_tmpo.envs.shared_reset.SlotEnvFactory`).
+    With ``backend="parallel"`` the slot's error and traceback, which TorchRL's
+    ``ParallelEnv`` only prints in the dead worker, are added to the error raised here (other
+    ``ParallelEnv`` factories are not instrumented: their error says ``worker i dead``). An
+    env error closes the env and the collector, leaving no worker process behind. Inside a
+    ``MultiSyncCollector`` / ``MultiaSyncCollector`` worker, any error of a rollout is sent to
+    the parent, which raises a :class:`GroupedCollectorWorkerError` naming the worker, with
+    the error and its traceback (instead of ``At least one process failed``); call the
+    runner's ``shutdown()`` afterwards as after any error.
+
+    **Checkpoints.** :meth:`state_dict` adds, under ``GROUPED_STATE_KEY``, the iteration
+    counter (which picks the next reset seeds and ``traj_ids``), the base seed, and the noise
+    generator state of the ActionChunkPolicy when it has one, to TorchRL's state (policy
+    weights, frame and iteration counters). It holds tensors and plain Python data only:
+    ``torch.load(path, weights_only=True)`` reads it. A fresh collector (fresh env, policy
+    with the same architecture) that loads it continues bitwise like the uninterrupted run.
+    A policy with ``generator=None`` draws its noise from torch's global RNG, which is not
+    saved here: the caller saves ``torch.get_rng_state()`` and restores it with
+    ``torch.set_rng_state`` (as the examples' checkpoints do). Env state other than a
+    transform's or a batched env's (what TorchRL saves) is not saved: every batch starts from
+    seeded resets.
+
     Args:
         create_env_fn: a ``SerialEnv`` / ``ParallelEnv`` of ``G * K`` envs, or an env with a
-            ``group_seed_key`` and batch ``[G * K]`` (possibly transformed), or a factory of one.
+            ``group_seed_key`` and batch ``[G * K]`` (either possibly inside a ``TransformedEnv``),
+            or a factory of one.
         policy: an ActionChunkPolicy.
 
     Keyword Args:
-        num_groups, group_size: G and K (K >= 2).
-        max_steps: L, the env-step budget of a trajectory.
+        num_groups, group_size: G (>= 1) and K (>= 2).
+        max_steps: L (>= 1), the env-step budget of a trajectory.
         episode_reward: ``"sum"`` of step rewards, ``"terminal"`` (last executed step), or a
             callable ``(rewards [N, L], mask [N, L]) -> [N]``, or, when ``record_keys`` are set,
             ``(rewards, mask, steps) -> [N]`` where ``steps`` is the TensorDict ``[N, L]`` of the
@@ -74,11 +206,14 @@ class GroupedCollector(Collector):
             ``("steps", key)`` ``[G, K, L]`` (with ``("steps", "valid")``) and their value at
             the last executed step to ``("trajectories", key)`` ``[G, K, ...]`` (e.g.
             ``"success"``, a route label for evaluation, positions for plots).
-        total_groups: groups to collect in all (-1: endless); each iteration yields G.
+        total_groups: groups to collect in all, a multiple of ``num_groups`` (-1: endless); each
+            iteration yields G, so ``len(collector) == total_groups // num_groups``.
         seed: base seed of the shared resets: group g of iteration i uses ``seed + i * G + g``,
             plus ``worker_idx * WORKER_SEED_STRIDE`` when a multi-process runner (TorchRL's
             ``MultiSyncCollector`` or ``RayCollector``) passes its ``worker_idx``, so that
             workers never collect the same groups. ``set_seed`` changes it.
+        frames_per_batch: only for TorchRL's runners, which pass it: must equal ``num_groups``.
+        total_frames: only ``-1`` (what TorchRL's runners pass); bound the run with ``total_groups``.
         **kwargs: passed to TorchRL's ``Collector``.
 
     Examples:
@@ -88,16 +223,20 @@ class GroupedCollector(Collector):
         ...                       num_steps=2)
         >>> policy = ActionChunkPolicy(sampler, execute_horizon=2)
         >>> collector = GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, num_groups=2,
-        ...                              group_size=2, max_steps=5, total_groups=2)
+        ...                              group_size=2, max_steps=5, total_groups=4)
+        >>> len(collector)
+        2
         >>> td = next(iter(collector))
         >>> td["trajectories", "env_steps"].tolist(), td["trajectories", "num_queries"].tolist()
         ([[5, 5], [5, 5]], [[3, 3], [3, 3]])
+        >>> collector.state_dict()[GROUPED_STATE_KEY]["iteration"], collector.frames
+        (1, 2)
         >>> collector.shutdown()
     """
 
     def __init__(
         self,
-        create_env_fn: EnvBase,
+        create_env_fn: EnvBase | Callable[..., EnvBase],
         policy,
         *,
         num_groups: int,
@@ -107,15 +246,37 @@ class GroupedCollector(Collector):
         total_groups: int = -1,
         seed: int = 0,
         record_keys: Sequence[NestedKey] = (),
+        frames_per_batch: int | None = None,
+        total_frames: int | None = None,
         **kwargs,
     ) -> None:
-        if group_size < 2:
-            raise ValueError(f"group_size must be >= 2 (a group compares K trajectories), got {group_size}.")
+        _check_positive_int("num_groups", num_groups)
+        _check_positive_int("max_steps", max_steps)
+        if isinstance(group_size, bool) or not isinstance(group_size, numbers.Integral) or group_size < 2:
+            raise ValueError(f"group_size must be an integer >= 2 (a group compares K trajectories), got {group_size!r}.")
+        if isinstance(total_groups, bool) or not isinstance(total_groups, numbers.Integral) or not (
+            total_groups == -1 or (total_groups >= 1 and total_groups % num_groups == 0)
+        ):
+            raise ValueError(
+                f"total_groups must be -1 (endless) or a positive multiple of num_groups={num_groups} (each batch "
+                f"holds num_groups groups), got {total_groups!r}."
+            )
+        if total_frames is not None and total_frames != -1:
+            raise ValueError(
+                f"GroupedCollector counts trajectory groups, not env steps (a batch's env steps vary): pass "
+                f"total_groups (a multiple of num_groups={num_groups}) instead of total_frames={total_frames!r}."
+            )
+        if frames_per_batch is not None and frames_per_batch != num_groups:
+            raise ValueError(
+                f"GroupedCollector's batches hold num_groups={num_groups} trajectory groups, and TorchRL counts a "
+                f"batch's frames as its numel: frames_per_batch must be {num_groups} for each collector, got "
+                f"{frames_per_batch!r} (MultiSyncCollector: frames_per_batch = num_groups x num_workers; "
+                "MultiaSyncCollector: frames_per_batch = num_groups; total_frames then counts groups). "
+                "Bound a single collector's run with total_groups."
+            )
         if not isinstance(create_env_fn, EnvBase):  # a factory, e.g. from MultiSyncCollector's workers
             create_env_fn = create_env_fn(**(kwargs.pop("create_env_kwargs", None) or {}))
-        # Set by MultiCollector for every collector_class; the grouped batch size is fixed by G x K.
-        for name in ("frames_per_batch", "total_frames", "use_buffers"):
-            kwargs.pop(name, None)
+        kwargs.pop("use_buffers", None)  # set by MultiCollector; this collector builds its own batches
         if not callable(episode_reward) and episode_reward not in _EPISODE_REWARDS:
             raise ValueError(f"episode_reward must be one of {_EPISODE_REWARDS} or a callable, got {episode_reward!r}.")
         source = _group_seed_source(create_env_fn)
@@ -133,12 +294,16 @@ class GroupedCollector(Collector):
                 f"needs ({slots},)."
             )
         kwargs.setdefault("auto_register_policy_transforms", False)  # the chunk policy needs no env transform
-        total_frames = total_groups * group_size if total_groups > 0 else -1  # frames count env slots
-        super().__init__(create_env_fn, policy, frames_per_batch=slots, total_frames=total_frames,
-                         use_buffers=False, **kwargs)
+        # TorchRL's own frame settings are placeholders (this class overrides rollout); the
+        # group counts are set below.
+        super().__init__(create_env_fn, policy, frames_per_batch=slots, total_frames=-1, use_buffers=False,
+                         **kwargs)
+        self.total_frames = total_groups if total_groups > 0 else float("inf")  # counted in groups
+        self.requested_frames_per_batch = num_groups  # len(collector), TorchRL's progress stats
         self.num_groups, self.group_size, self.max_steps = num_groups, group_size, max_steps
         self.episode_reward = episode_reward
-        self.seed = seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
+        self._base_seed = int(seed)
+        self.seed = self._base_seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
         self.record_keys = list(record_keys)
         # MultiCollector workers may get the policy through policy_factory: use the built one.
         self.chunk_policy = policy if policy is not None else self.policy
@@ -156,23 +321,69 @@ class GroupedCollector(Collector):
         dones = [key for key in self.env.done_keys if (key if isinstance(key, str) else key[-1]) == DONE_NAME]
         self._done_key = dones[0] if dones else self.env.done_keys[0]
 
+    @property
+    def frames(self) -> int:
+        """Trajectory groups yielded so far (TorchRL's frame counter; see the class docstring)."""
+        return int(self._frames)
+
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
         """Sets the base seed of the shared resets (and the env's); returns the next free seed."""
-        self.seed = seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
+        self._base_seed = int(seed)
+        self.seed = self._base_seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
         super().set_seed(seed, static_seed=static_seed)
         return seed + WORKER_SEED_STRIDE
 
-    def _increment_frames(self, numel: int) -> None:
-        # A batch has G rows (groups); count its G x K trajectories.
-        super()._increment_frames(numel * self.group_size)
+    def state_dict(self) -> dict:
+        """TorchRL's collector state plus ``GROUPED_STATE_KEY``: iteration, base seed, noise generator.
+
+        ``state[GROUPED_STATE_KEY]`` is ``{"iteration": int, "base_seed": int}`` plus
+        ``"policy_generator_state"`` (a uint8 tensor) when the ActionChunkPolicy has a
+        generator. Tensors and plain Python data only (``torch.load(..., weights_only=True)``).
+        Torch's global RNG, the noise source of a policy without a generator, is not included.
+        """
+        state = _plain_state(super().state_dict(), "state_dict()")
+        grouped = {"iteration": int(self._iteration), "base_seed": int(self._base_seed)}
+        generator_state = self._generator_state_dict()
+        if generator_state:
+            grouped["policy_generator_state"] = next(iter(generator_state.values()))
+        state[GROUPED_STATE_KEY] = grouped
+        return state
+
+    def load_state_dict(self, state_dict: dict, **kwargs) -> None:
+        """Loads :meth:`state_dict` (TorchRL's part first); the next batch continues the saved run."""
+        if GROUPED_STATE_KEY not in state_dict:
+            raise KeyError(
+                f"the state has no {GROUPED_STATE_KEY!r} entry (the iteration and seed of a GroupedCollector); "
+                f"it has {sorted(map(str, state_dict))}."
+            )
+        grouped = state_dict[GROUPED_STATE_KEY]
+        torchrl_state = {key: value for key, value in state_dict.items() if key != GROUPED_STATE_KEY}
+        super().load_state_dict(torchrl_state, **kwargs)
+        # Multi-process runners ship worker states as TensorDicts: numbers come back as tensors.
+        self._iteration = int(grouped["iteration"])
+        self._base_seed = int(grouped["base_seed"])
+        self.seed = self._base_seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
+        generator_state = grouped.get("policy_generator_state")
+        load_generator = getattr(self.chunk_policy, "load_generator_state_dict", None)
+        if load_generator is not None:
+            load_generator({} if generator_state is None else {GENERATOR_STATE_KEY: generator_state})
+        elif generator_state is not None:
+            raise ValueError(
+                f"the state holds 'policy_generator_state' but the policy {type(self.chunk_policy).__name__} "
+                "has no load_generator_state_dict."
+            )
+
+    def _generator_state_dict(self) -> dict:
+        state = getattr(self.chunk_policy, "generator_state_dict", None)
+        return state() if state is not None else {}
 
     def _shared_reset(self) -> TensorDictBase:
         seeds = [self.seed + self._iteration * self.num_groups + g for g in range(self.num_groups)]
         slot_seeds = [seed for seed in seeds for _ in range(self.group_size)]
         if self._reset_mode == "group_seed":
             request = TensorDict({self._group_seed_key: torch.tensor(slot_seeds)}, batch_size=self.env.batch_size)
-            return self.env.reset(request)
-        return self.env.reset(list_of_kwargs=[{"seed": seed} for seed in slot_seeds])
+            return self._env_call(self.env.reset, request)
+        return self._env_call(self.env.reset, list_of_kwargs=[{"seed": seed} for seed in slot_seeds])
 
     def _episode_reward(self, rewards: torch.Tensor, mask: torch.Tensor, steps: TensorDictBase) -> torch.Tensor:
         if callable(self.episode_reward):
@@ -186,6 +397,57 @@ class GroupedCollector(Collector):
 
     @torch.no_grad()
     def rollout(self) -> TensorDictBase:
+        """One batch of G groups (see the class docstring); errors are reported as described there."""
+        try:
+            return self._collect_groups()
+        except Exception as error:
+            # Inside a TorchRL worker process the parent only sees the worker die: send it the error.
+            self._send_error_to_runner(error)
+            raise
+
+    def _env_call(self, method: Callable[..., TensorDictBase], *args, **kwargs) -> TensorDictBase:
+        """``method(*args, **kwargs)``; on an env error, close everything and name the slot's error."""
+        try:
+            return method(*args, **kwargs)
+        except Exception as error:
+            # A ParallelEnv worker's own error only reached its stderr; SlotEnvFactory reported it.
+            reports = pop_error_reports(self.env)
+            # Leave no worker process behind (a ParallelEnv's other workers are alive); closing
+            # complains about the failed worker: the env's error is the one to report.
+            try:
+                self.env.close(raise_if_closed=False)
+            except Exception:
+                pass
+            self.shutdown(raise_on_error=False)
+            if not reports:
+                raise
+            raise RuntimeError(
+                "\n\n".join(reports) + f"\n\n(TorchRL's {type(error).__name__}: {error})"
+            ) from error
+
+    def _send_error_to_runner(self, error: Exception) -> None:
+        """Puts the error into the output queue of the TorchRL worker loop running this collector.
+
+        The parent raises it on reading (see ``_WorkerFailure``); without a worker loop
+        (a single process, Ray) this does nothing.
+        """
+        queue = _runner_queue() if self.worker_idx is not None else None
+        if queue is None:
+            return
+        message = (
+            f"GroupedCollector worker {self.worker_idx} failed during a rollout: {type(error).__name__}: {error}"
+            f"\n\nTraceback in the worker process:\n{''.join(traceback.format_exception(error))}"
+        )
+        try:
+            queue.put(_WorkerFailure(message), timeout=1.0)
+            # Flush now: the process ends right after this error.
+            queue.close()
+            queue.join_thread()
+        except Exception:  # a full or broken queue: the parent still sees the worker die
+            return
+        time.sleep(_FAILURE_GRACE_S)
+
+    def _collect_groups(self) -> TensorDictBase:
         policy = self.chunk_policy
         slots, horizon = self.num_groups * self.group_size, policy.execute_horizon
         td = self._shared_reset()
@@ -210,17 +472,7 @@ class GroupedCollector(Collector):
                     break
                 td.set(self.env.action_key, chunk[:, j])
                 td.set(PARTIAL_STEP_KEY, step_mask)
-                try:
-                    out = self.env.step(td)
-                except Exception:
-                    # Leave no worker process behind (a ParallelEnv's other workers are alive);
-                    # closing complains about the failed worker: the step's error is the one to report.
-                    try:
-                        self.env.close(raise_if_closed=False)
-                    except Exception:
-                        pass
-                    self.shutdown(raise_on_error=False)
-                    raise
+                out = self._env_call(self.env.step, td)
                 next_td = out.get("next")
                 done = next_td.get(self._done_key).reshape(slots)
                 rewards.append(next_td.get(self.env.reward_key).reshape(slots))
@@ -284,6 +536,9 @@ class GroupedCollector(Collector):
         num_queries = valid.sum(-1)
         steps_per_query = transitions.batch_size[-1]
         weight = (valid.float() / num_queries.clamp_min(1).unsqueeze(-1)).unsqueeze(-1).expand(*valid.shape, steps_per_query)
+        # Own memory: with T = 1 query the reshape below stays an expanded view, which the
+        # multi-process runners' in-place batch writes (update_) refuse to write into.
+        weight = weight.contiguous()
         valid_steps = steps.get("valid")
         episode_reward = self._episode_reward(steps.get(STEP_REWARD_KEY), valid_steps, steps.select(*self.record_keys))
         episode_reward = episode_reward.reshape(groups, size)

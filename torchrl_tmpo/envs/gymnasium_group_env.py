@@ -90,6 +90,8 @@ class GymnasiumGroupEnv(EnvBase):
     not stepped and report their current observation, reward 0, and their current done and
     success flags. An error raised by a slot's env is re-raised as a ``RuntimeError`` naming
     the slot (``"the env of slot 3 raised during a step: ..."``), chained to the original.
+    After :meth:`close` (TorchRL closes the env when a collector finishes) a reset or step
+    raises a ``RuntimeError`` saying the env is closed.
 
     Args:
         make_env: builds one gymnasium env (picklable to be used in TorchRL's multi-process
@@ -239,8 +241,17 @@ class GymnasiumGroupEnv(EnvBase):
             raise RuntimeError(f"the env of slot {slot} raised during a reset: {error!r}") from error
         self._write_observation(slot, observation)
 
+    def _check_open(self, action: str) -> None:
+        # close() drops the gymnasium envs (TorchRL closes an env when a collector finishes).
+        if not self.envs:
+            raise RuntimeError(
+                f"cannot {action} {type(self).__name__}(num_envs={self.batch_size[0]}): it is closed (its gymnasium "
+                "envs were closed, e.g. by a collector that reached its total or was shut down); build a new one."
+            )
+
     # ----------------------------------------------------------------------------- EnvBase
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self._check_open("reset")
         slots = self._slot_mask(tensordict, RESET_MASK_KEY)
         seeds = self._reset_seeds(tensordict)
         for slot in slots:  # reported back as the state entry (-1: reset without a seed)
@@ -270,6 +281,7 @@ class GymnasiumGroupEnv(EnvBase):
         return out.set(self.group_seed_key, torch.from_numpy(self._group_seeds.copy()).to(out.device))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_open("step")
         action = tensordict.get(ACTION_KEY, None)
         expected = (self.batch_size[0], *self._action_shape)
         if action is None or tuple(action.shape) != expected:

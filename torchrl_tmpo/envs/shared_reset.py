@@ -16,9 +16,18 @@ The table in ``docs/architecture.md`` lists them side by side.
 
 from __future__ import annotations
 
+import contextlib
+import inspect
+import os
+import tempfile
+import traceback
+import uuid
+import weakref
 from collections.abc import Callable
+from typing import Any
 
 from torchrl.envs import EnvBase, GymEnv, ParallelEnv, SerialEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
 
 try:  # gymnasium-robotics registers its envs on import (module top level, so workers see them too)
     import gymnasium
@@ -29,27 +38,139 @@ try:  # gymnasium-robotics registers its envs on import (module top level, so wo
 except ImportError:  # the robotics extra is optional
     HAS_GYMNASIUM_ROBOTICS = False
 
-__all__ = ["SlotEnvFactory", "grouped_env", "pointmaze_env", "HAS_GYMNASIUM_ROBOTICS"]
+__all__ = ["SlotEnvFactory", "grouped_env", "pointmaze_env", "pop_error_reports", "static_attribute",
+           "HAS_GYMNASIUM_ROBOTICS"]
+
+
+def _remove_report(path: str, owner_pid: int) -> None:
+    # Only the process that made the factory owns the file (a forked copy must not delete it).
+    if os.getpid() == owner_pid:
+        with contextlib.suppress(OSError):
+            os.remove(path)
 
 
 class SlotEnvFactory:
-    """Builds the env of one slot and makes its step errors name the slot (picklable)."""
+    """Builds the env of one slot and makes its step and reset errors name the slot (picklable).
 
-    def __init__(self, make_env: Callable[[], EnvBase], slot: int) -> None:
+    Inside a worker process (one of a ``ParallelEnv``'s), TorchRL's parent only learns that
+    the worker died (``"Cannot proceed, worker 2 dead."``): before the error leaves the
+    worker, its text and traceback are also written to :attr:`report_path`, which
+    :meth:`pop_error_report` reads back in the parent (the
+    :class:`~torchrl_tmpo.collectors.GroupedCollector` adds it to the error it raises).
+    Nothing is written in the process that built the factory (a ``SerialEnv`` raises the
+    slot's error directly); a report nobody read is deleted with the factory.
+
+    Args:
+        make_env: builds the slot's env (called with the batched env's ``create_env_kwargs``).
+        slot: the slot's index, named in the errors.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> factory = SlotEnvFactory(lambda: GymEnv("Pendulum-v1"), slot=3)
+        >>> env = factory()
+        >>> try:
+        ...     env.step(TensorDict())  # no action
+        ... except RuntimeError as error:
+        ...     print(str(error)[:58])
+        the env of slot 3 raised during a step: KeyError('key "act
+        >>> factory.pop_error_report() is None  # same process: no report
+        True
+    """
+
+    def __init__(self, make_env: Callable[..., EnvBase], slot: int) -> None:
         self.make_env, self.slot = make_env, slot
+        # A fresh name per factory: several batched envs (and runs) may fail at once.
+        self.report_path = os.path.join(tempfile.gettempdir(), f"torchrl_tmpo-slot{slot}-{uuid.uuid4().hex}.err")
+        self.owner_pid = os.getpid()
+        weakref.finalize(self, _remove_report, self.report_path, self.owner_pid)
 
-    def __call__(self) -> EnvBase:
-        env = self.make_env()
-        step, slot = env._step, self.slot
-
-        def tagged_step(tensordict):
-            try:
-                return step(tensordict)
-            except Exception as error:
-                raise RuntimeError(f"the env of slot {slot} raised during a step: {error!r}") from error
-
-        env._step = tagged_step
+    def __call__(self, **kwargs) -> EnvBase:
+        env = self.make_env(**kwargs)
+        env._step = self._tagged(env._step, "step")
+        env._reset = self._tagged(env._reset, "reset")
         return env
+
+    def _tagged(self, method: Callable, what: str) -> Callable:
+        slot = self.slot
+
+        def tagged(*args, **kwargs):
+            try:
+                return method(*args, **kwargs)
+            except Exception as error:
+                tagged_error = RuntimeError(f"the env of slot {slot} raised during a {what}: {error!r}")
+                tagged_error.__cause__ = error
+                if os.getpid() != self.owner_pid:
+                    self._write_report(tagged_error)
+                raise tagged_error from error
+
+        return tagged
+
+    def _write_report(self, error: BaseException) -> None:
+        text = f"{error}\n\nTraceback in the env's worker process (pid {os.getpid()}):\n"
+        text += "".join(traceback.format_exception(error))
+        partial_path = f"{self.report_path}.{os.getpid()}.part"
+        try:  # written then renamed: the parent never reads half a report
+            with open(partial_path, "w") as file:
+                file.write(text)
+            os.replace(partial_path, self.report_path)
+        except OSError:  # reporting must never hide the env's own error
+            pass
+
+    def pop_error_report(self) -> str | None:
+        """The error a worker process reported for this slot (then deleted), or None."""
+        try:
+            with open(self.report_path) as file:
+                text = file.read()
+        except OSError:
+            return None
+        _remove_report(self.report_path, os.getpid())
+        return text
+
+
+def pop_error_reports(env: EnvBase) -> list[str]:
+    """The errors the :class:`SlotEnvFactory` workers of a ``ParallelEnv`` reported (then deleted).
+
+    ``env`` may be the batched env or a ``TransformedEnv`` of it; the lookup never triggers
+    TorchRL's attribute dispatch to the workers. Envs built otherwise report nothing.
+
+    Examples:
+        >>> pop_error_reports(grouped_env(lambda: GymEnv("Pendulum-v1"), num_groups=1, group_size=2))
+        []
+    """
+    while not isinstance(env, BatchedEnvBase):
+        env = static_attribute(env, "base_env")
+        if env is None:
+            return []
+    factories = static_attribute(env, "create_env_fn") or ()
+    reports = [factory.pop_error_report() for factory in factories if isinstance(factory, SlotEnvFactory)]
+    return [report for report in reports if report is not None]
+
+
+def static_attribute(obj: Any, name: str) -> Any:
+    """``obj.name`` or None, without calling ``obj.__getattr__``.
+
+    TorchRL's batched envs forward unknown attributes to their workers (an unstarted
+    ``SerialEnv`` recurses), and ``TransformedEnv`` forwards them to its base env. This reads
+    the instance dict, the class (evaluating a property), and ``nn.Module``'s sub-modules
+    (where a ``TransformedEnv`` keeps ``base_env``).
+
+    Examples:
+        >>> from torchrl.envs import StepCounter, TransformedEnv
+        >>> env = TransformedEnv(SerialEnv(2, lambda: GymEnv("Pendulum-v1")), StepCounter())
+        >>> type(static_attribute(env, "base_env")).__name__, static_attribute(env, "group_seed_key")
+        ('SerialEnv', None)
+    """
+    try:
+        value = inspect.getattr_static(obj, name)
+    except AttributeError:
+        modules = (vars(obj).get("_modules") or {}) if hasattr(obj, "__dict__") else {}
+        return modules.get(name)
+    if isinstance(value, property):
+        try:
+            return value.__get__(obj, type(obj))
+        except AttributeError:
+            return None
+    return value
 
 
 def grouped_env(
@@ -57,7 +178,9 @@ def grouped_env(
 ) -> SerialEnv | ParallelEnv:
     """A batched env of ``num_groups * group_size`` slots (slot ``g * K + k``).
 
-    An error raised by a slot's env during a step is re-raised naming the slot.
+    An error raised by a slot's env during a step or a reset is re-raised naming the slot (in
+    the worker process for ``backend="parallel"``, where it is also reported back: see
+    :class:`SlotEnvFactory`).
 
     Args:
         make_env: builds one env (a picklable callable for ``backend="parallel"``).

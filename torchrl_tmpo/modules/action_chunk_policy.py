@@ -10,7 +10,9 @@ from torchrl.data.vla.schema import ACTION_CHUNK_KEY
 
 from torchrl_tmpo.modules.flow_sampler import FlowSampler
 
-__all__ = ["ActionChunkPolicy"]
+__all__ = ["ActionChunkPolicy", "GENERATOR_STATE_KEY"]
+
+GENERATOR_STATE_KEY = "generator_state"  # the entry of ActionChunkPolicy.generator_state_dict()
 
 
 class ActionChunkPolicy(TensorDictModuleBase):
@@ -34,7 +36,10 @@ class ActionChunkPolicy(TensorDictModuleBase):
         execute_horizon: H', the number of actions executed per query (<= H).
         observation_key, instruction_key: inputs (``instruction_key=None``: none).
         action_key, chunk_key, transitions_key: outputs.
-        generator: optional ``torch.Generator`` for reproducible action noise.
+        generator: optional ``torch.Generator`` for reproducible action noise; None draws the
+            noise from torch's global RNG (``torch.get_rng_state()`` then holds its state).
+            :meth:`generator_state_dict` / :meth:`load_generator_state_dict` save and restore
+            it (the module's ``state_dict`` holds the weights only).
 
     Examples:
         >>> from torchrl_tmpo.modules import ChunkVelocity, FlowSampler, FlowSDE
@@ -76,6 +81,43 @@ class ActionChunkPolicy(TensorDictModuleBase):
         self.generator = generator
         self.in_keys = [observation_key] + ([instruction_key] if instruction_key is not None else [])
         self.out_keys = [action_key, chunk_key, transitions_key]
+
+    def generator_state_dict(self) -> dict[str, Tensor]:
+        """The noise generator's state: ``{GENERATOR_STATE_KEY: uint8 tensor}``, ``{}`` without one.
+
+        Plain tensors only (``torch.load(..., weights_only=True)`` reads it back).
+
+        Examples:
+            >>> from torchrl_tmpo.modules import ChunkVelocity, FlowSampler, FlowSDE
+            >>> sampler = FlowSampler(ChunkVelocity(horizon=2, action_dim=1, observation_dim=1),
+            ...                       FlowSDE(0.5), event_shape=(2, 1), num_steps=2)
+            >>> policy = ActionChunkPolicy(sampler, execute_horizon=1, generator=torch.Generator().manual_seed(0))
+            >>> saved = policy.generator_state_dict()
+            >>> first = policy(TensorDict({"observation": torch.zeros(3, 1)}, [3]))["action"]
+            >>> policy.load_generator_state_dict(saved)  # replays the same noise
+            >>> torch.equal(first, policy(TensorDict({"observation": torch.zeros(3, 1)}, [3]))["action"])
+            True
+        """
+        if self.generator is None:
+            return {}
+        return {GENERATOR_STATE_KEY: self.generator.get_state()}
+
+    def load_generator_state_dict(self, state_dict: dict[str, Tensor]) -> None:
+        """Restores :meth:`generator_state_dict`; the noise source must match (generator or global RNG)."""
+        saved = state_dict.get(GENERATOR_STATE_KEY)
+        if saved is None and self.generator is not None:
+            raise ValueError(
+                f"the state has no {GENERATOR_STATE_KEY!r} (the saved policy drew its noise from torch's global "
+                "RNG) but this policy has a generator: build it with generator=None and restore the RNG with "
+                "torch.set_rng_state."
+            )
+        if saved is not None and self.generator is None:
+            raise ValueError(
+                f"the state holds {GENERATOR_STATE_KEY!r} (the saved policy had a noise generator) but this "
+                "policy has generator=None: build it with a torch.Generator to restore the noise stream."
+            )
+        if saved is not None:
+            self.generator.set_state(saved.to(torch.uint8).cpu())
 
     def condition(self, tensordict: TensorDictBase) -> TensorDict:
         """The velocity network's condition, flattened to batch ``[N]``, in the policy's dtype.
