@@ -201,3 +201,45 @@ def test_bad_beta_raises(beta):
 
 def test_entropy_of_uniform_is_log_k():
     assert math.isclose(F.categorical_entropy(torch.full((6,), -math.log(6))).item(), math.log(6), rel_tol=1e-6)
+
+
+@st.composite
+def _surrogate_inputs(draw):
+    """Off-policy log-densities (ratios inside and outside the clip range), advantages with
+    some exact zeros, and path weights with padding, of random shapes, float64."""
+    g, k = draw(st.integers(1, 3)), draw(st.integers(2, 6))
+    length, u = draw(st.integers(1, 4)), draw(st.integers(1, 12))
+    generator = torch.Generator().manual_seed(draw(st.integers(0, 2**31 - 1)))
+    log_prob = torch.randn(g, u, generator=generator, dtype=torch.float64)
+    sample_log_prob = log_prob + draw(st.sampled_from([0.0, 0.05, 0.5])) * torch.randn(
+        g, u, generator=generator, dtype=torch.float64
+    )
+    advantage = torch.randn(g, k, generator=generator, dtype=torch.float64)
+    advantage[torch.rand(g, k, generator=generator) < 0.2] = 0.0
+    index = torch.randint(0, u, (g, k, length), generator=generator)
+    weight = torch.rand(g, k, length, generator=generator, dtype=torch.float64)
+    weight[torch.rand(g, k, length, generator=generator) < 0.3] = 0.0
+    return log_prob, sample_log_prob, advantage, index, weight
+
+
+@given(_surrogate_inputs(), st.sampled_from([1e-4, 0.2, 1.0]))
+def test_group_relative_policy_credit_equals_autograd(inputs, clip_epsilon):
+    log_prob, sample_log_prob, advantage, index, weight = inputs
+    log_prob = log_prob.clone().requires_grad_(True)
+    F.group_relative_policy_loss(log_prob, sample_log_prob, advantage, index, weight, clip_epsilon).backward()
+    credit = F.group_relative_policy_credit(log_prob, sample_log_prob, advantage, index, weight, clip_epsilon)
+    assert not credit.requires_grad
+    torch.testing.assert_close(credit, log_prob.grad, atol=1e-12, rtol=1e-10)
+
+
+def test_group_relative_policy_credit_on_the_clip_boundary_and_beyond():
+    # One transition per trajectory, A = +1 / -1: beyond 1 + e only the negative advantage keeps
+    # its gradient (-A r), on the boundary itself both do, inside both do.
+    epsilon = 0.25
+    for ratio, expected in [(1.5, [0.0, 1.5]), (1.25, [-1.25, 1.25]), (1.1, [-1.1, 1.1]), (0.5, [-0.5, 0.0])]:
+        log_prob = torch.log(torch.tensor([[ratio, ratio]], dtype=torch.float64))
+        credit = F.group_relative_policy_credit(log_prob, torch.zeros(1, 2, dtype=torch.float64),
+                                                torch.tensor([[1.0, -1.0]], dtype=torch.float64),
+                                                torch.tensor([[[0], [1]]]), torch.ones(1, 2, 1, dtype=torch.float64),
+                                                epsilon)
+        torch.testing.assert_close(credit, torch.tensor([expected], dtype=torch.float64) / 2)

@@ -201,8 +201,9 @@ _NON_FINITE_INPUTS = [
 
 @pytest.mark.parametrize("mutate, match", _NON_FINITE_INPUTS)
 @pytest.mark.parametrize("make_loss", [FlowGRPOLoss, TrajectoryMatchingLoss,
-                                       lambda actor: TrajectoryMatchingLoss(actor, micro_batch=5)],
-                         ids=["grpo", "tm", "tm-micro"])
+                                       lambda actor: TrajectoryMatchingLoss(actor, micro_batch=5),
+                                       lambda actor: FlowGRPOLoss(actor, micro_batch=5)],
+                         ids=["grpo", "tm", "tm-micro", "grpo-micro"])
 def test_non_finite_input_is_refused_by_both_losses(make_loss, mutate, match):
     actor = _actor()
     td = _groups(actor)
@@ -211,8 +212,9 @@ def test_non_finite_input_is_refused_by_both_losses(make_loss, mutate, match):
         make_loss(actor)(td)
 
 
-@pytest.mark.parametrize("make_loss", [FlowGRPOLoss, _anchored, lambda actor: _anchored(actor, micro_batch=4)],
-                         ids=["grpo", "anchored", "anchored-micro"])
+@pytest.mark.parametrize("make_loss", [FlowGRPOLoss, _anchored, lambda actor: _anchored(actor, micro_batch=4),
+                                       lambda actor: FlowGRPOLoss(actor, micro_batch=4)],
+                         ids=["grpo", "anchored", "anchored-micro", "grpo-micro"])
 def test_non_finite_recorded_log_prob_names_the_recorded_key(make_loss):
     actor = _actor()
     td = _groups(actor)
@@ -235,7 +237,8 @@ def test_rewards_are_checked_for_finiteness_once_per_forward(monkeypatch):
         return isfinite(tensor)
 
     monkeypatch.setattr(torch, "isfinite", counting_isfinite)
-    for loss in [*_both_losses(actor), TrajectoryMatchingLoss(actor, micro_batch=5), _anchored(actor)]:
+    for loss in [*_both_losses(actor), TrajectoryMatchingLoss(actor, micro_batch=5), _anchored(actor),
+                 FlowGRPOLoss(actor, micro_batch=5)]:
         calls.clear()
         loss(td)
         assert len(calls) == 1, type(loss).__name__
@@ -294,8 +297,9 @@ def test_half_precision_rewards_in_the_losses_equal_a_float64_reference(make_los
 
 @pytest.mark.parametrize("dtype", HALF_DTYPES)
 @pytest.mark.parametrize(
-    "make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss, lambda actor: TrajectoryMatchingLoss(actor, micro_batch=7)],
-    ids=["tm", "grpo", "tm-micro"],
+    "make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss, lambda actor: TrajectoryMatchingLoss(actor, micro_batch=7),
+                  lambda actor: FlowGRPOLoss(actor, micro_batch=7)],
+    ids=["tm", "grpo", "tm-micro", "grpo-micro"],
 )
 def test_half_precision_actor_and_data_stay_finite_and_close_to_float64(make_loss, dtype):
     actor = _actor()
@@ -338,8 +342,8 @@ def _empty_batch(actor):
 
 @pytest.mark.parametrize(
     "make_loss", [TrajectoryMatchingLoss, lambda actor: TrajectoryMatchingLoss(actor, micro_batch=4), FlowGRPOLoss,
-                  _anchored],
-    ids=["tm", "tm-micro", "grpo", "anchored"],
+                  _anchored, lambda actor: FlowGRPOLoss(actor, micro_batch=4)],
+    ids=["tm", "tm-micro", "grpo", "anchored", "grpo-micro"],
 )
 def test_empty_batch_is_refused_naming_the_empty_group_dimension(make_loss):
     actor = _actor()
@@ -409,8 +413,9 @@ def _with_padded_queries(td, pad):
 
 
 @pytest.mark.parametrize(
-    "make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss, lambda actor: TrajectoryMatchingLoss(actor, micro_batch=5)],
-    ids=["tm", "grpo", "tm-micro"],
+    "make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss, lambda actor: TrajectoryMatchingLoss(actor, micro_batch=5),
+                  lambda actor: FlowGRPOLoss(actor, micro_batch=5)],
+    ids=["tm", "grpo", "tm-micro", "grpo-micro"],
 )
 def test_zero_weight_padding_is_accepted_and_changes_nothing(make_loss):
     actor = _actor()
@@ -440,8 +445,9 @@ def test_check_layout_applies_the_weight_rules():
 
 
 @pytest.mark.parametrize(
-    "make_loss", [FlowGRPOLoss, _anchored, lambda actor, **kw: _anchored(actor, micro_batch=4, **kw)],
-    ids=["grpo", "anchored", "anchored-micro"],
+    "make_loss", [FlowGRPOLoss, _anchored, lambda actor, **kw: _anchored(actor, micro_batch=4, **kw),
+                  lambda actor, **kw: FlowGRPOLoss(actor, micro_batch=4, **kw)],
+    ids=["grpo", "anchored", "anchored-micro", "grpo-micro"],
 )
 @pytest.mark.parametrize("recorded, scored", [("sum", "mean"), ("mean", "sum")])
 def test_recorded_reduction_must_match_score_reduction(make_loss, recorded, scored):
@@ -586,20 +592,23 @@ def test_anchored_target_without_recorded_log_prob_suggests_set_keys():
 # ----------------------------------------------------------------------------- micro_batch
 
 
+@pytest.mark.parametrize("make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss], ids=["tm", "grpo"])
 @pytest.mark.parametrize("value", [True, False, 2.0, "4"])
-def test_micro_batch_refuses_non_integers(value):
+def test_micro_batch_refuses_non_integers(make_loss, value):
     with pytest.raises(TypeError, match=r"micro_batch must be a positive int"):
-        TrajectoryMatchingLoss(_actor(), micro_batch=value)
+        make_loss(_actor(), micro_batch=value)
 
 
+@pytest.mark.parametrize("make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss], ids=["tm", "grpo"])
 @pytest.mark.parametrize("value", [0, -3])
-def test_micro_batch_refuses_non_positive_sizes(value):
+def test_micro_batch_refuses_non_positive_sizes(make_loss, value):
     with pytest.raises(ValueError, match=rf"micro_batch must be a positive int or None, got {value}"):
-        TrajectoryMatchingLoss(_actor(), micro_batch=value)
+        make_loss(_actor(), micro_batch=value)
 
 
-def test_micro_batch_accepts_numpy_integers():
-    assert TrajectoryMatchingLoss(_actor(), micro_batch=np.int64(3)).micro_batch == 3
+@pytest.mark.parametrize("make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss], ids=["tm", "grpo"])
+def test_micro_batch_accepts_numpy_integers(make_loss):
+    assert make_loss(_actor(), micro_batch=np.int64(3)).micro_batch == 3
 
 
 def _total(out):
@@ -614,11 +623,15 @@ def _reference_kwargs(actor):
     return {"reference_actor": reference, "kl_to_ref_coeff": 0.5}
 
 
+_LOSS_CLASSES = pytest.mark.parametrize("loss_class", [TrajectoryMatchingLoss, FlowGRPOLoss], ids=["tm", "grpo"])
+
+
+@_LOSS_CLASSES
 @pytest.mark.parametrize("micro_batch", [None, 5], ids=["one-pass", "micro"])
-def test_second_backward_raises_like_an_ordinary_graph(micro_batch):
+def test_second_backward_raises_like_an_ordinary_graph(loss_class, micro_batch):
     actor = _actor()
     td = _groups(actor)
-    total = _total(TrajectoryMatchingLoss(actor, micro_batch=micro_batch, **_reference_kwargs(actor))(td))
+    total = _total(loss_class(actor, micro_batch=micro_batch, **_reference_kwargs(actor))(td))
     total.backward()
     first = _grads(actor)
     with pytest.raises(RuntimeError, match=r"backward through the .*a second time.*retain_graph"):
@@ -627,13 +640,14 @@ def test_second_backward_raises_like_an_ordinary_graph(micro_batch):
         torch.testing.assert_close(g, want, atol=0, rtol=0)
 
 
-def test_micro_batch_with_retain_graph_accumulates_like_one_pass():
+@_LOSS_CLASSES
+def test_micro_batch_with_retain_graph_accumulates_like_one_pass(loss_class):
     actor = _actor()
     td = _groups(actor)
     grads = {}
     for micro_batch in (None, 5):
         actor.zero_grad()
-        total = _total(TrajectoryMatchingLoss(actor, micro_batch=micro_batch, **_reference_kwargs(actor))(td))
+        total = _total(loss_class(actor, micro_batch=micro_batch, **_reference_kwargs(actor))(td))
         total.backward(retain_graph=True)
         total.backward()
         grads[micro_batch] = _grads(actor)
@@ -641,15 +655,16 @@ def test_micro_batch_with_retain_graph_accumulates_like_one_pass():
         torch.testing.assert_close(g, want, atol=1e-6, rtol=1e-5)
 
 
-def test_micro_batch_terms_can_be_differentiated_separately():
+@_LOSS_CLASSES
+def test_micro_batch_terms_can_be_differentiated_separately(loss_class):
     actor = _actor()
     td = _groups(actor)
-    joint = TrajectoryMatchingLoss(actor, micro_batch=5, **_reference_kwargs(actor))(td)
+    joint = loss_class(actor, micro_batch=5, **_reference_kwargs(actor))(td)
     _total(joint).backward()
     expected = _grads(actor)
     actor.zero_grad()
-    out = TrajectoryMatchingLoss(actor, micro_batch=5, **_reference_kwargs(actor))(td)
-    out["loss_tm"].backward()
+    out = loss_class(actor, micro_batch=5, **_reference_kwargs(actor))(td)
+    out["loss_tm" if "loss_tm" in out.keys() else "loss_objective"].backward()
     out["loss_kl_to_ref"].backward()
     for g, want in zip(_grads(actor), expected):
         torch.testing.assert_close(g, want, atol=1e-6, rtol=1e-5)
@@ -673,8 +688,9 @@ def _user_warnings(record):
 
 
 @pytest.mark.parametrize(
-    "make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss, lambda actor: TrajectoryMatchingLoss(actor, micro_batch=3)],
-    ids=["tm", "grpo", "tm-micro"],
+    "make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss, lambda actor: TrajectoryMatchingLoss(actor, micro_batch=3),
+                  lambda actor: FlowGRPOLoss(actor, micro_batch=3)],
+    ids=["tm", "grpo", "tm-micro", "grpo-micro"],
 )
 def test_identical_trajectories_warn_once_per_loss(make_loss):
     actor = _actor()

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import inspect
+import numbers
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -24,11 +26,12 @@ from torchrl_tmpo.data.trajectory_groups import (
 )
 from torchrl_tmpo.objectives.functional import (
     _check_eps,
+    _indistinguishable,
+    _scatter_to_transitions,
     gaussian_kl,
-    indistinguishable_groups,
-    masked_mean,
-    used_transitions,
+    informative_groups,
 )
+from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_two_pass_loss
 
 __all__ = ["GroupBatch", "TrajectoryGroupLoss"]
 
@@ -53,6 +56,12 @@ class GroupBatch(NamedTuple):
         path_weight: ``[*groups, K, L]``, finite, ``>= 0``, positive somewhere on every path.
         sample_log_prob: ``[*groups, U]`` recorded log-densities, detached and finite
             (None unless the loss reads them).
+        informative: ``[*groups]`` boolean, ``max R - min R > reward_eps`` (computed once
+            here; every later use reads this mask).
+        used: ``[*groups, U]`` boolean, transitions some path reads with a non-zero weight.
+        used_index: ``[num_used]`` long indices of the used transitions in
+            ``transitions.reshape(-1)``, or None when every transition is used.
+        num_used: how many transitions are used (a Python int, read in the validation sync).
     """
 
     transitions: TensorDictBase
@@ -60,6 +69,47 @@ class GroupBatch(NamedTuple):
     path_index: torch.Tensor
     path_weight: torch.Tensor
     sample_log_prob: torch.Tensor | None
+    informative: torch.Tensor
+    used: torch.Tensor
+    used_index: torch.Tensor | None
+    num_used: int
+
+
+def _check_and_read(checks: Sequence[DeferredCheck], values: Sequence[torch.Tensor]) -> list[int]:
+    """Deferred checks plus integer scalars read back in one host sync.
+
+    As :func:`~torchrl_tmpo.data.trajectory_groups._raise_first_failure`, whose flags are
+    booleans; here the batch's count of used transitions rides along in the same readback,
+    so that skipping unused transitions costs no extra sync.
+    """
+    verdicts = [bad.any() for bad, _ in checks]
+    scalars = [*verdicts, *(value.reshape(()) for value in values)]
+    device = scalars[0].device
+    read = torch.stack([scalar.to(device=device, dtype=torch.long) for scalar in scalars]).tolist()
+    for failed, (_, message) in zip(read, checks):
+        if failed:
+            raise ValueError(message())
+    return read[len(checks):]
+
+
+def _indices_of(mask: torch.Tensor, count: int) -> torch.Tensor:
+    """``mask.nonzero()`` of a 1-D mask whose number of true elements is already known: no host sync."""
+    try:
+        return torch.nonzero_static(mask, size=count).squeeze(-1)
+    except (NotImplementedError, RuntimeError):  # a backend without nonzero_static
+        return mask.nonzero().squeeze(-1)
+
+
+def _validated_micro_batch(micro_batch: object) -> int | None:
+    """Both losses' ``micro_batch`` rule: None or a positive integer, never a bool."""
+    if micro_batch is None:
+        return None
+    # bool is an int subclass: micro_batch=True would silently mean chunks of 1.
+    if isinstance(micro_batch, bool) or not isinstance(micro_batch, numbers.Integral):
+        raise TypeError(f"micro_batch must be a positive int (transitions per chunk) or None, got {micro_batch!r}.")
+    if micro_batch < 1:
+        raise ValueError(f"micro_batch must be a positive int or None, got {micro_batch!r}.")
+    return int(micro_batch)
 
 
 class TrajectoryGroupLoss(LossModule):
@@ -82,6 +132,12 @@ class TrajectoryGroupLoss(LossModule):
     holds K identical trajectories (a policy sampling deterministically) triggers a
     ``UserWarning``, once per loss.
 
+    Transitions that no path reads with a non-zero weight (padded queries, finished
+    slots) are never scored: ``log_prob`` (and the reference KL) run on the used
+    transitions only, in both modes. Host syncs per forward: two (the batch checks with
+    the count of used transitions, then the score checks); ``micro_batch`` adds one per
+    ``backward()``.
+
     Args:
         actor: the policy being trained.
         score_reduction: ``"sum"`` (exact density over event dims, the paper) or
@@ -93,6 +149,13 @@ class TrajectoryGroupLoss(LossModule):
         kl_to_ref_coeff: coefficient of ``loss_kl_to_ref`` (None: no KL term).
         reward_eps: informative-group threshold epsilon_R: a group enters the loss
             only if ``max R - min R > reward_eps``.
+        micro_batch: if set (a positive int), the two-pass exact gradient
+            (:func:`~torchrl_tmpo.objectives.two_pass.linear_two_pass_loss`): the forward
+            pass builds no graph and ``backward()`` recomputes at most ``micro_batch``
+            transitions at a time. Same gradient, memory flat in K and U. Gradients then
+            reach only the actor's parameters (not tensors upstream of the input). As
+            with an ordinary graph, a second ``backward()`` raises unless the first
+            passed ``retain_graph=True``.
     """
 
     @dataclass
@@ -127,8 +190,10 @@ class TrajectoryGroupLoss(LossModule):
         reference_actor: nn.Module | None = None,
         kl_to_ref_coeff: float | None = None,
         reward_eps: float = 1e-6,
+        micro_batch: int | None = None,
     ) -> None:
         super().__init__()
+        micro_batch = _validated_micro_batch(micro_batch)
         if not callable(getattr(actor, "log_prob", None)):
             raise TypeError(
                 f"{type(self).__name__} needs an actor with a log_prob(transitions) method; "
@@ -144,6 +209,7 @@ class TrajectoryGroupLoss(LossModule):
             )
         _check_eps(reward_eps, "reward_eps")
         self.reward_eps = reward_eps
+        self.micro_batch = micro_batch
         self.actor_network = actor
         self.score_reduction = score_reduction
         self._log_prob_kwargs = {"reduction": score_reduction} if takes_reduction else {}
@@ -196,7 +262,8 @@ class TrajectoryGroupLoss(LossModule):
         return [keys.transitions, keys.episode_reward, keys.path_index, keys.path_weight]
 
     def _read_groups(self, tensordict: TensorDictBase, *, read_sample_log_prob: bool = False) -> GroupBatch:
-        """Reads and validates one batch; every value check costs one host sync in all.
+        """Reads and validates one batch; every value check, and the count of used
+        transitions, cost one host sync in all.
 
         Args:
             tensordict: the trajectory-group TensorDict (or its flat layout).
@@ -205,13 +272,7 @@ class TrajectoryGroupLoss(LossModule):
                 matches ``score_reduction``.
         """
         keys = self.tensor_keys
-        reward = tensordict.get(keys.episode_reward, None)
-        # Flat layout: one row per trajectory (rewards [N] or [N, 1] on a batch [N]) with a group id.
-        if (
-            keys.group_id in tensordict.keys(True)
-            and reward is not None
-            and tuple(reward.shape) in (tuple(tensordict.batch_size), (*tensordict.batch_size, 1))
-        ):
+        if self._is_flat_layout(tensordict):
             tensordict = group_by_id(tensordict, keys=keys)
         transitions, reward, path_index, path_weight, checks = _read_layout(tensordict, keys)
         reward_name = repr(keys.episode_reward)
@@ -233,8 +294,30 @@ class TrajectoryGroupLoss(LossModule):
             )
             checks.extend(self._reduction_checks(transitions))
         checks.extend(self._coefficient_checks())
-        _raise_first_failure(checks)
-        return GroupBatch(transitions, reward.detach(), path_index, path_weight, sample_log_prob)
+        num_transitions = transitions.batch_size[-1]
+        # Used: total path weight > 0 (weights are >= 0, which the sync below checks). Indices
+        # clamped: they are not validated before the sync either, and an out-of-range scatter
+        # would fail (or assert on a GPU) before the check could name them.
+        total_weight = _scatter_to_transitions(path_weight, path_index.clamp(0, num_transitions - 1), num_transitions)
+        used = total_weight > 0
+        (num_used,) = _check_and_read(checks, [used.sum()])
+        used_index = None
+        if num_used < used.numel():
+            used_index = _indices_of(used.reshape(-1), num_used)
+        return GroupBatch(
+            transitions, reward.detach(), path_index, path_weight, sample_log_prob,
+            informative_groups(reward, self.reward_eps), used, used_index, num_used,
+        )
+
+    def _is_flat_layout(self, tensordict: TensorDictBase) -> bool:
+        """One row per trajectory (rewards ``[N]`` or ``[N, 1]`` on a batch ``[N]``) with a group id."""
+        keys = self.tensor_keys
+        reward = tensordict.get(keys.episode_reward, None)
+        return (
+            keys.group_id in tensordict.keys(True)
+            and reward is not None
+            and tuple(reward.shape) in (tuple(tensordict.batch_size), (*tensordict.batch_size, 1))
+        )
 
     def _recorded_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
         keys = self.tensor_keys
@@ -291,7 +374,7 @@ class TrajectoryGroupLoss(LossModule):
     def _check_scores(
         self,
         scores: torch.Tensor,
-        reward: torch.Tensor,
+        informative: torch.Tensor,
         reference_scores: torch.Tensor | None = None,
     ) -> None:
         """Scores (and reference scores) must be finite; warns once on K identical trajectories.
@@ -317,7 +400,7 @@ class TrajectoryGroupLoss(LossModule):
                 )
             )
         flags = [] if self._warned_identical_trajectories else [
-            indistinguishable_groups(scores, reward, self.reward_eps).all()
+            _indistinguishable(scores, informative).all()
         ]
         if any(_raise_first_failure(checks, flags)):
             self._warned_identical_trajectories = True
@@ -333,6 +416,46 @@ class TrajectoryGroupLoss(LossModule):
             )
         return log_prob
 
+    # ------------------------------------------------------------------ used transitions
+
+    def _per_transition(
+        self,
+        fn: Callable[[TensorDictBase], torch.Tensor],
+        batch: GroupBatch,
+        fill: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``fn`` on the used transitions only, as ``[*groups, U]``: ``fill`` (default 0) elsewhere.
+
+        ``micro_batch`` rows at a time when set (call it under ``no_grad`` then). The unused
+        entries are read only with weight 0; ``fill`` keeps them finite where a 0 would not
+        be (``FlowGRPOLoss`` fills its log-densities with the recorded ones: ratio 1).
+        """
+        if batch.used_index is None and self.micro_batch is None:
+            return fn(batch.transitions)
+        return self._scatter_used(self._used_values(fn, batch), batch, fill)
+
+    def _used_values(self, fn: Callable[[TensorDictBase], torch.Tensor], batch: GroupBatch) -> torch.Tensor:
+        """``fn`` on the used transitions, ``[num_used]`` (the rows of ``used_index``), chunked if set."""
+        if batch.used_index is None and self.micro_batch is None:
+            return fn(batch.transitions).reshape(-1)
+        return chunked_apply(fn, batch.transitions, self.micro_batch, batch.used_index)
+
+    def _scatter_used(self, values: torch.Tensor, batch: GroupBatch, fill: torch.Tensor | None) -> torch.Tensor:
+        """Per-used-transition values ``[num_used]`` back to ``[*groups, U]`` (differentiable)."""
+        shape = batch.transitions.batch_size
+        if batch.used_index is None:
+            return values.reshape(shape)
+        base = values.new_zeros(shape.numel()) if fill is None else fill.detach().reshape(-1).to(values.dtype)
+        return base.scatter(0, batch.used_index, values).reshape(shape)
+
+    @staticmethod
+    def _on_used(values: torch.Tensor, batch: GroupBatch) -> torch.Tensor:
+        """``[*groups, U]`` values at the used transitions, ``[num_used]`` (the rows of ``used_index``)."""
+        flat = values.reshape(-1)
+        return flat if batch.used_index is None else flat[batch.used_index]
+
+    # ------------------------------------------------------------------ reference KL
+
     def _transition_reference_kl(self, transitions: TensorDictBase) -> torch.Tensor:
         """KL(pi_theta || pi_ref) of each transition's Gaussian step, ``[*batch]``."""
         mean, std = self.actor_network.transition_moments(transitions)
@@ -345,10 +468,49 @@ class TrajectoryGroupLoss(LossModule):
             return kl
         return kl.sum(event_dims) if self.score_reduction == "sum" else kl.mean(event_dims)
 
-    def _reference_kl_terms(self, transitions, path_index, path_weight) -> dict[str, torch.Tensor]:
-        """``loss_kl_to_ref`` and the detached ``kl_to_ref`` diagnostic (empty without a KL term)."""
+    def _reference_kl_terms(self, batch: GroupBatch) -> dict[str, torch.Tensor]:
+        """``loss_kl_to_ref`` and the detached ``kl_to_ref`` diagnostic (empty without a KL term).
+
+        The mean over the used transitions, computed on those only.
+        """
         if self.kl_to_ref_coeff is None:
             return {}
-        used = used_transitions(path_index, path_weight, transitions.batch_size[-1])
-        kl_to_ref = masked_mean(self._transition_reference_kl(transitions), used)
+        kl_to_ref = self._used_values(self._transition_reference_kl, batch).sum() / batch.num_used
         return {"loss_kl_to_ref": self.kl_to_ref_coeff * kl_to_ref, "kl_to_ref": kl_to_ref.detach()}
+
+    def _reference_kl_linear_term(self, batch: GroupBatch) -> tuple[torch.Tensor, LinearTerm]:
+        """Two-pass reference KL (call under ``no_grad``): its value and :class:`LinearTerm`.
+
+        ``loss_kl_to_ref = coeff * mean_u KL_u`` over the used transitions, so each one's
+        coefficient is ``coeff / num_used``.
+        """
+        kl = self._used_values(self._transition_reference_kl, batch)
+        kl_to_ref = kl.sum() / batch.num_used
+        coefficient = (self.kl_to_ref_coeff / batch.num_used) * torch.ones_like(kl)
+        return kl_to_ref, LinearTerm(self._transition_reference_kl, coefficient)
+
+    # ------------------------------------------------------------------ two-pass
+
+    def _two_pass_outputs(
+        self, values: Sequence[torch.Tensor], terms: Sequence[LinearTerm], batch: GroupBatch
+    ) -> tuple[torch.Tensor, ...]:
+        """The no-grad ``values``, differentiable through a micro-batched recomputation of ``terms``."""
+        params = [p for p in self.actor_network.parameters() if p.requires_grad]
+        return linear_two_pass_loss(values, terms, batch.transitions, params, self.micro_batch, batch.used_index)
+
+    def _two_pass_with_reference_kl(
+        self, loss_key: str, value: torch.Tensor, term: LinearTerm, batch: GroupBatch
+    ) -> dict[str, torch.Tensor]:
+        """``{loss_key: value}`` (+ ``loss_kl_to_ref`` and ``kl_to_ref``), wired to one two-pass
+        backward; the reference KL (when configured) is computed here, without a graph."""
+        values, terms = [value], [term]
+        if self.kl_to_ref_coeff is not None:
+            with torch.no_grad():
+                kl_to_ref, kl_term = self._reference_kl_linear_term(batch)
+            values.append(self.kl_to_ref_coeff * kl_to_ref)
+            terms.append(kl_term)
+        losses = self._two_pass_outputs(values, terms, batch)
+        out = {loss_key: losses[0]}
+        if self.kl_to_ref_coeff is not None:
+            out["loss_kl_to_ref"], out["kl_to_ref"] = losses[1], kl_to_ref
+        return out

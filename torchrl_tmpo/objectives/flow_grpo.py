@@ -6,17 +6,17 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
-from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
+from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
+    _advantage,
     _check_eps,
-    group_advantage,
+    group_relative_policy_credit,
     group_relative_policy_loss,
-    informative_groups,
     masked_mean,
     path_scores,
     statistics_dtype,
-    used_transitions,
 )
+from torchrl_tmpo.objectives.two_pass import LinearTerm
 
 __all__ = ["FlowGRPOLoss"]
 
@@ -52,6 +52,14 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The recorded
             ``sample_log_prob`` must use the same ``score_reduction``: a batch whose
             recorded reduction code (``sample_log_prob_reduction``) differs is refused.
+        micro_batch: if set (a positive int), the two-pass exact gradient, as in
+            :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The clipped surrogate
+            is not linear in ``log_prob``, but after the no-grad pass its derivative w.r.t.
+            each transition's ``log_prob`` is known
+            (:func:`~torchrl_tmpo.objectives.functional.group_relative_policy_credit`:
+            ``-A r`` where the unclipped branch is active, 0 where the clip is), so the
+            micro-batched backward gives the one-pass gradient. Memory flat in K and U;
+            gradients reach only the actor's parameters.
 
     Returns (from ``forward``):
         TensorDict with ``loss_objective`` (+ ``loss_kl_to_ref``) and detached
@@ -80,6 +88,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
         kl_to_ref_coeff: float | None = None,
+        micro_batch: int | None = None,
     ) -> None:
         super().__init__(
             actor,
@@ -87,6 +96,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             reference_actor=reference_actor,
             kl_to_ref_coeff=kl_to_ref_coeff,
             reward_eps=reward_eps,
+            micro_batch=micro_batch,
         )
         if not clip_epsilon > 0:
             raise ValueError(f"clip_epsilon must be > 0, got {clip_epsilon!r}.")
@@ -106,17 +116,24 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         batch = self._read_groups(tensordict, read_sample_log_prob=True)
-        transitions, path_index, path_weight = batch.transitions, batch.path_index, batch.path_weight
-        log_prob = self._transition_log_prob(transitions)
-        self._check_scores(path_scores(log_prob.detach(), path_index, path_weight), batch.reward)
-        advantage = group_advantage(batch.reward, self.advantage_eps, self.reward_eps)
-        out = {
-            "loss_objective": group_relative_policy_loss(
-                log_prob, batch.sample_log_prob, advantage, path_index, path_weight, self.clip_epsilon
-            )
-        }
-        out.update(self._reference_kl_terms(transitions, path_index, path_weight))
-        used = used_transitions(path_index, path_weight, transitions.batch_size[-1])
+        advantage = _advantage(batch.reward, self.advantage_eps, batch.informative)
+        if self.micro_batch is None:
+            log_prob = self._log_prob(batch)
+            self._check_scores(path_scores(log_prob.detach(), batch.path_index, batch.path_weight), batch.informative)
+            out = {"loss_objective": self._objective(log_prob, advantage, batch)}
+            out.update(self._reference_kl_terms(batch))
+        else:
+            with torch.no_grad():
+                log_prob = self._log_prob(batch)
+                self._check_scores(path_scores(log_prob, batch.path_index, batch.path_weight), batch.informative)
+                value = self._objective(log_prob, advantage, batch)
+                credit = group_relative_policy_credit(
+                    log_prob, batch.sample_log_prob, advantage, batch.path_index, batch.path_weight,
+                    self.clip_epsilon.detach(),
+                )
+                term = LinearTerm(self._transition_log_prob, self._on_used(credit, batch))
+            out = self._two_pass_with_reference_kl("loss_objective", value, term, batch)
+        used = batch.used
         with torch.no_grad():
             dtype = statistics_dtype(log_prob, batch.sample_log_prob)
             log_ratio = log_prob.detach().to(dtype) - batch.sample_log_prob.to(dtype)
@@ -126,8 +143,18 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             out["clip_fraction"] = masked_mean(((ratio - 1).abs() > self.clip_epsilon).to(dtype), used)
             out["kl_approx"] = masked_mean((ratio - 1) - log_ratio, used)
             out["advantage_abs_mean"] = advantage.abs().mean()
-            out["frac_informative"] = informative_groups(batch.reward, self.reward_eps).to(dtype).mean()
+            out["frac_informative"] = batch.informative.to(dtype).mean()
         return TensorDict(out, batch_size=[])
+
+    def _log_prob(self, batch: GroupBatch) -> torch.Tensor:
+        """``log_prob`` on the used transitions; unused ones hold the recorded value (ratio 1,
+        weight 0), so no ratio there can overflow into a NaN."""
+        return self._per_transition(self._transition_log_prob, batch, fill=batch.sample_log_prob)
+
+    def _objective(self, log_prob: torch.Tensor, advantage: torch.Tensor, batch: GroupBatch) -> torch.Tensor:
+        return group_relative_policy_loss(
+            log_prob, batch.sample_log_prob, advantage, batch.path_index, batch.path_weight, self.clip_epsilon
+        )
 
     def _coefficient_checks(self):
         # clip_epsilon is schedulable: checked with the batch, in the same host sync.

@@ -48,11 +48,13 @@ __all__ = [
     "masked_mean",
     "clipped_surrogate",
     "group_relative_policy_loss",
+    "group_relative_policy_credit",
     "gaussian_kl",
     "categorical_entropy",
     "matching_diagnostics",
     "MatchingTerms",
     "matching_terms",
+    "terms_from_log_target",
     "credit_from_terms",
     "diagnostics_from_terms",
     "standardized_target_fixed_point",
@@ -210,9 +212,13 @@ def group_advantage(rewards: Tensor, eps: float = 1e-8, reward_eps: float = 1e-6
         tensor([[-1.,  1.],
                 [ 0.,  0.]])
     """
+    return _advantage(rewards, eps, informative_groups(rewards, reward_eps))
+
+
+def _advantage(rewards: Tensor, eps: float, informative: Tensor) -> Tensor:
+    """:func:`group_advantage` given the ``[*groups]`` informative mask (computed once by the caller)."""
     standardized = _standardize(rewards, eps)
-    informative = informative_groups(rewards, reward_eps).unsqueeze(-1)
-    return torch.where(informative, standardized, torch.zeros_like(standardized))
+    return torch.where(informative.unsqueeze(-1), standardized, torch.zeros_like(standardized))
 
 
 def informative_groups(rewards: Tensor, reward_eps: float = 1e-6) -> Tensor:
@@ -260,10 +266,15 @@ def indistinguishable_groups(
         >>> indistinguishable_groups(torch.tensor([[-4.0, -4.0, -4.0], [-4.0, -3.0, -5.0]]), rewards)
         tensor([ True, False])
     """
+    return _indistinguishable(scores, informative_groups(rewards, reward_eps), score_rtol)
+
+
+def _indistinguishable(scores: Tensor, informative: Tensor, score_rtol: float = 1e-5) -> Tensor:
+    """:func:`indistinguishable_groups` given the ``[*groups]`` informative mask."""
     scores = scores.detach().to(statistics_dtype(scores))
     spread = scores.amax(-1) - scores.amin(-1)
     scale = scores.abs().amax(-1).clamp_min(1.0)
-    return ~informative_groups(rewards, reward_eps) & (spread <= score_rtol * scale)
+    return ~informative & (spread <= score_rtol * scale)
 
 
 def boltzmann_log_target(
@@ -295,17 +306,18 @@ def _log_target(
     eps: float,
     log_prior: Tensor | None,
     standardize: bool,
-    reward_eps: float | None = None,
+    informative: Tensor | None = None,
     dtype: torch.dtype | None = None,
 ) -> Tensor:
-    """:func:`boltzmann_log_target`; with ``reward_eps``, uninformative groups get reward
-    logits 0 (a target equal to the prior alone): the losses' rule, as in :func:`group_advantage`."""
+    """:func:`boltzmann_log_target`; with the ``[*groups]`` mask ``informative``, uninformative
+    groups get reward logits 0 (a target equal to the prior alone): the losses' rule, as in
+    :func:`group_advantage`. The mask is a tensor computed once by the caller, not a threshold
+    re-applied here."""
     dtype = dtype or statistics_dtype(rewards, log_prior)
     rewards = rewards.detach().to(dtype)
     reward_logits = _standardize(rewards, eps) if standardize else rewards
-    if reward_eps is not None:
-        informative = informative_groups(rewards, reward_eps).unsqueeze(-1)
-        reward_logits = torch.where(informative, reward_logits, torch.zeros_like(reward_logits))
+    if informative is not None:
+        reward_logits = torch.where(informative.unsqueeze(-1), reward_logits, torch.zeros_like(reward_logits))
     logits = beta * reward_logits
     if log_prior is not None:
         logits = logits + log_prior.detach().to(dtype)
@@ -382,14 +394,45 @@ def matching_terms(
         (0.3278, [True])
     """
     dtype = statistics_dtype(scores, rewards, target_log_prior)
+    informative = informative_groups(rewards, reward_eps)
     log_target = _log_target(
         rewards, beta, standardize_eps, target_log_prior, standardize,
-        reward_eps if uniform_uninformative else None, dtype,
+        informative if uniform_uninformative else None, dtype,
     )
+    return terms_from_log_target(scores, log_target, informative)
+
+
+def terms_from_log_target(scores: Tensor, log_target: Tensor, informative: Tensor) -> MatchingTerms:
+    """The matching terms from an already computed log-target: tensors in, no configuration.
+
+    What :func:`matching_terms` does once the target is known; the losses compute the
+    target once per forward and pass it here, so the KL, the credit
+    (:func:`credit_from_terms`) and the diagnostics (:func:`diagnostics_from_terms`) share
+    it. Computed in the wider of ``log_target``'s dtype and :func:`statistics_dtype`.
+
+    Args:
+        scores: ``[*groups, K]`` trajectory scores (differentiable).
+        log_target: ``[*groups, K]`` log q (detached inside), e.g. from
+            :func:`boltzmann_log_target`.
+        informative: ``[*groups]`` boolean mask of the groups that enter the loss.
+
+    Returns:
+        :class:`MatchingTerms`.
+
+    Examples:
+        >>> rewards = torch.tensor([[0.0, 1.0]])
+        >>> terms = terms_from_log_target(torch.zeros(1, 2), boltzmann_log_target(rewards, 1.0),
+        ...                               informative_groups(rewards))
+        >>> round(terms.kl.item(), 4)
+        0.3278
+    """
+    log_target = log_target.detach()
+    dtype = torch.promote_types(statistics_dtype(scores), log_target.dtype)
+    log_target = log_target.to(dtype)
     log_policy = torch.log_softmax(scores.to(dtype), dim=-1)
     # exp(log_target) underflows to exactly 0 at extreme beta; 0 * finite stays 0.
     kl = (log_target.exp() * (log_target - log_policy)).sum(-1)
-    return MatchingTerms(kl, informative_groups(rewards, reward_eps), log_target, log_policy)
+    return MatchingTerms(kl, informative, log_target, log_policy)
 
 
 def _validate_matching_inputs(scores, rewards, beta, target_log_prior) -> None:
@@ -534,7 +577,12 @@ def transition_credit(
         >>> transition_credit(credit, index, torch.ones(1, 2, 2), 3)
         tensor([[ 0.0000,  0.5000, -0.5000]])
     """
-    contribution = score_credit.unsqueeze(-1) * path_weight
+    return _scatter_to_transitions(score_credit.unsqueeze(-1) * path_weight, path_index, num_transitions)
+
+
+def _scatter_to_transitions(contribution: Tensor, path_index: Tensor, num_transitions: int) -> Tensor:
+    """Sums ``[*groups, K, L]`` per-path-element values onto the ``[*groups, U]`` transitions."""
+    contribution = contribution.expand(path_index.shape)
     flat_shape = (*path_index.shape[:-2], -1)
     out = contribution.new_zeros(*path_index.shape[:-2], num_transitions)
     return out.scatter_add(-1, path_index.reshape(flat_shape), contribution.reshape(flat_shape))
@@ -567,15 +615,16 @@ def path_scores(
 def gather_path(transition_values: Tensor, path_index: Tensor) -> Tensor:
     """Reads per-transition values ``[*groups, U]`` along each path: ``[*groups, K, L]``.
 
+    One gather over the flattened ``[*groups, K * L]`` index: forward and backward cost
+    O(G K L). (Gathering from the values expanded to ``[*groups, K, U]`` made the backward
+    materialize a ``[*groups, K, U]`` gradient, O(G K^2 L) for independent trajectories.)
+
     Examples:
         >>> gather_path(torch.tensor([[10.0, 20.0, 30.0]]), torch.tensor([[[0, 1], [0, 2]]]))
         tensor([[[10., 20.],
                  [10., 30.]]])
     """
-    expanded = transition_values.unsqueeze(-2).expand(
-        *transition_values.shape[:-1], path_index.shape[-2], transition_values.shape[-1]
-    )
-    return expanded.gather(-1, path_index)
+    return transition_values.gather(-1, path_index.flatten(-2)).unflatten(-1, path_index.shape[-2:])
 
 
 def used_transitions(path_index: Tensor, path_weight: Tensor, num_transitions: int) -> Tensor:
@@ -670,11 +719,59 @@ def group_relative_policy_loss(
         clip_epsilon,
     )
     weight = path_weight.to(dtype)
-    total_weight = weight.sum(-1)
-    per_trajectory = (terms * weight).sum(-1) / torch.where(
-        total_weight > 0, total_weight, torch.ones_like(total_weight)
-    )
+    per_trajectory = (terms * weight).sum(-1) / _total_path_weight(weight)
     return per_trajectory.mean()
+
+
+def _total_path_weight(weight: Tensor) -> Tensor:
+    """``sum_l w_il`` per trajectory, 1 where it is 0 (such a trajectory contributes 0)."""
+    total_weight = weight.sum(-1)
+    return torch.where(total_weight > 0, total_weight, torch.ones_like(total_weight))
+
+
+def group_relative_policy_credit(
+    log_prob: Tensor,
+    sample_log_prob: Tensor,
+    advantage: Tensor,
+    path_index: Tensor,
+    path_weight: Tensor,
+    clip_epsilon: float | Tensor,
+) -> Tensor:
+    """Closed-form gradient of :func:`group_relative_policy_loss` w.r.t. ``log_prob``. Detached.
+
+    The clipped surrogate is not linear in ``log_prob``, but its derivative per path element
+    is known once the ratios are: ``d/dl -min(r A, clip(r, 1-e, 1+e) A) = -A r`` where the
+    unclipped branch is the minimum (ties included: inside the clip range both branches
+    agree) and 0 where the clipped one is. Weighted by ``w_il / sum_l w_il / (number of
+    trajectories)`` and summed over the path elements that read each transition. It is what
+    the two-pass (``micro_batch``) gradient of ``FlowGRPOLoss`` multiplies each
+    transition's recomputed ``log_prob`` by.
+
+    Args:
+        log_prob, sample_log_prob, advantage, path_index, path_weight, clip_epsilon: as in
+            :func:`group_relative_policy_loss`.
+
+    Returns:
+        Tensor of shape ``[*groups, U]``, in :func:`statistics_dtype`.
+
+    Examples:
+        >>> index, weight = torch.tensor([[[0], [1]]]), torch.ones(1, 2, 1)
+        >>> group_relative_policy_credit(torch.zeros(1, 2), torch.zeros(1, 2), torch.tensor([[1.0, -1.0]]),
+        ...                              index, weight, 0.2)  # on-policy: -A / (G K)
+        tensor([[-0.5000,  0.5000]])
+    """
+    dtype = statistics_dtype(log_prob, sample_log_prob, advantage, path_weight)
+    log_prob, sample_log_prob = log_prob.detach(), sample_log_prob.detach()
+    ratio = torch.exp(gather_path(log_prob, path_index).to(dtype) - gather_path(sample_log_prob, path_index).to(dtype))
+    advantage = advantage.detach().to(dtype).unsqueeze(-1)
+    unclipped = ratio * advantage
+    clipped = ratio.clamp(1.0 - clip_epsilon, 1.0 + clip_epsilon) * advantage
+    # Where the clipped branch is strictly smaller, the clamp is active: zero derivative.
+    slope = torch.where(unclipped <= clipped, -unclipped, torch.zeros_like(unclipped))
+    weight = path_weight.to(dtype)
+    num_trajectories = max(path_index.shape[:-1].numel(), 1)
+    contribution = slope * weight / (_total_path_weight(weight).unsqueeze(-1) * num_trajectories)
+    return _scatter_to_transitions(contribution, path_index, log_prob.shape[-1])
 
 
 def gaussian_kl(mean: Tensor, std: Tensor, ref_mean: Tensor, ref_std: Tensor) -> Tensor:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import numbers
+from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import nn
 
 from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
@@ -13,15 +13,16 @@ from torchrl_tmpo.objectives.functional import (
     MatchingTerms,
     _check_beta,
     _check_eps,
+    _log_target,
     credit_from_terms,
     diagnostics_from_terms,
     masked_mean,
-    matching_terms,
     path_scores,
+    statistics_dtype,
+    terms_from_log_target,
     transition_credit,
-    used_transitions,
 )
-from torchrl_tmpo.objectives.two_pass import two_pass_loss
+from torchrl_tmpo.objectives.two_pass import LinearTerm
 
 __all__ = ["TrajectoryMatchingLoss"]
 
@@ -62,7 +63,10 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             against the sampling policy, ``q ∝ exp(beta R~ + s_ref - s_old)`` and
             ``p ∝ exp(s - s_old)`` (needs ``reference_actor`` and the recorded
             ``sample_log_prob``). Its fixed point is the KL-regularized optimum
-            ``pi ∝ pi_ref exp(beta R~)``; see ``docs/architecture.md``.
+            ``pi ∝ pi_ref exp(beta R~)``; see ``docs/architecture.md``. The reference
+            log-densities are computed once per batch, on the used transitions only, and
+            cached in the batch at ``reference_log_prob`` inside ``transitions`` (see
+            :meth:`cache_reference_log_prob`); a batch that holds them is not rescored.
         standardize_rewards: ``True`` (the paper) standardizes rewards within each group;
             ``False`` uses ``q ∝ exp(beta R)`` with beta an explicit inverse temperature.
         micro_batch: if set (a positive int), the two-pass exact gradient: the forward
@@ -91,6 +95,23 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         ('trajectories', 'reward')
     """
 
+    @dataclass
+    class _AcceptedKeys(TrajectoryGroupLoss._AcceptedKeys):
+        """Configurable keys: those of :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`, and
+
+        Attributes:
+            reference_log_prob: key *inside* ``transitions`` of the reference actor's
+                log-densities ``[G, U]`` (``target="anchored"``): read when present, written
+                by the first forward on a batch without it (and by
+                :meth:`~TrajectoryMatchingLoss.cache_reference_log_prob`), so further epochs
+                over the batch do not rescore the reference. 0 at transitions that no path
+                reads with a non-zero weight.
+        """
+
+        reference_log_prob: NestedKey = "reference_log_prob"
+
+    default_keys = _AcceptedKeys
+
     _schedulable_buffers = frozenset({"beta", "kl_to_ref_coeff"})
 
     def __init__(
@@ -113,6 +134,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             reference_actor=reference_actor,
             kl_to_ref_coeff=kl_to_ref_coeff,
             reward_eps=reward_eps,
+            micro_batch=micro_batch,
         )
         _check_beta(beta)
         _check_eps(standardize_eps, "standardize_eps")
@@ -122,17 +144,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             raise ValueError("target='anchored' needs a reference_actor (the policy to anchor to).")
         if target == "paper" and reference_actor is not None and kl_to_ref_coeff is None:
             raise ValueError("reference_actor is unused: give kl_to_ref_coeff or target='anchored'.")
-        if micro_batch is not None:
-            # bool is an int subclass: micro_batch=True would silently mean chunks of 1.
-            if isinstance(micro_batch, bool) or not isinstance(micro_batch, numbers.Integral):
-                raise TypeError(
-                    f"micro_batch must be a positive int (transitions per chunk) or None, got {micro_batch!r}."
-                )
-            if micro_batch < 1:
-                raise ValueError(f"micro_batch must be a positive int or None, got {micro_batch!r}.")
-            micro_batch = int(micro_batch)
         self.register_coeff_buffer("beta", beta)
-        self.micro_batch = micro_batch
         self.target = target
         self.standardize_rewards = standardize_rewards
         self.standardize_eps = standardize_eps
@@ -153,98 +165,117 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         batch = self._read_groups(tensordict, read_sample_log_prob=self.target == "anchored")
         if self.micro_batch is None:
-            scores = path_scores(self._transition_log_prob(batch.transitions), batch.path_index, batch.path_weight)
-            terms, scores = self._terms(scores, batch)
+            terms, scores = self._terms(self._per_transition(self._transition_log_prob, batch), batch)
             out = {"loss_tm": masked_mean(terms.kl, terms.informative)}
-            out.update(self._reference_kl_terms(batch.transitions, batch.path_index, batch.path_weight))
+            out.update(self._reference_kl_terms(batch))
         else:
             out, terms, scores = self._two_pass_forward(batch)
         out.update(diagnostics_from_terms(terms, scores))
         return TensorDict(out, batch_size=[])
+
+    def cache_reference_log_prob(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Scores the reference actor on a batch once and stores it there (``target="anchored"``).
+
+        Writes ``tensor_keys.reference_log_prob`` inside ``tensor_keys.transitions``
+        (``[G, U]``; 0 at transitions no path reads with a non-zero weight), which every
+        forward reads instead of calling the reference actor. ``forward`` does this by
+        itself on a batch it sees twice; call this method before splitting a batch into
+        minibatches (or extending a replay buffer with it), whose copies would otherwise be
+        scored one by one. The cache does not follow the reference actor: if it changes,
+        call this method again (it always rescores) or delete the entry.
+        Only the grouped layout holds the cache (a flat layout is regrouped into a new
+        TensorDict on every call: regroup it once with ``group_by_id``).
+
+        Args:
+            tensordict: a grouped trajectory-group batch.
+
+        Returns:
+            ``tensordict``, with the entry written in place.
+
+        Examples:
+            >>> import copy
+            >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
+            >>> actor = GaussianStepActor(event_dim=2)
+            >>> loss = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=copy.deepcopy(actor))
+            >>> td = loss.cache_reference_log_prob(random_groups(actor, num_groups=2, group_size=4, steps=3))
+            >>> td["transitions", "reference_log_prob"].shape
+            torch.Size([2, 12])
+        """
+        if self.target != "anchored":
+            raise ValueError("cache_reference_log_prob is for target='anchored' (the only target that reads it).")
+        if self._is_flat_layout(tensordict):
+            raise ValueError(
+                "cache_reference_log_prob needs the grouped layout; a flat layout (with "
+                f"{self.tensor_keys.group_id!r}) is regrouped into a new TensorDict on every call, which "
+                "would not keep the cache. Regroup it once with torchrl_tmpo.data.group_by_id."
+            )
+        batch = self._read_groups(tensordict, read_sample_log_prob=True)
+        batch.transitions.set(self.tensor_keys.reference_log_prob, self._compute_reference_log_prob(batch))
+        return tensordict
 
     def _coefficient_checks(self):
         # beta is schedulable (loss.beta = ...): checked with the batch, in the same host sync.
         beta = self.beta.detach()
         return [(~torch.isfinite(beta) | (beta < 0), lambda: f"beta must be a finite scalar >= 0, got {beta.item()}.")]
 
-    def _terms(self, scores: torch.Tensor, batch: GroupBatch) -> tuple[MatchingTerms, torch.Tensor]:
-        """Validates the scores, anchors them if asked, and computes the matching terms.
+    def _terms(self, log_prob: torch.Tensor, batch: GroupBatch) -> tuple[MatchingTerms, torch.Tensor]:
+        """Scores, validates and anchors (if asked) ``log_prob``, and computes the matching terms.
+
+        The log-target is computed here once per forward and handed on as a tensor: the KL,
+        the credit (two-pass) and the diagnostics all read these terms.
 
         Returns ``(terms, policy scores)``: unchanged scores for the paper's target. The
         anchored target matches ``pi_ref * exp(beta R~)`` with importance weights against
         the sampling policy: ``log q = beta R~ + s_ref - s_old + c`` and ``log p = s - s_old + c``.
         """
+        scores = path_scores(log_prob, batch.path_index, batch.path_weight)
         prior, reference_scores = None, None
         if self.target == "anchored":
-            with torch.no_grad():
-                reference_log_prob = self._maybe_chunked(self._reference_log_prob, batch.transitions)
-            reference_scores = path_scores(reference_log_prob, batch.path_index, batch.path_weight)
-        self._check_scores(scores, batch.reward, reference_scores)
+            reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
+        self._check_scores(scores, batch.informative, reference_scores)
         if self.target == "anchored":
             old_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
             scores, prior = scores - old_scores, reference_scores - old_scores
-        terms = matching_terms(
-            scores, batch.reward, self.beta.detach(), self.reward_eps, prior, self.standardize_rewards,
-            standardize_eps=self.standardize_eps, uniform_uninformative=True,
+        log_target = _log_target(
+            batch.reward, self.beta.detach(), self.standardize_eps, prior, self.standardize_rewards,
+            batch.informative, statistics_dtype(scores, batch.reward, prior),
         )
-        return terms, scores
+        return terms_from_log_target(scores, log_target, batch.informative), scores
 
-    def _reference_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
+    def _reference_log_prob(self, batch: GroupBatch) -> torch.Tensor:
+        """The reference log-densities ``[*groups, U]``: cached in the batch, or computed and cached."""
+        key, transitions = self.tensor_keys.reference_log_prob, batch.transitions
+        cached = transitions.get(key, None)
+        if cached is not None:
+            # Like the recorded log-density, a trailing singleton ([*groups, U, 1]) is accepted.
+            if cached.ndim == transitions.batch_dims + 1 and cached.shape[-1] == 1:
+                cached = cached.squeeze(-1)
+            if cached.shape != transitions.batch_size:
+                raise ValueError(
+                    f"{key!r} inside {self.tensor_keys.transitions!r} (the cached reference log-density) has shape "
+                    f"{tuple(cached.shape)}, expected one per transition, {tuple(transitions.batch_size)}. "
+                    "Delete it to have it recomputed."
+                )
+            return cached.detach()
+        reference_log_prob = self._compute_reference_log_prob(batch)
+        if not transitions.is_locked:  # a locked batch is scored on every call
+            transitions.set(key, reference_log_prob)
+        return reference_log_prob
+
+    def _compute_reference_log_prob(self, batch: GroupBatch) -> torch.Tensor:
+        with torch.no_grad():
+            return self._per_transition(self._reference_transition_log_prob, batch)
+
+    def _reference_transition_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
         return self.reference_actor.log_prob(transitions, **self._log_prob_kwargs)
 
     def _two_pass_forward(self, batch: GroupBatch):
-        transitions, path_index, path_weight = batch.transitions, batch.path_index, batch.path_weight
-        num_transitions = transitions.batch_size[-1]
         with torch.no_grad():
-            log_prob = self._maybe_chunked(self._transition_log_prob, transitions)
-            terms, scores = self._terms(path_scores(log_prob, path_index, path_weight), batch)
+            terms, scores = self._terms(self._per_transition(self._transition_log_prob, batch), batch)
             loss_value = masked_mean(terms.kl, terms.informative)
-            log_prob_coef = transition_credit(credit_from_terms(terms), path_index, path_weight, num_transitions)
-            values, kl_coef = [loss_value], None
-            if self.kl_to_ref_coeff is not None:
-                used = used_transitions(path_index, path_weight, num_transitions)
-                kl_to_ref = masked_mean(self._maybe_chunked(self._transition_reference_kl, transitions), used)
-                kl_coef = self.kl_to_ref_coeff * used.to(kl_to_ref.dtype) / used.sum().clamp_min(1)
-                values.append(self.kl_to_ref_coeff * kl_to_ref)
-        params = [p for p in self.actor_network.parameters() if p.requires_grad]
-
-        def backward_fn(grad_outputs):
-            return self._micro_batched_gradients(
-                transitions, params, log_prob_coef, kl_coef, grad_outputs
+            credit = transition_credit(
+                credit_from_terms(terms), batch.path_index, batch.path_weight, batch.transitions.batch_size[-1]
             )
-
-        losses = two_pass_loss(values, params, backward_fn)
-        out = {"loss_tm": losses[0]}
-        if self.kl_to_ref_coeff is not None:
-            out["loss_kl_to_ref"], out["kl_to_ref"] = losses[1], kl_to_ref
+            term = LinearTerm(self._transition_log_prob, self._on_used(credit, batch))
+        out = self._two_pass_with_reference_kl("loss_tm", loss_value, term, batch)
         return out, terms, scores
-
-    def _maybe_chunked(self, per_transition_fn, transitions: TensorDictBase) -> torch.Tensor:
-        """``per_transition_fn`` over at most ``micro_batch`` transitions at a time (if set)."""
-        if self.micro_batch is None:
-            return per_transition_fn(transitions)
-        flat = transitions.reshape(-1)
-        pieces = [per_transition_fn(flat[start : start + self.micro_batch])
-                  for start in range(0, flat.batch_size[0], self.micro_batch)]
-        return torch.cat(pieces).reshape(transitions.batch_size)
-
-    def _micro_batched_gradients(self, transitions, params, log_prob_coef, kl_coef, grad_outputs):
-        flat = transitions.reshape(-1)
-        coefficients = [grad_outputs[0] * log_prob_coef.reshape(-1)]
-        if kl_coef is not None:
-            coefficients.append(grad_outputs[1] * kl_coef.reshape(-1))
-        # Transitions whose every coefficient is zero contribute nothing: skip them.
-        active = torch.stack(coefficients).ne(0).any(0).nonzero().squeeze(-1)
-        grads = [torch.zeros_like(p) for p in params]
-        for chunk_index in active.split(self.micro_batch):
-            chunk = flat[chunk_index]
-            with torch.enable_grad():
-                objective = (coefficients[0][chunk_index] * self._transition_log_prob(chunk)).sum()
-                if kl_coef is not None:
-                    kl = self._transition_reference_kl(chunk)
-                    objective = objective + (coefficients[1][chunk_index] * kl).sum()
-                chunk_grads = torch.autograd.grad(objective, params, allow_unused=True)
-            for total, grad in zip(grads, chunk_grads):
-                if grad is not None:
-                    total.add_(grad)
-        return grads

@@ -6,16 +6,25 @@ gradient of ``sum_u coef_u * term_u`` evaluated chunk by chunk. :func:`two_pass_
 packages that as an ordinary differentiable tensor: its value comes from a
 no-grad pass, and calling ``.backward()`` on it recomputes the transitions in
 micro-batches, so peak memory is that of one micro-batch whatever K and U are.
+
+:func:`linear_two_pass_loss` is the generic form both group losses use: given, for each
+loss value, a per-transition term function (``actor.log_prob``, a per-transition KL) and
+the coefficient of each transition's term (``d value / d term_u``, known after the no-grad
+pass), it returns the values wired to :func:`linear_terms_gradient`. The loss need not be
+linear in the terms, only its gradient must be expressible by such coefficients (exact for
+the matching KL and for PPO's clipped surrogate once the ratios are known).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
+from tensordict import TensorDictBase
 from torch import Tensor
 
-__all__ = ["two_pass_loss"]
+__all__ = ["LinearTerm", "chunked_apply", "linear_terms_gradient", "linear_two_pass_loss", "two_pass_loss"]
 
 
 _SECOND_BACKWARD = (
@@ -106,3 +115,155 @@ def two_pass_loss(
         RuntimeError: Trying to backward through the two-pass (micro_batch) loss a second time: ...
     """
     return _TwoPassGradient.apply(backward_fn, len(values), *values, *params)
+
+
+class LinearTerm(NamedTuple):
+    """One loss value's per-transition term and its coefficients (:func:`linear_two_pass_loss`).
+
+    Attributes:
+        fn: maps a flat TensorDict of transitions (batch ``[n]``) to their terms ``[n]``
+            (e.g. ``actor.log_prob``), differentiable w.r.t. the parameters.
+        coefficient: ``[N]`` detached ``d value / d term_u`` of each row the gradient runs
+            over (the rows of ``index``, or every row of the flattened transitions).
+    """
+
+    fn: Callable[[TensorDictBase], Tensor]
+    coefficient: Tensor
+
+
+def chunked_apply(
+    fn: Callable[[TensorDictBase], Tensor],
+    transitions: TensorDictBase,
+    chunk_size: int | None = None,
+    index: Tensor | None = None,
+) -> Tensor:
+    """``fn`` on the rows ``index`` of the flattened ``transitions``, ``chunk_size`` rows at a time.
+
+    Args:
+        fn: per-transition function, flat TensorDict ``[n]`` -> ``[n]``.
+        transitions: TensorDict of any batch shape; its rows are those of ``reshape(-1)``.
+        chunk_size: at most this many rows per call (None: one call).
+        index: ``[n]`` long row indices (None: every row, in order).
+
+    Returns:
+        ``[n]``: ``fn``'s values concatenated in row order (``[N]`` without ``index``).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"x": torch.arange(6.0).reshape(2, 3)}, [2, 3])
+        >>> calls = []
+        >>> def double(chunk):
+        ...     calls.append(chunk.batch_size[0])
+        ...     return 2 * chunk["x"]
+        >>> chunked_apply(double, td, chunk_size=2, index=torch.tensor([0, 4, 5])), calls
+        (tensor([ 0.,  8., 10.]), [2, 1])
+    """
+    flat = transitions.reshape(-1)
+    num_rows = flat.batch_size[0] if index is None else index.shape[0]
+    if chunk_size is None or chunk_size >= num_rows:
+        return fn(flat if index is None else flat[index])
+    pieces = []
+    for start in range(0, num_rows, chunk_size):
+        rows = slice(start, start + chunk_size) if index is None else index[start : start + chunk_size]
+        pieces.append(fn(flat[rows]))
+    return torch.cat(pieces)
+
+
+def linear_terms_gradient(
+    transitions: TensorDictBase,
+    terms: Sequence[LinearTerm],
+    params: Sequence[Tensor],
+    chunk_size: int,
+    index: Tensor | None = None,
+    scales: Sequence[Tensor | float] | None = None,
+) -> list[Tensor]:
+    """Gradient of ``sum_j scales[j] * sum_u terms[j].coefficient[u] * terms[j].fn(u)``, chunk by chunk.
+
+    Rows whose every scaled coefficient is 0 contribute nothing and are not recomputed
+    (uninformative groups, clipped ratios, backward calls that reach one value only); the
+    others are recomputed ``chunk_size`` at a time, each chunk's graph freed before the next.
+    One host sync (finding those rows).
+
+    Args:
+        transitions: TensorDict of any batch shape (rows of ``reshape(-1)``).
+        terms: the per-transition terms and their coefficients.
+        params: tensors to differentiate w.r.t.
+        chunk_size: rows per recomputation.
+        index: ``[n]`` long rows the coefficients refer to (None: every row).
+        scales: one multiplier per term (e.g. the incoming gradient of its loss value).
+
+    Returns:
+        One gradient per parameter (zeros where no term reaches it).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> weight = torch.nn.Parameter(torch.tensor(3.0))
+        >>> td = TensorDict({"x": torch.tensor([1.0, 2.0, 4.0])}, [3])
+        >>> term = LinearTerm(lambda chunk: weight * chunk["x"], torch.tensor([1.0, 0.0, 0.5]))
+        >>> linear_terms_gradient(td, [term], [weight], chunk_size=1)  # 1 * 1 + 0.5 * 4
+        [tensor(3.)]
+    """
+    flat = transitions.reshape(-1)
+    scales = [1.0] * len(terms) if scales is None else list(scales)
+    coefficients = [scale * term.coefficient.reshape(-1) for scale, term in zip(scales, terms)]
+    # Transitions whose every coefficient is zero contribute nothing: skip them.
+    active = torch.stack(torch.broadcast_tensors(*coefficients)).ne(0).any(0).nonzero().squeeze(-1)
+    grads = [torch.zeros_like(p) for p in params]
+    for positions in active.split(chunk_size):
+        chunk = flat[positions if index is None else index[positions]]
+        with torch.enable_grad():
+            objective = sum(
+                (coefficient[positions] * term.fn(chunk)).sum() for coefficient, term in zip(coefficients, terms)
+            )
+            chunk_grads = torch.autograd.grad(objective, params, allow_unused=True)
+        for total, grad in zip(grads, chunk_grads):
+            if grad is not None:
+                total.add_(grad)
+    return grads
+
+
+def linear_two_pass_loss(
+    values: Sequence[Tensor],
+    terms: Sequence[LinearTerm],
+    transitions: TensorDictBase,
+    params: Sequence[Tensor],
+    chunk_size: int,
+    index: Tensor | None = None,
+) -> tuple[Tensor, ...]:
+    """:func:`two_pass_loss` for losses whose gradient is linear in per-transition terms.
+
+    ``values[j]`` (computed without a graph) gets the gradient
+    ``sum_u terms[j].coefficient[u] * grad terms[j].fn(u)``, recomputed ``chunk_size``
+    transitions at a time (:func:`linear_terms_gradient`).
+
+    Args:
+        values: scalar loss values, one per term.
+        terms: :class:`LinearTerm` of each value.
+        transitions: the transitions the terms are evaluated on (rows of ``reshape(-1)``).
+        params: tensors the gradient flows to.
+        chunk_size: transitions per recomputation.
+        index: ``[n]`` long rows the coefficients refer to (None: every row).
+
+    Returns:
+        One differentiable tensor per value, as :func:`two_pass_loss`.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> weight = torch.nn.Parameter(torch.tensor(2.0))
+        >>> td = TensorDict({"x": torch.arange(4.0)}, [4])
+        >>> with torch.no_grad():  # loss = sum_u (w x_u)^2 / 2: d loss / d term_u = term_u
+        ...     term_values = weight * td["x"]
+        ...     value = (term_values**2).sum() / 2
+        >>> (loss,) = linear_two_pass_loss([value], [LinearTerm(lambda c: weight * c["x"], term_values)],
+        ...                                td, [weight], chunk_size=3)
+        >>> loss.backward()
+        >>> loss.item(), weight.grad.item()  # w * sum x^2
+        (28.0, 28.0)
+    """
+    if len(values) != len(terms):
+        raise ValueError(f"linear_two_pass_loss needs one term per value, got {len(values)} and {len(terms)}.")
+
+    def backward_fn(grad_outputs):
+        return linear_terms_gradient(transitions, terms, params, chunk_size, index, scales=grad_outputs)
+
+    return two_pass_loss(values, params, backward_fn)
