@@ -8,21 +8,20 @@ from torchrl.envs.transforms import MultiAction
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
 from torchrl_tmpo.data import independent_groups
-from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowNoise, FlowSampler, FlowSDE, NoiseHead
+from torchrl_tmpo.modules import FlowNoise, NoiseHead
 
+import functools  # noqa: E402
 
-def _policy(horizon=4, execute=2, observation_dim=3, action_dim=1, instruction_dim=0, kernel=None, seed=0):
-    torch.manual_seed(seed)
-    net = ChunkVelocity(horizon, action_dim, observation_dim, instruction_dim, hidden=32, num_blocks=1)
-    sampler = FlowSampler(net, kernel or FlowSDE(0.5), event_shape=(horizon, action_dim), num_steps=3)
-    return ActionChunkPolicy(sampler, execute_horizon=execute,
-                             instruction_key="instruction" if instruction_dim else None)
+from conftest import make_chunk_policy  # noqa: E402
+
+_chunk_policy = functools.partial(make_chunk_policy, num_steps=3, hidden=32, generator=False)
+
 
 
 def test_rollout_through_multi_action_keeps_chunks_and_transitions():
     env = TransformedEnv(GymEnv("Pendulum-v1"), MultiAction())
     env.set_seed(0)
-    policy = _policy()
+    policy = _chunk_policy()
     rollout = env.rollout(3, policy)
     assert rollout["action"].shape == (3, 2, 1)
     assert rollout["vla_action", "chunk"].shape == (3, 4, 1)
@@ -34,7 +33,7 @@ def test_rollout_through_multi_action_keeps_chunks_and_transitions():
 
 
 def test_instruction_conditions_the_chunk():
-    policy = _policy(instruction_dim=2)
+    policy = _chunk_policy(instruction_dim=2)
     obs = torch.zeros(4, 3)
     generator_seed = 3
     chunks = []
@@ -47,7 +46,7 @@ def test_instruction_conditions_the_chunk():
 
 @pytest.mark.parametrize("loss_cls", [TrajectoryMatchingLoss, FlowGRPOLoss])
 def test_gradient_reaches_the_action_expert_through_both_losses(loss_cls):
-    policy = _policy(kernel=FlowNoise(NoiseHead((4, 1), hidden=8)))
+    policy = _chunk_policy(kernel=FlowNoise(NoiseHead((4, 1), hidden=8)))
     obs = torch.randn(3, 1, 3).expand(3, 5, 3).reshape(15, 3)  # 3 groups x 5 slots, shared observation
     td = policy(TensorDict({"observation": obs}, [15]))
     reward = -td["vla_action", "chunk"].pow(2).sum((-1, -2)).reshape(3, 5)
@@ -61,4 +60,4 @@ def test_gradient_reaches_the_action_expert_through_both_losses(loss_cls):
 
 def test_chunk_shorter_than_executed_prefix_raises():
     with pytest.raises(ValueError, match=r"execute_horizon=5 must lie in \[1, H=4\]"):
-        _policy(horizon=4, execute=5)
+        _chunk_policy(horizon=4, execute=5)

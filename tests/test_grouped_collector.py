@@ -8,7 +8,8 @@ from torchrl.envs import EnvBase, GymEnv, SerialEnv
 
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors.grouped_collector import GroupedCollector
-from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
+from torchrl_tmpo.modules import ActionChunkPolicy
+from conftest import make_chunk_policy as _policy  # noqa: E402
 
 
 class TerminatingEnv(EnvBase):
@@ -38,12 +39,6 @@ class TerminatingEnv(EnvBase):
                            "reward": -tensordict["action"].abs(), "done": torch.tensor([done]),
                            "terminated": torch.tensor([done])}, [])
 
-
-def _policy(observation_dim, horizon=4, execute=2, seed=0, action_dim=1):
-    torch.manual_seed(seed)
-    net = ChunkVelocity(horizon, action_dim, observation_dim, hidden=16, num_blocks=1)
-    sampler = FlowSampler(net, FlowSDE(0.5), event_shape=(horizon, action_dim), num_steps=2)
-    return ActionChunkPolicy(sampler, execute_horizon=execute, generator=torch.Generator().manual_seed(seed))
 
 
 def _collect(env_fn, groups=3, size=2, max_steps=7, seed=0, **kwargs):

@@ -15,7 +15,7 @@ from torchrl_tmpo.collectors.grouped_collector import GROUPED_STATE_KEY, Grouped
 from torchrl_tmpo.envs import WallDetourEnv
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
 from torchrl_tmpo.envs.shared_reset import SlotEnvFactory
-from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
+from conftest import make_chunk_policy as _policy  # noqa: E402
 
 
 class StepFailEnv(EnvBase):
@@ -63,13 +63,6 @@ def _failing_worker_env():
 def _pendulum_groups():
     return SerialEnv(4, lambda: GymEnv("Pendulum-v1"))
 
-
-def _policy(observation_dim, action_dim=1, seed=0, generator=True):
-    torch.manual_seed(seed)
-    net = ChunkVelocity(4, action_dim, observation_dim, hidden=16, num_blocks=1)
-    sampler = FlowSampler(net, FlowSDE(0.5), event_shape=(4, action_dim), num_steps=2)
-    return ActionChunkPolicy(sampler, execute_horizon=2,
-                             generator=torch.Generator().manual_seed(seed) if generator else None)
 
 
 def _alive_children():

@@ -17,7 +17,7 @@ from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import GroupedCollector
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
 from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS
-from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
+from conftest import make_chunk_policy as _policy  # noqa: E402
 
 needs_robotics = pytest.mark.skipif(not HAS_GYMNASIUM_ROBOTICS, reason="gymnasium-robotics is not installed")
 PENDULUM = functools.partial(gymnasium.make, "Pendulum-v1")
@@ -80,12 +80,6 @@ def _pendulum_observation(env):
 def _seeds(*seeds):
     return TensorDict({GymnasiumGroupEnv.group_seed_key: torch.tensor(seeds)}, [len(seeds)])
 
-
-def _policy(observation_dim, action_dim, horizon=4, execute=2, seed=0):
-    torch.manual_seed(seed)
-    net = ChunkVelocity(horizon, action_dim, observation_dim, hidden=16, num_blocks=1)
-    sampler = FlowSampler(net, FlowSDE(0.5), event_shape=(horizon, action_dim), num_steps=2)
-    return ActionChunkPolicy(sampler, execute_horizon=execute, generator=torch.Generator().manual_seed(seed))
 
 
 def _observations(observation, keys):

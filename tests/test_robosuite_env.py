@@ -13,10 +13,14 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 
 from torchrl_tmpo.collectors.grouped_collector import GroupedCollector  # noqa: E402
 from torchrl_tmpo.envs.robosuite_env import SUCCESS_KEY, robosuite_env, robosuite_group_env  # noqa: E402
-from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE  # noqa: E402
+
+import functools  # noqa: E402
+
+from conftest import make_chunk_policy  # noqa: E402
 
 HORIZON = 8
 FLOW_STEPS = 2  # sampler transitions per query
+_chunk_policy = functools.partial(make_chunk_policy, num_steps=FLOW_STEPS)
 
 
 @pytest.fixture(scope="module")
@@ -117,18 +121,12 @@ def test_the_horizon_truncates(env):
     assert not td["next", "terminated"].any() and not td["next", "done"][:-1].any()
 
 
-def _policy(observation_dim, action_dim, horizon=4, execute=2, seed=0):
-    torch.manual_seed(seed)
-    net = ChunkVelocity(horizon, action_dim, observation_dim, hidden=16, num_blocks=1)
-    sampler = FlowSampler(net, FlowSDE(0.5), event_shape=(horizon, action_dim), num_steps=FLOW_STEPS)
-    return ActionChunkPolicy(sampler, execute_horizon=execute, generator=torch.Generator().manual_seed(seed))
-
 
 def test_grouped_collector_groups_share_resets(env):
     groups, size, seed = 2, 2, 5
     batched = robosuite_group_env(groups, size, horizon=HORIZON)
     observation_dim = batched.observation_spec["observation"].shape[-1]
-    policy = _policy(observation_dim, batched.action_spec.shape[-1])
+    policy = _chunk_policy(observation_dim, batched.action_spec.shape[-1])
     collector = GroupedCollector(batched, policy, num_groups=groups, group_size=size, max_steps=4,
                                  total_groups=groups, seed=seed)
     td = next(iter(collector))
