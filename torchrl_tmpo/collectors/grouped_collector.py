@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numbers
-import sys
 import time
 import traceback
 import warnings
@@ -17,6 +16,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.batched_envs import BatchedEnvBase
 
+from torchrl_tmpo.collectors.torchrl_internals import frames_collected, runner_output_queue, write_batches_in_place
 from torchrl_tmpo.data.trajectory_groups import independent_groups
 from torchrl_tmpo.envs.shared_reset import pop_error_reports, static_attribute
 from torchrl_tmpo.modules.action_chunk_policy import GENERATOR_STATE_KEY
@@ -29,8 +29,6 @@ STEP_REWARD_KEY = "reward"  # the compacted per-step rewards inside the recorded
 DONE_NAME = "done"  # the last element of the env's done key that is the union of terminated/truncated
 WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
 GROUPED_STATE_KEY = "grouped_collector"  # GroupedCollector.state_dict()'s own entry
-# TorchRL's multi-process worker loop (torchrl/collectors/_runner.py) and its output queue.
-_RUNNER_FUNCTION, _RUNNER_QUEUE = "_main_async_collector_impl", "queue_out"
 # A failing worker stays alive this long after sending its error, so that the parent, which
 # polls the queue and checks its workers in turn, reads the error before it sees a dead worker.
 _FAILURE_GRACE_S = 0.5
@@ -118,17 +116,6 @@ class _WorkerFailure:
 
     def __reduce__(self):
         return _raise_worker_error, (self.message,)
-
-
-def _runner_queue() -> Any | None:
-    """The output queue of the TorchRL worker loop running this collector, or None."""
-    frame = sys._getframe(1)
-    while frame is not None:
-        if frame.f_code.co_name == _RUNNER_FUNCTION:
-            queue = frame.f_locals.get(_RUNNER_QUEUE)
-            return queue if hasattr(queue, "put") else None
-        frame = frame.f_back
-    return None
 
 
 class GroupedCollector(Collector):
@@ -311,12 +298,13 @@ class GroupedCollector(Collector):
         if self.return_same_td:
             # Multi-process runners share the first batch's memory and then only signal: every
             # batch is written in place into it (fixed shapes, see max_queries).
-            self._use_buffers, self._final_rollout = True, TensorDict()
+            write_batches_in_place(self)
         if not hasattr(self.chunk_policy, "execute_horizon"):
             raise TypeError(
                 f"GroupedCollector needs an ActionChunkPolicy, got {type(self.chunk_policy).__name__}."
             )
         self._iteration = 0
+        self._shared_batch = None  # under multi-process runners: the batch every rollout writes into
         # The env's "done" (it also lists "terminated" / "truncated"; "done" is their union).
         dones = [key for key in self.env.done_keys if (key if isinstance(key, str) else key[-1]) == DONE_NAME]
         self._done_key = dones[0] if dones else self.env.done_keys[0]
@@ -324,7 +312,7 @@ class GroupedCollector(Collector):
     @property
     def frames(self) -> int:
         """Trajectory groups yielded so far (TorchRL's frame counter; see the class docstring)."""
-        return int(self._frames)
+        return frames_collected(self)
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
         """Sets the base seed of the shared resets (and the env's); returns the next free seed."""
@@ -431,7 +419,7 @@ class GroupedCollector(Collector):
         The parent raises it on reading (see ``_WorkerFailure``); without a worker loop
         (a single process, Ray) this does nothing.
         """
-        queue = _runner_queue() if self.worker_idx is not None else None
+        queue = runner_output_queue() if self.worker_idx is not None else None
         if queue is None:
             return
         message = (
@@ -502,11 +490,11 @@ class GroupedCollector(Collector):
         if not self.return_same_td:
             return out
         # Multi-process runners read every batch from the first one's (shared) memory.
-        if getattr(self, "_shared_out", None) is None:
-            self._shared_out = out
+        if self._shared_batch is None:
+            self._shared_batch = out
         else:
-            self._shared_out.update_(out)
-        return self._shared_out
+            self._shared_batch.update_(out)
+        return self._shared_batch
 
     def _check_record_keys(self, next_td: TensorDictBase) -> None:
         missing = [key for key in self.record_keys if key not in next_td.keys(True)]
