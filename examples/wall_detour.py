@@ -44,21 +44,13 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
-from torchrl_tmpo.collectors import GroupedCollector, SuccessEfficiencyReward  # noqa: E402
-from torchrl_tmpo.envs import WallDetourEnv, wall_detour_demonstrations  # noqa: E402
-from torchrl_tmpo.envs.wall_detour_maze import (  # noqa: E402
-    MAZE_ROUTE_BOUNDARY,
-    POLICY_OBSERVATION_KEY,
-    wall_detour_maze_demonstrations,
-    wall_detour_maze_env,
-    wall_detour_maze_map,
-)
-from torchrl_tmpo.metrics import label_routes, route_coverage  # noqa: E402
+from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
+from torchrl_tmpo.envs import wall_detour_task  # noqa: E402
+from torchrl_tmpo.metrics import route_coverage  # noqa: E402
 from torchrl_tmpo.modules import (  # noqa: E402
     ActionChunkPolicy,
     ChunkVelocity,
@@ -68,7 +60,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     NoiseHead,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
+from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
 METHODS = {
     "tmpo": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True},
@@ -80,11 +72,6 @@ METHODS = {
     "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
 }
 DEFAULT_METHODS = ["tmpo", "tmpo_anchored_raw", "reward_max_flow_sde", "reward_max_flow_noise"]
-# Per env: budget L, chunk H and H', the policy's observation, what the collector records.
-ENV_DEFAULTS = {
-    "torch": {"max_steps": 40, "horizon": 8, "execute": 4},
-    "pointmaze": {"max_steps": 250, "horizon": 16, "execute": 8},
-}
 
 
 def parse_args() -> argparse.Namespace:
@@ -112,34 +99,29 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates")
     ExperimentCheckpoint.add_arguments(parser, every=25)
     args = parser.parse_args()
-    if args.settings:
-        METHODS.update(json.loads(args.settings))
-    unknown = [name for name in args.methods if name not in METHODS]
+    args.method_settings = {**METHODS, **(json.loads(args.settings) if args.settings else {})}
+    unknown = [name for name in args.methods if name not in args.method_settings]
     if unknown:
-        parser.error(f"unknown methods {unknown}; known: {list(METHODS)}")
-    for name, value in ENV_DEFAULTS[args.env].items():
+        parser.error(f"unknown methods {unknown}; known: {list(args.method_settings)}")
+    task = wall_detour_task(args.env)
+    for name in ("max_steps", "horizon", "execute"):
         if getattr(args, name) is None:
-            setattr(args, name, value)
+            setattr(args, name, getattr(task, name))
     if args.quick:
         args.seeds, args.iterations, args.sft_updates, args.demos, args.eval_batches = 1, 3, 50, 10, 1
     return args
 
 
 def make_env(args, num_envs: int, block_left: bool = False):
-    if args.env == "pointmaze":
-        return wall_detour_maze_env(num_envs, block_left=block_left, max_episode_steps=args.max_steps)
-    return WallDetourEnv(num_envs, block_left=block_left, max_steps=args.max_steps)
+    return wall_detour_task(args.env).make_env(num_envs, block_left=block_left, max_steps=args.max_steps)
 
 
 def sft_velocity(args, seed: int, checkpoint: ExperimentCheckpoint) -> ChunkVelocity:
     """Flow-matching BC on scripted LEFT and RIGHT demonstrations (once per seed, then from the checkpoint)."""
     def fit() -> dict:
         torch.manual_seed(seed)
-        if args.env == "pointmaze":
-            data = wall_detour_maze_demonstrations(args.demos, horizon=args.horizon, seed=seed,
-                                                   max_episode_steps=args.max_steps)
-        else:
-            data = wall_detour_demonstrations(args.demos, horizon=args.horizon, seed=seed, max_steps=args.max_steps)
+        data = wall_detour_task(args.env).demonstrations(args.demos, horizon=args.horizon, seed=seed,
+                                                         max_steps=args.max_steps)
         observation_dim = data["cond", "observation"].shape[-1]
         net = ChunkVelocity(args.horizon, 2, observation_dim=observation_dim, hidden=128)
         generator = torch.Generator().manual_seed(seed)
@@ -162,41 +144,27 @@ def make_policy(args, net: ChunkVelocity, kernel: str, seed: int) -> ActionChunk
     else:
         transition = FlowNoise(NoiseHead((args.horizon, 2), hidden=64), sigma_min=0.02, sigma_max=0.3)
     sampler = FlowSampler(copy.deepcopy(net), transition, event_shape=(args.horizon, 2), num_steps=args.flow_steps)
-    observation_key = POLICY_OBSERVATION_KEY if args.env == "pointmaze" else "observation"
-    return ActionChunkPolicy(sampler, execute_horizon=args.execute, observation_key=observation_key,
+    return ActionChunkPolicy(sampler, execute_horizon=args.execute,
+                             observation_key=wall_detour_task(args.env).observation_key,
                              generator=torch.Generator().manual_seed(seed))
 
 
 def make_loss(setting: dict, policy: ActionChunkPolicy):
     if setting["loss"] == "reward_max":
-        return FlowGRPOLoss(policy, clip_epsilon=0.2), "loss_objective"
+        return FlowGRPOLoss(policy, clip_epsilon=0.2)
     target = setting.get("target", "paper")
     reference = copy.deepcopy(policy) if target == "anchored" else None  # the SFT policy, frozen
-    loss = TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"],
+    return TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"],
                                   target=target, reference_actor=reference)
-    return loss, "loss_tm"
 
 
 def collector(args, policy, env, seed: int, batches: int) -> GroupedCollector:
-    # The torch env pays its reward and labels routes itself; the maze reports success only.
-    if args.env == "pointmaze":
-        recorded, episode_reward = ["observation", "success"], SuccessEfficiencyReward()
-    else:
-        recorded, episode_reward = ["observation", "success", "route"], "sum"
+    task = wall_detour_task(args.env)
     return GroupedCollector(
         env, policy, num_groups=args.groups, group_size=args.group_size, max_steps=args.max_steps,
-        total_groups=batches * args.groups, seed=seed, record_keys=recorded, episode_reward=episode_reward,
+        total_groups=batches * args.groups, seed=seed, record_keys=list(task.record_keys),
+        episode_reward=task.episode_reward(),
     )
-
-
-def routes_and_success(args, batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-trajectory route labels (evaluation only) and success flags of a collected batch."""
-    success = batch["trajectories", "success"].reshape(-1)
-    if args.env == "pointmaze":
-        positions = batch["steps", "observation"][..., :2].reshape(-1, args.max_steps, 2).float()
-        valid = batch["steps", "valid"].reshape(-1, args.max_steps)
-        return label_routes(positions, valid, **MAZE_ROUTE_BOUNDARY), success
-    return batch["trajectories", "route"].reshape(-1), success
 
 
 @torch.no_grad()
@@ -204,7 +172,7 @@ def evaluate(args, policy, seed: int, block_left: bool) -> dict:
     env = make_env(args, args.groups * args.group_size, block_left)
     batches = list(collector(args, policy, env, seed, args.eval_batches))
     env.close()
-    labelled = [routes_and_success(args, batch) for batch in batches]
+    labelled = [wall_detour_task(args.env).routes_and_success(batch) for batch in batches]
     out = route_coverage(torch.cat([r for r, _ in labelled]), torch.cat([s for _, s in labelled]))
     first = batches[0]
     out["paths"] = first["steps", "observation"][..., :2].reshape(-1, args.max_steps, 2)[:24].float().tolist()
@@ -217,7 +185,7 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
     run = f"{name}/seed{seed}"
     torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
     policy = make_policy(args, net, setting["kernel"], seed)
-    loss_module, loss_key = make_loss(setting, policy)
+    loss_module = make_loss(setting, policy)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
     env = make_env(args, args.groups * args.group_size)
     data = collector(args, policy, env, 1000 * seed + 17, args.iterations)
@@ -231,13 +199,10 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
     progress = tqdm(data, total=args.iterations, initial=start, desc=f"{name} seed {seed}", leave=False,
                     disable=None)
     for iteration, batch in enumerate(progress, start):
-        loss = loss_module(batch)
-        optimizer.zero_grad()
-        loss[loss_key].backward()
-        optimizer.step()
-        coverage = route_coverage(*routes_and_success(args, batch))
+        losses = train_step(loss_module, optimizer, batch)
+        coverage = route_coverage(*wall_detour_task(args.env).routes_and_success(batch))
         row = {"reward": batch["trajectories", "episode_reward"].float().mean().item(), "success": coverage["success"],
-               "left_mass": coverage["route_mass"][0], "loss": loss[loss_key].item()}
+               "left_mass": coverage["route_mass"][0], "loss": losses["loss"].item()}
         curve.append(row)
         for key, value in row.items():
             logger.log_scalar(f"{name}/seed{seed}/{key}", value, step=iteration)
@@ -263,27 +228,6 @@ def summarize(runs: list[dict]) -> dict:
     }
 
 
-def draw_walls(axis, args, block_left: bool) -> None:
-    if args.env == "pointmaze":  # cells of size 1 centred on the maze's middle
-        maze = wall_detour_maze_map(block_left)
-        rows, columns = len(maze), len(maze[0])
-        for i, row in enumerate(maze):
-            for j, cell in enumerate(row):
-                x, y = j - (columns - 1) / 2, (rows - 1) / 2 - i
-                if cell == 1:
-                    axis.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, color="0.3"))
-                elif cell == "g":
-                    axis.add_patch(plt.Circle((x, y), 0.45, color="tab:green", alpha=0.4))
-        axis.set_xlim(-columns / 2, columns / 2), axis.set_ylim(-rows / 2, rows / 2)
-        axis.set_aspect("equal"), axis.set_xticks([]), axis.set_yticks([])
-        return
-    env = WallDetourEnv(1, block_left=block_left)
-    for x0, x1, y0, y1 in env.walls.tolist():
-        axis.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.3"))
-    axis.add_patch(plt.Circle(env.target.tolist(), env.success_radius, color="tab:green", alpha=0.4))
-    axis.set_xlim(-1, 1), axis.set_ylim(-1, 1), axis.set_aspect("equal"), axis.set_xticks([]), axis.set_yticks([])
-
-
 def plot(args, results: dict) -> None:
     names = list(results)
     fig, axes = plt.subplots(2, len(names), figsize=(3.2 * len(names), 6.4), squeeze=False)
@@ -291,7 +235,7 @@ def plot(args, results: dict) -> None:
         first_seed = results[name]["runs"][0]
         for row, split in enumerate(("id", "block_left")):
             axis = axes[row, column]
-            draw_walls(axis, args, split == "block_left")
+            wall_detour_task(args.env).draw(axis, block_left=split == "block_left")
             for path, valid in zip(first_seed[split]["paths"], first_seed[split]["path_valid"]):
                 points = torch.tensor(path)[torch.tensor(valid)]
                 axis.plot(points[:, 0], points[:, 1], lw=0.8, alpha=0.7)
@@ -334,7 +278,7 @@ def main() -> None:
     logger = CSVLogger(exp_name="wall_detour", log_dir=str(args.out))
     checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
-    results = {name: {"setting": METHODS.get(name), "runs": []} for name in ["sft", *args.methods]}
+    results = {name: {"setting": args.method_settings.get(name), "runs": []} for name in ["sft", *args.methods]}
     for seed in range(args.seeds):
         net = sft_velocity(args, seed, checkpoint)
         if (run := checkpoint.finished(f"sft/seed{seed}")) is None:
@@ -345,7 +289,7 @@ def main() -> None:
         results["sft"]["runs"].append(run)
         for name in args.methods:
             if (run := checkpoint.finished(f"{name}/seed{seed}")) is None:
-                policy, curve = train(args, name, METHODS[name], net, seed, logger, checkpoint)
+                policy, curve = train(args, name, args.method_settings[name], net, seed, logger, checkpoint)
                 run = {"id": evaluate(args, policy, 10_000 + seed, False),
                        "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve}
                 checkpoint.finish(f"{name}/seed{seed}", run)
@@ -355,12 +299,11 @@ def main() -> None:
         result["summary"] = summarize(result["runs"])
     plot(args, results)
     metrics = {
-        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()
-                   if k not in CHECKPOINT_ARGUMENTS},
+        "config": script_config(args),
         "seconds": time.perf_counter() - started,
         "methods": {name: {"setting": r["setting"], **r["summary"]} for name, r in results.items()},
     }
-    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_json(args.out / "metrics.json", metrics, indent=2)
     print(f"WallDetour ({args.env}), {args.seeds} seed(s), {args.iterations} updates, {metrics['seconds']:.0f} s")
     print(f"{'method':24s} {'ID success':>11s} {'LEFT/RIGHT':>11s} {'entropy':>8s} {'Block-Left':>11s}")
     for name, summary in metrics["methods"].items():

@@ -18,6 +18,7 @@ from torchrl_tmpo.envs.robosuite_env import HAS_ROBOSUITE, SUCCESS_KEY, robosuit
 from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS, grouped_env, pointmaze_env
 from torchrl_tmpo.envs.wall_detour import ROUTE_LEFT, ROUTE_NONE, ROUTE_RIGHT, WallDetourEnv
 from torchrl_tmpo.envs.wall_detour_demos import scripted_rollout, wall_detour_demonstrations
+from torchrl_tmpo.envs.wall_detour_task import WALL_DETOUR_TASKS, WallDetourTask, wall_detour_task
 
 __all__ = [
     "FivePeakReward",
@@ -33,7 +34,9 @@ __all__ = [
     "ROUTE_NONE",
     "ROUTE_RIGHT",
     "SUCCESS_KEY",
+    "WALL_DETOUR_TASKS",
     "WallDetourEnv",
+    "WallDetourTask",
     "get_metaworld_state",
     "grouped_env",
     "metaworld_expert_policy",
@@ -45,4 +48,5 @@ __all__ = [
     "scripted_rollout",
     "set_metaworld_state",
     "wall_detour_demonstrations",
+    "wall_detour_task",
 ]

@@ -6,7 +6,11 @@ import math
 
 import torch
 
-__all__ = ["mode_mass", "normalized_entropy"]
+__all__ = ["MODE_KEPT_THRESHOLD", "mode_mass", "modes_kept", "normalized_entropy"]
+
+MODE_KEPT_THRESHOLD = 0.08
+"""A mode counts as kept when it holds at least this fraction of the samples (the paper's
+five-mode criterion: 0.08 is 40% of an even share of five modes)."""
 
 
 def mode_mass(mode_index: torch.Tensor, num_modes: int) -> torch.Tensor:
@@ -35,3 +39,13 @@ def normalized_entropy(mass: torch.Tensor) -> torch.Tensor:
     share = mass / total
     entropy = -torch.xlogy(share, share).sum()
     return entropy / math.log(mass.numel()) + 0.0  # + 0.0 turns -0.0 into 0.0
+
+
+def modes_kept(mass: torch.Tensor | list[float], threshold: float = MODE_KEPT_THRESHOLD) -> int:
+    """How many modes hold at least ``threshold`` of the samples.
+
+    Examples:
+        >>> modes_kept(torch.tensor([0.5, 0.3, 0.08, 0.07]))
+        3
+    """
+    return int((torch.as_tensor(mass) >= threshold).sum())

@@ -1,4 +1,4 @@
-"""Training utilities: checkpoints that resume exactly."""
+"""Training utilities: one optimization step, checkpoints that resume exactly, script outputs."""
 
 from torchrl_tmpo.trainers.checkpoint import (
     CHECKPOINT_ARGUMENTS,
@@ -9,6 +9,8 @@ from torchrl_tmpo.trainers.checkpoint import (
     save_checkpoint,
     set_random_state,
 )
+from torchrl_tmpo.trainers.loop import total_loss, train_step
+from torchrl_tmpo.trainers.script import script_config, write_json
 
 __all__ = [
     "CHECKPOINT_ARGUMENTS",
@@ -17,5 +19,9 @@ __all__ = [
     "load_checkpoint",
     "random_state",
     "save_checkpoint",
+    "script_config",
     "set_random_state",
+    "total_loss",
+    "train_step",
+    "write_json",
 ]

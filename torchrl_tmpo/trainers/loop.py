@@ -1,0 +1,85 @@
+"""One optimization step on a collected batch, for any loss of this library (or TorchRL's)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+__all__ = ["total_loss", "train_step"]
+
+
+def total_loss(losses: TensorDictBase) -> torch.Tensor:
+    """The sum of every ``loss_*`` entry of a loss module's output (TorchRL's convention).
+
+    Summing all of them keeps terms such as ``loss_kl_to_ref`` in the objective; picking
+    one key by hand silently drops them.
+
+    Raises:
+        KeyError: if the output has no ``loss_*`` entry.
+
+    Examples:
+        >>> total_loss(TensorDict({"loss_tm": torch.tensor(1.0), "loss_kl_to_ref": torch.tensor(0.5),
+        ...                        "kl": torch.tensor(9.0)}, []))
+        tensor(1.5000)
+    """
+    terms = [value for key, value in losses.items() if isinstance(key, str) and key.startswith("loss_")]
+    if not terms:
+        raise KeyError(f"the loss output has no 'loss_*' entry; its entries are {sorted(losses.keys())}.")
+    return torch.stack([term.float() if term.dtype in (torch.float16, torch.bfloat16) else term
+                        for term in terms]).sum()
+
+
+def train_step(
+    loss_module: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: TensorDictBase,
+    *,
+    num_epochs: int = 1,
+    max_grad_norm: float | None = None,
+) -> TensorDict:
+    """``num_epochs`` gradient steps on one collected batch, on the sum of its ``loss_*`` terms.
+
+    With ``num_epochs > 1`` the batch is reused PPO-style: the losses compare the current
+    policy with the log-densities recorded at collection.
+
+    Args:
+        loss_module: e.g. :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`.
+        optimizer: over ``loss_module.parameters()``.
+        batch: a trajectory-group TensorDict.
+        num_epochs: optimizer steps on this batch (>= 1).
+        max_grad_norm: clip the gradient norm to this value (None: no clipping).
+
+    Returns:
+        The detached loss output of the last epoch, with ``"loss"`` (the summed objective)
+        and ``"grad_norm"`` (before clipping) added.
+
+    Examples:
+        >>> from torchrl_tmpo.objectives import TrajectoryMatchingLoss
+        >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
+        >>> actor = GaussianStepActor(event_dim=2)
+        >>> loss = TrajectoryMatchingLoss(actor)
+        >>> out = train_step(loss, torch.optim.Adam(loss.parameters()), random_groups(actor, 2, 4, 3), num_epochs=2)
+        >>> sorted(out.keys())[:3]
+        ['frac_informative', 'grad_norm', 'kl']
+    """
+    if isinstance(num_epochs, bool) or not isinstance(num_epochs, int) or num_epochs < 1:
+        raise ValueError(f"num_epochs must be an int >= 1, got {num_epochs!r}.")
+    if max_grad_norm is not None and not max_grad_norm > 0:
+        raise ValueError(f"max_grad_norm must be > 0 or None, got {max_grad_norm!r}.")
+    parameters = [p for group in optimizer.param_groups for p in group["params"]]
+    for _ in range(num_epochs):
+        losses = loss_module(batch)
+        objective = total_loss(losses)
+        optimizer.zero_grad()
+        objective.backward()
+        grads = [p.grad for p in parameters if p.grad is not None]
+        grad_norm = (torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+                     if grads else torch.zeros(()))
+        if max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
+        optimizer.step()
+    out = losses.detach()
+    out.set("loss", objective.detach())
+    out.set("grad_norm", grad_norm.detach())
+    return out
