@@ -34,6 +34,7 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
 from torchrl_tmpo.modules import (  # noqa: E402
@@ -144,6 +145,9 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
         generator.set_state(state["generator"]), eval_generator.set_state(state["eval_generator"])
         history, snapshots, seconds, result = state["history"], state["snapshots"], state["seconds"], state["result"]
         checkpoint.restore_random_state(run)
+    # The collector draws from `generator` (saved with the run), so a resumed run continues its stream.
+    batches = iter(IndependentGroupCollector(sampler, reward, num_groups, group_size, generator=generator,
+                                             total_iterations=max(args.updates - first_update, 1)))
     start = time.perf_counter() - seconds
     for update in tqdm(range(first_update, args.updates + 1), desc=run, leave=False, disable=None):
         if update % args.eval_every == 0 or update == args.updates:
@@ -155,8 +159,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
                 snapshots[update] = result["samples"]
         if update == args.updates:
             break
-        batch = sampler.sample_groups(num_groups=num_groups, group_size=group_size, reward_fn=reward,
-                                      generator=generator)
+        batch = next(batches)
         out = loss(batch)
         optimizer.zero_grad()
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()

@@ -29,10 +29,11 @@ from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import normalized_entropy  # noqa: E402
 from torchrl_tmpo.objectives.functional import standardized_target_fixed_point  # noqa: E402
-from torchrl_tmpo.testing import HistogramPolicy  # noqa: E402
+from torchrl_tmpo.toys import HistogramPolicy  # noqa: E402
 from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
 
 METHODS = {"tmpo": (TrajectoryMatchingLoss, "loss_tm"), "reward_max": (FlowGRPOLoss, "loss_objective")}
@@ -76,6 +77,9 @@ def train(name: str, args, reward: FivePeakReward, logger: CSVLogger,
         generator.set_state(state["generator"])
         history = state["history"]
         checkpoint.restore_random_state(name)
+    # The collector draws from `generator` (saved above), so a resumed run continues its stream.
+    batches = iter(IndependentGroupCollector(policy, reward, args.groups, args.group_size, generator=generator,
+                                             total_iterations=max(args.steps - start, 1)))
     for step in tqdm(range(start, args.steps + 1), desc=name, leave=False, disable=None):
         if step % args.eval_every == 0 or step == args.steps:
             mass = mode_masses(policy, reward, args.mode_radius)
@@ -87,7 +91,7 @@ def train(name: str, args, reward: FivePeakReward, logger: CSVLogger,
             logger.log_scalar(f"{name}/mode_entropy", history["mode_entropy"][-1], step)
         if step == args.steps:
             break
-        out = loss(policy.sample_groups(args.groups, args.group_size, reward, generator))
+        out = loss(next(batches))
         optimizer.zero_grad()
         out[loss_key].backward()
         optimizer.step()

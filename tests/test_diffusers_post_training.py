@@ -7,6 +7,7 @@ from tensordict import TensorDict
 diffusers = pytest.importorskip("diffusers")
 
 from torchrl_tmpo import TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.modules import DiffusersVelocity, FlowSampler, FlowSDE  # noqa: E402
 
 
@@ -20,8 +21,8 @@ def test_one_iteration_of_tmpo_through_a_tiny_flux(score_reduction):
     sampler = FlowSampler(DiffusersVelocity(transformer), FlowSDE(0.7), event_shape=(4, 8, 8), num_steps=4,
                           grid="shifted", stochastic_steps=[0, 1], reduction=score_reduction)
     prompts = TensorDict({"prompt_embeds": torch.randn(2, 6, 32), "pooled_prompt_embeds": torch.randn(2, 16)}, [2])
-    groups = sampler.sample_groups(prompts, group_size=3, reward_fn=lambda x: -x.abs().mean((-1, -2, -3)),
-                                   generator=torch.Generator().manual_seed(1))
+    groups = next(iter(IndependentGroupCollector(sampler, lambda x: -x.abs().mean((-1, -2, -3)), group_size=3,
+                                                 contexts=prompts, generator=torch.Generator().manual_seed(1))))
     assert groups["transitions"].batch_size == (2, 6)
     torch.testing.assert_close(sampler.log_prob(groups["transitions"]), groups["transitions", "log_prob"],
                                atol=1e-4, rtol=1e-5)

@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.envs import FivePeakReward
 from torchrl_tmpo.objectives.functional import standardized_target_fixed_point
-from torchrl_tmpo.testing import HistogramPolicy
+from torchrl_tmpo.toys import HistogramPolicy
 
 RADIUS = 0.15
 
@@ -18,8 +19,9 @@ def _train(loss_cls, loss_key, steps, seed, **loss_kwargs):
     loss = loss_cls(policy, **loss_kwargs)
     optimizer = torch.optim.Adam(policy.parameters(), lr=0.05)
     generator = torch.Generator().manual_seed(seed)
-    for _ in range(steps):
-        out = loss(policy.sample_groups(16, 16, lambda x: reward(x), generator))
+    for groups in IndependentGroupCollector(policy, lambda x: reward(x), 16, 16, generator=generator,
+                                            total_iterations=steps):
+        out = loss(groups)
         optimizer.zero_grad()
         out[loss_key].backward()
         optimizer.step()
@@ -54,8 +56,9 @@ def test_anchored_target_reaches_the_same_fixed_point_from_a_uniform_reference()
     loss = TrajectoryMatchingLoss(policy, beta=1.0, target="anchored", reference_actor=copy.deepcopy(policy))
     optimizer = torch.optim.Adam(policy.parameters(), lr=0.05)
     generator = torch.Generator().manual_seed(0)
-    for _ in range(400):
-        out = loss(policy.sample_groups(16, 16, lambda x: reward(x), generator))
+    for groups in IndependentGroupCollector(policy, lambda x: reward(x), 16, 16, generator=generator,
+                                            total_iterations=400):
+        out = loss(groups)
         optimizer.zero_grad()
         out["loss_tm"].backward()
         optimizer.step()

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from tensordict import TensorDict
 
 from torchrl_tmpo import TrajectoryMatchingLoss
+from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.modules import (
     DDIM,
     EulerODE,
@@ -120,8 +121,8 @@ def test_reference_kl_of_the_loss_matches_the_closed_form(name):
     with torch.no_grad():
         for p in sampler.parameters():
             p.add_(0.2 * torch.randn_like(p))
-    td = sampler.sample_groups(num_groups=3, group_size=4, reward_fn=lambda x: x[..., 0],
-                               generator=torch.Generator().manual_seed(4))
+    td = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], num_groups=3, group_size=4,
+                                             generator=torch.Generator().manual_seed(4))))
     out = TrajectoryMatchingLoss(sampler, reference_actor=reference, kl_to_ref_coeff=1.0)(td)
     transitions = td["transitions"]
     mean, std = sampler.transition_moments(transitions)
@@ -139,8 +140,8 @@ def test_reference_kl_of_the_loss_matches_the_closed_form(name):
 @pytest.mark.parametrize("name", KERNELS)
 def test_gradient_reaches_the_velocity_net_through_log_prob(name):
     sampler = _sampler(name)
-    td = sampler.sample_groups(num_groups=2, group_size=6, reward_fn=lambda x: -x.norm(dim=-1),
-                               generator=torch.Generator().manual_seed(5))
+    td = next(iter(IndependentGroupCollector(sampler, lambda x: -x.norm(dim=-1), num_groups=2, group_size=6,
+                                             generator=torch.Generator().manual_seed(5))))
     TrajectoryMatchingLoss(sampler, beta=1.0)(td)["loss_tm"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sampler.velocity_net.parameters())
 
@@ -156,7 +157,7 @@ def test_conditional_sampling_records_the_condition_and_regroups():
     torch.manual_seed(0)
     sampler = FlowSampler(MLPVelocity(2, hidden=16, cond_dim=3), FlowSDE(0.5), event_shape=(2,), num_steps=3)
     cond = torch.randn(4, 3)
-    td = sampler.sample_groups(cond, group_size=5, reward_fn=lambda x: x[..., 1])
+    td = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 1], group_size=5, contexts=cond)))
     assert td["transitions"].batch_size == (4, 15)
     # Every transition of group g carries context g.
     torch.testing.assert_close(td["transitions", "cond"], cond.unsqueeze(1).expand(4, 15, 3))

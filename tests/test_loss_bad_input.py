@@ -18,9 +18,10 @@ from hypothesis import assume, given, settings
 from tensordict import TensorDict
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.data import LOG_PROB_REDUCTION_CODES, check_layout, independent_groups
 from torchrl_tmpo.objectives import functional as F
-from torchrl_tmpo.testing import GaussianStepActor, HistogramPolicy, random_groups
+from torchrl_tmpo.toys import GaussianStepActor, HistogramPolicy
 
 settings.register_profile("tmpo", deadline=None, max_examples=60, derandomize=True)
 settings.load_profile("tmpo")
@@ -36,10 +37,13 @@ def _actor(seed=0, **kwargs):
     return GaussianStepActor(event_dim=3, hidden=16, **kwargs)
 
 
-def _groups(actor, num_groups=4, group_size=6, steps=3, seed=0, **kwargs):
-    return random_groups(
-        actor, num_groups, group_size, steps, generator=torch.Generator().manual_seed(seed), **kwargs
-    )
+def _groups(actor, num_groups=4, group_size=6, steps=3, seed=0, reduction="sum"):
+    generator = torch.Generator().manual_seed(seed)
+    starts = torch.randn(num_groups, actor.event_dim, generator=generator)  # one shared start per group
+    collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups, group_size, contexts=starts,
+                                          generator=generator,
+                                          sample_kwargs={"num_steps": steps, "reduction": reduction})
+    return next(iter(collector))
 
 
 def _grads(module):
@@ -509,9 +513,9 @@ def test_paper_target_does_not_read_the_recorded_log_prob():
 
 def test_histogram_policy_records_its_reduction():
     policy = HistogramPolicy(num_bins=8)
-    td = policy.sample_groups(3, 4, lambda x: x[..., 0], reduction="mean")
+    td = next(iter(IndependentGroupCollector(policy, lambda x: x[..., 0], 3, 4, sample_kwargs={"reduction": "mean"})))
     assert td["transitions", "log_prob_reduction"].tolist() == [[LOG_PROB_REDUCTION_CODES["mean"]] * 4] * 3
-    assert policy.sample(5)["log_prob_reduction"].tolist() == [LOG_PROB_REDUCTION_CODES["sum"]] * 5
+    assert policy.sample_step(5)["log_prob_reduction"].tolist() == [LOG_PROB_REDUCTION_CODES["sum"]] * 5
 
 
 # ----------------------------------------------------------------------------- reward dtypes and shapes

@@ -7,9 +7,10 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.data import independent_groups
 from torchrl_tmpo.objectives import functional as F
-from torchrl_tmpo.testing import GaussianStepActor, random_groups
+from torchrl_tmpo.toys import GaussianStepActor
 
 
 def _actor(seed=0, **kwargs):
@@ -18,9 +19,11 @@ def _actor(seed=0, **kwargs):
 
 
 def _groups(actor, num_groups=4, group_size=6, steps=3, seed=0):
-    return random_groups(
-        actor, num_groups, group_size, steps, generator=torch.Generator().manual_seed(seed)
-    )
+    generator = torch.Generator().manual_seed(seed)
+    starts = torch.randn(num_groups, actor.event_dim, generator=generator)  # one shared start per group
+    collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups, group_size, contexts=starts,
+                                          generator=generator, sample_kwargs={"num_steps": steps})
+    return next(iter(collector))
 
 
 def _grads(module):

@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from torchrl_tmpo import TrajectoryMatchingLoss
+from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.modules import MLPVelocity, OutcomeDensityFlow
 
 
@@ -49,8 +50,8 @@ def test_density_integrates_to_one_and_sampling_inverts_the_map():
 def test_recorded_log_prob_is_recomputed_exactly_and_gradients_flow():
     torch.manual_seed(0)
     policy = OutcomeDensityFlow(MLPVelocity(2, hidden=16), event_dim=2, num_steps=8)
-    td = policy.sample_groups(num_groups=3, group_size=4, reward_fn=lambda x: x[..., 0],
-                              generator=torch.Generator().manual_seed(2))
+    td = next(iter(IndependentGroupCollector(policy, lambda x: x[..., 0], num_groups=3, group_size=4,
+                                             generator=torch.Generator().manual_seed(2))))
     assert td["transitions"].batch_size == (3, 4)
     torch.testing.assert_close(policy.log_prob(td["transitions"]), td["transitions", "log_prob"])
     TrajectoryMatchingLoss(policy)(td)["loss_tm"].backward()

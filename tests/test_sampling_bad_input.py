@@ -11,6 +11,7 @@ from torchrl_tmpo.collectors import (
     BranchScheduler,
     CoarseToFineScheduler,
     FixedScheduler,
+    IndependentGroupCollector,
     SlidingWindowScheduler,
     TreeCollector,
     tree_nfe,
@@ -232,7 +233,7 @@ def test_flow_sampler_records_its_reduction_code(reduction):
     elementwise = torch.distributions.Normal(mean, std).log_prob(transitions["x_next"])
     expected = elementwise.sum(-1) if reduction == "sum" else elementwise.mean(-1)
     torch.testing.assert_close(transitions["log_prob"], expected, atol=1e-5, rtol=1e-5)
-    groups = sampler.sample_groups(num_groups=2, group_size=3, reward_fn=lambda x: x[..., 0])
+    groups = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], num_groups=2, group_size=3)))
     assert (groups["transitions", key] == LOG_PROB_REDUCTION_CODES[reduction]).all()
 
 

@@ -1,8 +1,11 @@
-"""Collectors that emit trajectory groups: the T2I tree collector (with its branch schedulers)
-and the grouped action-chunk collector (with its episode rewards)."""
+"""Collectors that emit trajectory groups: the T2I tree collector (with its branch schedulers),
+independent groups of K samples per context, and the grouped action-chunk collector (with its
+episode rewards). Policies only sample and score; groups are built here."""
 
 from torchrl_tmpo.collectors.episode_rewards import SuccessEfficiencyReward
+from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase
 from torchrl_tmpo.collectors.grouped_collector import GroupedCollector
+from torchrl_tmpo.collectors.independent_group_collector import IndependentGroupCollector
 from torchrl_tmpo.collectors.schedulers import (
     BranchScheduler,
     CoarseToFineScheduler,
@@ -18,7 +21,9 @@ __all__ = [
     "BranchScheduler",
     "CoarseToFineScheduler",
     "FixedScheduler",
+    "GroupCollectorBase",
     "GroupedCollector",
+    "IndependentGroupCollector",
     "RandomWindowScheduler",
     "SlidingWindowScheduler",
     "SuccessEfficiencyReward",

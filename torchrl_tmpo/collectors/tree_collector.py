@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict
 from torch import Tensor
 
+from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase, RewardFn, call_reward
 from torchrl_tmpo.collectors.schedulers import BranchScheduler, validated_branch_levels
-from torchrl_tmpo.data.trajectory_groups import LOG_PROB_REDUCTION_CODES, TrajectoryGroupKeys
+from torchrl_tmpo.data.keys import CollectorKeys
 from torchrl_tmpo.modules.flow_sampler import (
     FlowSampler,
-    check_step_moments,
+    MomentGuard,
     checked_integer,
     condition_batch_size,
+    repeat_rows,
 )
-from torchrl_tmpo.modules.transition_kernels import gaussian_log_prob
 
 __all__ = ["TreeCollector", "tree_nfe"]
 
@@ -48,14 +48,7 @@ def tree_nfe(num_steps: int, branch_levels: Sequence[int], branch_factor: int) -
     return sum(branch_factor ** sum(level < k for level in levels) for k in range(num_steps))
 
 
-def _reward(reward_fn, samples: Tensor) -> Tensor:
-    if isinstance(reward_fn, TensorDictModuleBase):
-        td = TensorDict({reward_fn.in_keys[0]: samples}, batch_size=samples.shape[:2])
-        return reward_fn(td).get(reward_fn.out_keys[0]).reshape(samples.shape[:2])
-    return reward_fn(samples)
-
-
-class TreeCollector:
+class TreeCollector(GroupCollectorBase):
     """Tree sampling over contexts, with branch levels chosen by a scheduler.
 
     Each context gets one root noise. At a branch level every frontier node spawns
@@ -66,11 +59,18 @@ class TreeCollector:
     (``K = b^levels``) are the group's trajectories; each shared transition is stored
     once (``U = b + b^2 + ... + b^L``) and paths index into them.
 
+    The tree only manages the frontier: every step of every node is one
+    :meth:`FlowSampler.step <torchrl_tmpo.modules.FlowSampler.step>` (the sampler's own step,
+    with ``num_children = b`` at a branch level), so a leaf is exactly what the sampler
+    produces with the same noises, and the records are the sampler's (under its ``keys``).
+    The moment checks of a tree are read back once, after its last step.
+
     Iterating yields one trajectory-group TensorDict per iteration (see
-    :mod:`torchrl_tmpo.data`), with extra entries ``("trajectories", "sample")`` (leaves),
-    ``"root_noise"``, ``"branch_levels"`` ``[G, L]``, ``"nfe"`` ``[G]`` (model evaluations
-    per tree) and ``"context"`` when there are contexts. Each transition record
-    (batch ``[G, U]``) holds::
+    :mod:`torchrl_tmpo.data`), under ``keys`` (:class:`~torchrl_tmpo.data.CollectorKeys`), with
+    extra entries ``sample`` (``("trajectories", "sample")``, the leaves), ``root_noise``,
+    ``branch_levels`` ``[G, L]``, ``nfe`` ``[G]`` (model evaluations per tree) and ``context``
+    when there are contexts. Each transition record (batch ``[G, U]``) holds (the policy's
+    :class:`~torchrl_tmpo.data.TransitionKeys`, defaults shown)::
 
         "x", "x_next"          [G, U, *event]   parent state / child state
         "t", "t_next"          [G, U]           times of the branching step
@@ -107,6 +107,8 @@ class TreeCollector:
         seed: seeds the collector's own CPU generator. With neither ``generator`` nor
             ``seed``, the own generator is seeded from torch's global RNG (so
             ``torch.manual_seed`` still makes a run reproducible).
+        keys: where the batches are written (default :class:`~torchrl_tmpo.data.CollectorKeys`);
+            :meth:`set_keys` renames some.
 
     Raises:
         TypeError: if ``branch_factor``, ``max_batch``, ``contexts_per_batch``,
@@ -135,7 +137,7 @@ class TreeCollector:
         policy: FlowSampler,
         contexts=None,
         *,
-        reward_fn: Callable[[Tensor], Tensor] | TensorDictModuleBase,
+        reward_fn: RewardFn,
         branch_factor: int = 3,
         scheduler: BranchScheduler,
         contexts_per_batch: int | None = None,
@@ -143,6 +145,7 @@ class TreeCollector:
         max_batch: int | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
+        keys: CollectorKeys | None = None,
     ) -> None:
         branch_factor = _checked_branch_factor(branch_factor)
         if scheduler.num_steps != policy.num_steps:
@@ -156,23 +159,11 @@ class TreeCollector:
         if max_batch is not None:
             max_batch = checked_integer("max_batch", max_batch, minimum=1)
         total_iterations = checked_integer("total_iterations", total_iterations, minimum=1)
-        if generator is not None and seed is not None:
-            raise ValueError("give either generator= or seed=, not both (seed= seeds the collector's own generator).")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}.")
-        self.policy, self.contexts, self.reward_fn = policy, contexts, reward_fn
+        super().__init__(policy, reward_fn, contexts=contexts, groups_per_batch=contexts_per_batch,
+                         total_iterations=total_iterations, generator=generator, seed=seed, keys=keys)
         self.branch_factor, self.scheduler = branch_factor, scheduler
         self.contexts_per_batch = contexts_per_batch
-        self.total_iterations, self.max_batch = total_iterations, max_batch
-        # Always own a generator (unless one is given) so that state_dict captures every random
-        # draw; torch's global RNG would be shared with, and advanced by, everything else.
-        self.generator = generator if generator is not None else torch.Generator()
-        if generator is None:
-            if seed is None:
-                seed = int(torch.randint(0, 2**62, (), dtype=torch.long))  # reproducible under torch.manual_seed
-            self.set_seed(seed)
-        self.iteration = 0
-        self.keys = TrajectoryGroupKeys()
+        self.max_batch = max_batch
 
     def set_seed(self, seed: int) -> None:
         """Reseeds the noise / context-order generator (``generator.manual_seed(seed)``).
@@ -182,7 +173,17 @@ class TreeCollector:
         Raises:
             TypeError: if ``seed`` is not an integer.
         """
-        self.generator.manual_seed(checked_integer("seed", seed))
+        super().set_seed(seed)
+
+    _EXTRA_STATE_KEYS = ("scheduler",)
+
+    def _extra_state(self) -> dict:
+        """``{"scheduler": scheduler.state_dict()}`` (``{}`` for a scheduler without one)."""
+        return {"scheduler": self.scheduler.state_dict() if hasattr(self.scheduler, "state_dict") else {}}
+
+    def _load_extra_state(self, state: dict) -> None:
+        if state["scheduler"] and hasattr(self.scheduler, "load_state_dict"):
+            self.scheduler.load_state_dict(state["scheduler"])
 
     def state_dict(self) -> dict:
         """Everything a restart needs to continue the same random stream, as plain data and tensors.
@@ -193,8 +194,7 @@ class TreeCollector:
             (``{}`` for a scheduler without one). ``torch.save`` it and load it back with
             ``torch.load(path, weights_only=True)``. The policy's weights are not included.
         """
-        scheduler_state = self.scheduler.state_dict() if hasattr(self.scheduler, "state_dict") else {}
-        return {"iteration": self.iteration, "generator": self.generator.get_state(), "scheduler": scheduler_state}
+        return super().state_dict()
 
     def load_state_dict(self, state: dict) -> None:
         """Restores :meth:`state_dict`: the next batch is the one the saved collector would have produced.
@@ -205,37 +205,11 @@ class TreeCollector:
                 not a uint8 tensor.
             ValueError: if ``state["iteration"]`` is outside ``[0, total_iterations]``.
         """
-        missing = [key for key in ("iteration", "generator", "scheduler") if key not in state]
-        if missing:
-            raise KeyError(f"TreeCollector state is missing {missing}; it has {sorted(state)}.")
-        iteration = checked_integer('state["iteration"]', state["iteration"], minimum=0)
-        if iteration > self.total_iterations:
-            raise ValueError(
-                f'state["iteration"]={iteration} exceeds total_iterations={self.total_iterations}.'
-            )
-        generator_state = state["generator"]
-        if not isinstance(generator_state, Tensor) or generator_state.dtype != torch.uint8:
-            raise TypeError(
-                f'state["generator"] must be a uint8 tensor (generator.get_state()), got {generator_state!r}.'
-            )
-        self.generator.set_state(generator_state)
-        if state["scheduler"] and hasattr(self.scheduler, "load_state_dict"):
-            self.scheduler.load_state_dict(state["scheduler"])
-        self.iteration = iteration
+        super().load_state_dict(state)
 
-    def __len__(self) -> int:
-        return self.total_iterations
-
-    def __iter__(self) -> Iterator[TensorDict]:
-        while self.iteration < self.total_iterations:
-            iteration = self.iteration
-            progress = iteration / max(self.total_iterations - 1, 1)
-            levels = self._scheduled_levels(progress=progress, iteration=iteration)
-            batch = self.expand(self._context_batch(), levels)
-            # Counted before the yield: a state_dict taken while the caller holds this batch
-            # must resume with the next one.
-            self.iteration = iteration + 1
-            yield batch
+    def _collect(self, iteration: int, progress: float) -> TensorDict:
+        levels = self._scheduled_levels(progress=progress, iteration=iteration)
+        return self.expand(self._context_batch(), levels)
 
     def _scheduled_levels(self, progress: float, iteration: int) -> list[int]:
         """The scheduler's branch levels for an iteration, checked (sorted, distinct, in range).
@@ -253,29 +227,27 @@ class TreeCollector:
         noise = torch.randn(shape, generator=self.generator, dtype=times.dtype, device=self.generator.device)
         return noise.to(times.device)
 
-    def _context_batch(self):
-        if self.contexts is None:
-            return None
-        size = condition_batch_size(self.contexts, None)
-        if self.contexts_per_batch is None or self.contexts_per_batch >= size:
-            return self.contexts
-        index = torch.randperm(size, generator=self.generator, device=self.generator.device)[: self.contexts_per_batch]
-        if self.contexts.device is not None:  # a TensorDict may have no device
-            index = index.to(self.contexts.device)
-        return self.contexts[index]
+    def _step(self, x: Tensor, k: int, cond, branching: bool, guard: MomentGuard):
+        """The policy's step for ``[N, *event]`` frontier rows, at most ``max_batch`` rows per model call.
 
-    def _moments(self, x: Tensor, t: Tensor, t_next: Tensor, cond, stochastic: bool):
-        """Step moments of ``[N, *event]`` rows, at most ``max_batch`` rows per model call."""
+        The children's noise is drawn for the whole frontier at once (the generator's stream
+        does not depend on ``max_batch``) and sliced per chunk.
+        """
+        children = self.branch_factor if branching else 1
+        noise = self._randn((x.shape[0] * children, *self.policy.event_shape)) if branching else None
         chunk = self.max_batch or x.shape[0]
-        means, stds = [], []
+        outputs, records = [], []
         for start in range(0, x.shape[0], chunk):
             rows = slice(start, start + chunk)
-            mean, std = self.policy.step_moments(
-                x[rows], t[rows], t_next[rows], None if cond is None else cond[rows], stochastic=stochastic
+            x_next, record = self.policy.step(
+                x[rows], k, None if cond is None else cond[rows], num_children=children, stochastic=branching,
+                noise=None if noise is None else noise[start * children : (start + chunk) * children], guard=guard,
             )
-            means.append(mean)
-            stds.append(std.expand_as(mean))
-        return torch.cat(means), torch.cat(stds)
+            outputs.append(x_next)
+            records.append(record)
+        if len(outputs) == 1:
+            return outputs[0], records[0]
+        return torch.cat(outputs), None if records[0] is None else torch.cat(records)
 
     @torch.no_grad()
     def expand(self, cond=None, branch_levels: Sequence[int] = (), *, num_groups: int | None = None) -> TensorDict:
@@ -290,51 +262,31 @@ class TreeCollector:
         Raises:
             TypeError / ValueError: on bad ``branch_levels`` or ``num_groups``; ValueError if
                 a step has a non-finite mean, or a branching step a non-finite or zero std
-                (the message gives the step and its times).
+                (the message gives the first such step and its times; checked once per tree).
         """
-        policy, b = self.policy, self.branch_factor
+        policy = self.policy
         levels = validated_branch_levels(branch_levels, policy.num_steps, name="branch_levels")
         if cond is None and num_groups is None:
             num_groups = self.contexts_per_batch
         if num_groups is not None:
             num_groups = checked_integer("num_groups", num_groups, minimum=1)
         num_groups = condition_batch_size(cond, num_groups)
-        event_shape, device = policy.event_shape, policy.times.device
-        reduction_code = LOG_PROB_REDUCTION_CODES[policy.reduction]
+        event_shape = policy.event_shape
         root = self._randn((num_groups, *event_shape))
         frontier = root.unsqueeze(1)  # [G, n, *event]
         records, nfe = [], 0
+        guard = MomentGuard()
         for k in range(policy.num_steps):
             nodes = frontier.shape[1]
             flat = frontier.reshape(num_groups * nodes, *event_shape)
-            t = policy.times[k].expand(flat.shape[0])
-            t_next = policy.times[k + 1].expand(flat.shape[0])
-            flat_cond = None if cond is None else _repeat_rows(cond, nodes)
-            branching = k in levels
-            mean, std = self._moments(flat, t, t_next, flat_cond, stochastic=branching)
-            kernel_name = type(policy.kernel if branching else policy.solver).__name__
-            check_step_moments(k, policy.times[k], policy.times[k + 1], mean, std if branching else None,
-                               kernel_name)
+            flat_cond = None if cond is None else repeat_rows(cond, nodes)
+            x_next, record = self._step(flat, k, flat_cond, k in levels, guard)
             nfe += flat.shape[0]
-            if not branching:
-                frontier = mean.reshape(num_groups, nodes, *event_shape)
-                continue
-            # b children per parent: one model evaluation, b independent noises.
-            children = b * flat.shape[0]
-            mean, std = (_repeat_rows(value, b) for value in (mean, std))
-            noise = self._randn(tuple(mean.shape))
-            x_next = mean + std * noise
-            step = {
-                "x": _repeat_rows(flat, b), "x_next": x_next,
-                "t": policy.times[k].expand(children), "t_next": policy.times[k + 1].expand(children),
-                "step": torch.full((children,), k, dtype=torch.long, device=device),
-                "log_prob": gaussian_log_prob(x_next, mean, std, len(event_shape), policy.reduction),
-                "log_prob_reduction": torch.full((children,), reduction_code, dtype=torch.int8, device=device),
-            }
-            if cond is not None:
-                step["cond"] = _repeat_rows(flat_cond, b)
-            records.append(TensorDict(step, batch_size=[children]).reshape(num_groups, nodes * b))
-            frontier = x_next.reshape(num_groups, nodes * b, *event_shape)
+            children = x_next.shape[0] // num_groups  # b * nodes at a branch level, nodes elsewhere
+            if record is not None:
+                records.append(record.reshape(num_groups, children))
+            frontier = x_next.reshape(num_groups, children, *event_shape)
+        guard.check()
         return self._layout(records, frontier, root, cond, levels, nfe // num_groups)
 
     def _layout(self, records, leaves, root, cond, levels, nfe_per_tree) -> TensorDict:
@@ -349,21 +301,13 @@ class TreeCollector:
         keys = self.keys
         td = TensorDict(batch_size=[num_groups], device=leaves.device)
         td.set(keys.transitions, transitions)
-        td.set(keys.episode_reward, _reward(self.reward_fn, leaves))
+        td.set(keys.episode_reward, call_reward(self.reward_fn, leaves))
         td.set(keys.path_index, path_index.clone())
         td.set(keys.path_weight, torch.ones(num_groups, group_size, depth, dtype=leaves.dtype, device=leaves.device))
-        td.set(("trajectories", "sample"), leaves)
-        td.set("root_noise", root)
-        td.set("branch_levels", torch.tensor(levels, device=leaves.device).expand(num_groups, depth).clone())
-        td.set("nfe", torch.full((num_groups,), nfe_per_tree, device=leaves.device))
+        td.set(keys.sample, leaves)
+        td.set(keys.root_noise, root)
+        td.set(keys.branch_levels, torch.tensor(levels, device=leaves.device).expand(num_groups, depth).clone())
+        td.set(keys.nfe, torch.full((num_groups,), nfe_per_tree, device=leaves.device))
         if cond is not None:
-            td.set("context", cond)
+            td.set(keys.context, cond)
         return td
-
-
-def _repeat_rows(value, repeats: int):
-    """Repeats each row ``repeats`` times in place (``[a, b] -> [a, a, b, b]``); tensors or TensorDicts."""
-    if isinstance(value, TensorDictBase):
-        index = torch.arange(value.batch_size[0]).repeat_interleave(repeats)
-        return value[index]
-    return value.repeat_interleave(repeats, dim=0)

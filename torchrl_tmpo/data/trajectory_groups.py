@@ -1,4 +1,4 @@
-"""The trajectory-group TensorDict: default keys, builders and validation.
+"""The trajectory-group TensorDict: builders and validation (its keys: :mod:`torchrl_tmpo.data.keys`).
 
 Both collectors emit, and both losses consume, one layout (``docs/architecture.md``)::
 
@@ -18,15 +18,16 @@ and regrouped by :func:`group_by_id`.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import torch
-from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, CollectorKeys, TrajectoryGroupKeys
 
 __all__ = [
-    "LOG_PROB_REDUCTION_CODES",
+    "LOG_PROB_REDUCTION_CODES",  # defined in torchrl_tmpo.data.keys, re-exported here
     "MissingEntryError",
-    "TrajectoryGroupKeys",
+    "TrajectoryGroupKeys",  # defined in torchrl_tmpo.data.keys, re-exported here
     "independent_groups",
     "group_by_id",
     "check_layout",
@@ -107,45 +108,12 @@ def _non_finite_check(tensor: torch.Tensor, name: str, requirement: str) -> Defe
     return ~torch.isfinite(tensor), lambda: _non_finite_message(tensor, name, requirement)
 
 
-LOG_PROB_REDUCTION_CODES = {"sum": 0, "mean": 1}
-"""How a recorded log-density reduced its event dims, as stored at
-``TrajectoryGroupKeys.sample_log_prob_reduction`` (an int8 tensor shaped like the
-recorded log-density): producers write it so that a loss scoring with another
-reduction refuses the batch instead of forming meaningless ratios."""
-
-
-@dataclass
-class TrajectoryGroupKeys:
-    """Default keys of the trajectory-group layout.
-
-    Attributes:
-        transitions: sub-TensorDict of the unique stochastic transitions, batch ``[G, U]``.
-        sample_log_prob: key *inside* ``transitions`` of the log-density recorded at
-            sampling time, ``[G, U]``.
-        sample_log_prob_reduction: key *inside* ``transitions`` of the int8 code
-            (:data:`LOG_PROB_REDUCTION_CODES`) of the reduction the recorded
-            log-density used, ``[G, U]`` (optional: checked when present).
-        episode_reward: ``[G, K]`` rewards R_i.
-        path_index: ``[G, K, L]`` long indices into the U transitions.
-        path_weight: ``[G, K, L]`` weights w_{i,u} (0 = padding).
-        group_id: ``[N]`` group label of each row in the flat layout.
-    """
-
-    transitions: NestedKey = "transitions"
-    sample_log_prob: NestedKey = "log_prob"
-    sample_log_prob_reduction: NestedKey = "log_prob_reduction"
-    episode_reward: NestedKey = ("trajectories", "episode_reward")
-    path_index: NestedKey = ("trajectories", "path_index")
-    path_weight: NestedKey = ("trajectories", "path_weight")
-    group_id: NestedKey = "group_id"
-
-
 def independent_groups(
     transitions: TensorDictBase,
     episode_reward: torch.Tensor,
     path_weight: torch.Tensor | None = None,
     *,
-    keys: TrajectoryGroupKeys | None = None,
+    keys: TrajectoryGroupKeys | CollectorKeys | None = None,
 ) -> TensorDict:
     """Builds the group layout for trajectories that share no transition.
 
@@ -153,7 +121,9 @@ def independent_groups(
         transitions: batch ``[G, K, L]``: the L stochastic transitions of each trajectory.
         episode_reward: ``[G, K]``.
         path_weight: ``[G, K, L]`` weights (default: ones, the exact path density).
-        keys: where to write each entry (default :class:`TrajectoryGroupKeys`).
+        keys: where to write each entry: its ``transitions``, ``episode_reward``, ``path_index``
+            and ``path_weight`` (default :class:`TrajectoryGroupKeys`; a collector passes its
+            :class:`~torchrl_tmpo.data.CollectorKeys`).
 
     Returns:
         TensorDict of batch ``[G]`` with transitions ``[G, K * L]`` and identity paths.

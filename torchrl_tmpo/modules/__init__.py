@@ -2,7 +2,7 @@
 
 from torchrl_tmpo.modules.action_chunk_policy import ActionChunkPolicy
 from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity, latent_image_ids, pack_latents, unpack_latents
-from torchrl_tmpo.modules.flow_sampler import FlowSampler, sample_independent_groups, time_grid
+from torchrl_tmpo.modules.flow_sampler import FlowSampler, MomentGuard, time_grid
 from torchrl_tmpo.modules.outcome_density_flow import OutcomeDensityFlow
 from torchrl_tmpo.modules.transition_kernels import (
     DDIM,
@@ -26,13 +26,13 @@ __all__ = [
     "FlowSDE",
     "FlowSampler",
     "MLPVelocity",
+    "MomentGuard",
     "NoiseHead",
     "OutcomeDensityFlow",
     "TransitionKernel",
     "gaussian_log_prob",
     "latent_image_ids",
     "pack_latents",
-    "sample_independent_groups",
     "sinusoidal_time_embedding",
     "time_grid",
     "unpack_latents",

@@ -1,25 +1,26 @@
-"""FlowSampler: runs a time grid from noise to data and records the stochastic transitions."""
+"""FlowSampler: runs a time grid from noise to data, one :meth:`FlowSampler.step` at a time, and
+records the stochastic transitions."""
 
 from __future__ import annotations
 
 import numbers
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_tmpo.data.trajectory_groups import LOG_PROB_REDUCTION_CODES, independent_groups
+from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
 __all__ = [
     "FlowSampler",
-    "GroupSampling",
+    "MomentGuard",
     "check_step_moments",
     "checked_integer",
     "condition_batch_size",
     "format_time",
-    "sample_independent_groups",
+    "repeat_rows",
     "time_grid",
 ]
 
@@ -78,13 +79,104 @@ def format_time(value: Tensor | float) -> str:
     return f"{float(value):.{digits}g}"
 
 
+class MomentGuard:
+    """Checks the moments of many steps with one host sync: verdicts stay on the device until :meth:`check`.
+
+    ``bool(tensor)`` on an accelerator waits for every queued kernel, so a check per step
+    would stall the sampler once per step. :meth:`observe` only queues the verdict of a step
+    (a device tensor holding a failure code and the first bad value); :meth:`check` reads all
+    verdicts at once and raises for the first step observed to fail, with the same message an
+    immediate check gives (:func:`check_step_moments`). :class:`FlowSampler` keeps one guard per
+    ``sample()`` and the tree collector one per tree.
+
+    A NaN std passes a bare ``std <= 0`` test (every comparison with NaN is false), so
+    finiteness is checked first.
+
+    Examples:
+        >>> guard = MomentGuard()
+        >>> guard.observe(0, torch.tensor(1.0), torch.tensor(0.5), torch.zeros(3, 2), torch.ones(()), "FlowSDE")
+        >>> guard.observe(1, torch.tensor(0.5), torch.tensor(0.0), torch.full((3, 2), float("nan")), None, "EulerODE")
+        >>> guard.check()
+        Traceback (most recent call last):
+        ...
+        ValueError: step 1 (t=0.5 -> 0) has a non-finite mean (nan) under EulerODE (dtype torch.float32); ...
+    """
+
+    # Failure codes, in the order an immediate check tests them.
+    _NON_FINITE_STD, _ZERO_STD, _NON_FINITE_MEAN = 1, 2, 3
+
+    def __init__(self) -> None:
+        self._verdicts: list[Tensor] = []
+        self._observed: list[tuple] = []
+
+    def observe(
+        self, step: int, t: Tensor | float, t_next: Tensor | float, mean: Tensor, std: Tensor | None, kernel_name: str
+    ) -> None:
+        """Queues the verdict on one step's moments (device work only, no host sync).
+
+        Args:
+            step: index of the step in the grid (for the message).
+            t, t_next: times of the step (0-dim tensors or floats; formatted only on failure).
+            mean: the step's mean.
+            std: the step's std, or None for a deterministic step (only the mean is checked).
+            kernel_name: the kernel that produced the moments (for the message).
+        """
+        bad_mean = ~torch.isfinite(mean)
+        code = torch.where(bad_mean.any(), self._NON_FINITE_MEAN, 0)
+        value = _first_flagged(mean, bad_mean)
+        if std is not None:
+            bad_std = ~torch.isfinite(std)
+            any_bad_std = bad_std.any()
+            code = torch.where(any_bad_std, self._NON_FINITE_STD, torch.where((std <= 0).any(), self._ZERO_STD, code))
+            value = torch.where(any_bad_std, _first_flagged(std, bad_std), value)
+        self._verdicts.append(torch.stack([code.to(torch.float32), value]))
+        self._observed.append((step, t, t_next, kernel_name, mean.dtype, None if std is None else std.dtype))
+
+    def check(self) -> None:
+        """Reads every queued verdict (one host sync) and forgets them.
+
+        Raises:
+            ValueError: for the first observed step whose mean is not finite, or whose std is not
+                finite or not > 0; the message gives the step, its times and the kernel.
+        """
+        verdicts, observed = self._verdicts, self._observed
+        self._verdicts, self._observed = [], []
+        if not verdicts:
+            return
+        for (code, value), (step, t, t_next, kernel_name, mean_dtype, std_dtype) in zip(
+            torch.stack(verdicts).tolist(), observed
+        ):
+            if code == 0:
+                continue
+            where = f"step {step} (t={format_time(t)} -> {format_time(t_next)})"
+            if code == self._NON_FINITE_STD:
+                raise ValueError(
+                    f"{where} has a non-finite std ({value!r}) under {kernel_name}: the kernel's "
+                    f"moments lost precision in {std_dtype} (e.g. alpha_bar(t) rounds to 1 near t = 0); "
+                    "leave the step out of stochastic_steps, use a coarser grid, or sample in float64 (.double())."
+                )
+            if code == self._ZERO_STD:
+                raise ValueError(f"{where} has a zero std under {kernel_name}; leave it out of stochastic_steps.")
+            raise ValueError(
+                f"{where} has a non-finite mean ({value!r}) under {kernel_name} "
+                f"(dtype {mean_dtype}); check the network output and the kernel's schedule at these times."
+            )
+
+
+def _first_flagged(values: Tensor, flags: Tensor) -> Tensor:
+    """The first element of ``values`` where ``flags`` is true (element 0 if none), a 0-dim float32
+    tensor, found on the device: argmax returns the first maximal index."""
+    flat = values.reshape(-1)
+    index = flags.reshape(-1).to(torch.int32).argmax().reshape(1)
+    return flat.index_select(0, index).reshape(()).to(torch.float32)
+
+
 def check_step_moments(
     step: int, t: Tensor, t_next: Tensor, mean: Tensor, std: Tensor | None, kernel_name: str
 ) -> None:
     """Raises ``ValueError`` if a step's mean is not finite, or its std (when given) is not finite and > 0.
 
-    A NaN std passes a bare ``std <= 0`` test (every comparison with NaN is false), so
-    finiteness is checked first. Used by :class:`FlowSampler` and the tree collector.
+    The immediate form of :class:`MomentGuard` (one host sync per call).
 
     Args:
         step: index of the step in the grid (for the message).
@@ -92,29 +184,31 @@ def check_step_moments(
         mean: the step's mean.
         std: the step's std, or None for a deterministic step (only the mean is checked).
         kernel_name: the kernel that produced the moments (for the message).
+
+    Examples:
+        >>> check_step_moments(3, torch.tensor(0.25), torch.tensor(0.0), torch.zeros(2), torch.zeros(()), "DDIM")
+        Traceback (most recent call last):
+        ...
+        ValueError: step 3 (t=0.25 -> 0) has a zero std under DDIM; leave it out of stochastic_steps.
     """
-    where = f"step {step} (t={format_time(t)} -> {format_time(t_next)})"
-    if std is not None:
-        if not torch.isfinite(std).all():
-            raise ValueError(
-                f"{where} has a non-finite std ({_bad_value(std)}) under {kernel_name}: the kernel's "
-                f"moments lost precision in {std.dtype} (e.g. alpha_bar(t) rounds to 1 near t = 0); "
-                "leave the step out of stochastic_steps, use a coarser grid, or sample in float64 (.double())."
-            )
-        if (std <= 0).any():
-            raise ValueError(
-                f"{where} has a zero std under {kernel_name}; leave it out of stochastic_steps."
-            )
-    if not torch.isfinite(mean).all():
-        raise ValueError(
-            f"{where} has a non-finite mean ({_bad_value(mean)}) under {kernel_name} "
-            f"(dtype {mean.dtype}); check the network output and the kernel's schedule at these times."
-        )
+    guard = MomentGuard()
+    guard.observe(step, t, t_next, mean, std, kernel_name)
+    guard.check()
 
 
-def _bad_value(value: Tensor) -> str:
-    """The first non-finite element of a tensor, for error messages."""
-    return repr(float(value[~torch.isfinite(value)].reshape(-1)[0]))
+def repeat_rows(value, repeats: int):
+    """Repeats each row ``repeats`` times in place (``[a, b] -> [a, a, b, b]``); tensors or TensorDicts.
+
+    Examples:
+        >>> repeat_rows(torch.tensor([1, 2]), 2)
+        tensor([1, 1, 2, 2])
+    """
+    if repeats == 1:
+        return value
+    if isinstance(value, TensorDictBase):
+        index = torch.arange(value.batch_size[0], device=value.device).repeat_interleave(repeats)
+        return value[index]
+    return value.repeat_interleave(repeats, dim=0)
 
 
 def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tensor:
@@ -138,33 +232,20 @@ def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tens
     raise ValueError(f"time grid kind must be 'uniform' or 'shifted', got {kind!r}.")
 
 
-class GroupSampling:
-    """Mixin: ``sample_groups(...)`` for policies with ``sample`` and ``event_shape``."""
-
-    def sample_groups(
-        self,
-        cond=None,
-        *,
-        group_size: int,
-        reward_fn: Callable[[Tensor], Tensor],
-        num_groups: int | None = None,
-        generator: torch.Generator | None = None,
-    ) -> TensorDict:
-        """K independent trajectories per context in the layout (:func:`sample_independent_groups`)."""
-        return sample_independent_groups(self, cond, group_size=group_size, reward_fn=reward_fn,
-                                         num_groups=num_groups, generator=generator)
-
-
-class FlowSampler(GroupSampling, nn.Module):
+class FlowSampler(nn.Module):
     """A stochastic flow/diffusion policy: velocity network + transition kernels + time grid.
 
-    ``sample`` integrates from Gaussian noise at ``t = 1`` to a sample at ``t = 0``;
-    the steps listed in ``stochastic_steps`` use ``kernel`` (a Gaussian transition
-    whose log-density is recorded), the others use ``solver`` (deterministic).
-    ``log_prob`` recomputes the recorded transitions' log-densities under the
-    current parameters: on-policy it equals the recorded ``log_prob``.
+    ``sample`` integrates from Gaussian noise at ``t = 1`` to a sample at ``t = 0`` by calling
+    :meth:`step` once per grid step; the steps listed in ``stochastic_steps`` use ``kernel`` (a
+    Gaussian transition whose log-density is recorded), the others use ``solver``
+    (deterministic). :meth:`step` is the one sampler step, shared with
+    :class:`~torchrl_tmpo.collectors.TreeCollector` (which branches a step into several
+    children). ``log_prob`` recomputes the recorded transitions' log-densities under the
+    current parameters: on-policy it equals the recorded ``log_prob``. It builds no groups:
+    :class:`~torchrl_tmpo.collectors.IndependentGroupCollector` does.
 
-    Recorded transitions (batch ``[B, number of stochastic steps]``)::
+    Recorded transitions (batch ``[B, number of stochastic steps]``), under ``keys``
+    (:class:`~torchrl_tmpo.data.TransitionKeys`; defaults shown)::
 
         "x", "x_next"          [B, n, *event]   state before / after the step
         "t", "t_next"          [B, n]           times of the step
@@ -179,6 +260,11 @@ class FlowSampler(GroupSampling, nn.Module):
     recorded, in that buffer's dtype and on its device, so ``sampler.double()`` samples
     and scores entirely in float64.
 
+    Per-step cost: the time a step shares across its batch is passed to the velocity network
+    as an expanded view (nets embed one row), and as Python floats to kernels with
+    ``scalar_times`` (coefficients computed once on the host); the non-finite / zero-std
+    checks of all steps are read back once per ``sample()`` (:class:`MomentGuard`).
+
     Args:
         velocity_net: ``(x [N, *event], t [N], cond [N, ...] | None) -> [N, *event]``
             (a velocity ``noise - x_data`` for flow kernels, epsilon for DDIM).
@@ -191,6 +277,8 @@ class FlowSampler(GroupSampling, nn.Module):
         grid: ``"uniform"`` or ``"shifted"`` (with ``shift``), or an explicit 1-D tensor of
             S + 1 finite, strictly decreasing times.
         reduction: how the recorded ``log_prob`` reduces event dims (``"sum"``: exact, or ``"mean"``).
+        keys: where transitions are recorded and read back (default
+            :class:`~torchrl_tmpo.data.TransitionKeys`); :meth:`set_keys` renames some.
 
     Raises:
         TypeError: if ``num_steps`` or a stochastic step is not an integer.
@@ -210,6 +298,9 @@ class FlowSampler(GroupSampling, nn.Module):
         >>> x64, transitions64 = sampler.double().sample(batch_size=3)
         >>> x64.dtype, transitions64["log_prob"].dtype
         (torch.float64, torch.float64)
+        >>> _, renamed = sampler.set_keys(log_prob="sample_log_prob").sample(batch_size=2)
+        >>> "sample_log_prob" in renamed.keys(), renamed["sample_log_prob"].shape
+        (True, torch.Size([2, 4]))
     """
 
     def __init__(
@@ -224,6 +315,7 @@ class FlowSampler(GroupSampling, nn.Module):
         grid: str | Tensor = "uniform",
         shift: float = 3.0,
         reduction: str = "sum",
+        keys: TransitionKeys | None = None,
     ) -> None:
         super().__init__()
         self.velocity_net = velocity_net
@@ -269,11 +361,38 @@ class FlowSampler(GroupSampling, nn.Module):
         self.event_shape = tuple(event_shape)
         self.num_steps = num_steps
         self.reduction = reduction
+        self.keys = keys if keys is not None else TransitionKeys()
+        self._grid_cache: tuple[tuple, list[float]] | None = None
+
+    def set_keys(self, **renamed: NestedKey) -> FlowSampler:
+        """Renames recorded (and rescored) transition entries; returns ``self``.
+
+        Args:
+            **renamed: fields of :class:`~torchrl_tmpo.data.TransitionKeys` and their new keys,
+                e.g. ``log_prob="sample_log_prob"``.
+
+        Raises:
+            ValueError: on a name that is not a field of ``TransitionKeys``.
+        """
+        self.keys = replace_keys(self.keys, **renamed)
+        return self
+
+    def _grid_values(self) -> list[float]:
+        """The grid as Python floats (the buffer's values, exactly), read once per version of the buffer.
+
+        The cache is keyed on the buffer's storage, in-place version, dtype and device, so
+        ``.double()``, ``.to()``, ``load_state_dict`` and in-place edits all refresh it.
+        """
+        times = self.times
+        key = (times.data_ptr(), times._version, times.dtype, times.device)
+        if self._grid_cache is None or self._grid_cache[0] != key:
+            self._grid_cache = (key, times.tolist())
+        return self._grid_cache[1]
 
     def step_moments(
         self, x: Tensor, t: Tensor, t_next: Tensor, cond=None, *, stochastic: bool = True
     ) -> tuple[Tensor, Tensor]:
-        """Mean and std of one step from ``x`` at ``t`` to ``t_next`` (batch ``[N]``)."""
+        """Mean and std of one step from ``x`` at ``t`` to ``t_next`` (batch ``[N]``, times ``[N]``)."""
         kernel = self.kernel if stochastic else self.solver
         return kernel.moments(x, t, t_next, self.velocity_net(x, t, cond), cond)
 
@@ -288,6 +407,110 @@ class FlowSampler(GroupSampling, nn.Module):
             )
 
     @torch.no_grad()
+    def step(
+        self,
+        x: Tensor,
+        k: int,
+        cond=None,
+        *,
+        num_children: int = 1,
+        stochastic: bool | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+        guard: MomentGuard | None = None,
+    ) -> tuple[Tensor, TensorDict | None]:
+        """One step of the grid, from ``x`` at ``times[k]`` to ``times[k + 1]``.
+
+        A stochastic step evaluates the model once per row and samples ``num_children``
+        children per row (independent noise each; the tree collector's branching); a
+        deterministic step takes the solver's mean and records nothing.
+
+        Args:
+            x: ``[N, *event]`` states at ``times[k]``.
+            k: index of the step in the grid, in ``[0, num_steps)``.
+            cond: ``[N, ...]`` condition (tensor or TensorDict) or None.
+            num_children: children per row at a stochastic step (1 at a deterministic step).
+            stochastic: use ``kernel`` (True) or ``solver`` (False); default: whether ``k`` is in
+                ``stochastic_steps``.
+            generator: for the children's noise (when ``noise`` is not given).
+            noise: the standard-normal noise ``[N * num_children, *event]`` (children of row i at
+                rows ``i * num_children ...``), in the sampler's dtype and on its device.
+            guard: collects the moment checks to raise later (:meth:`MomentGuard.check`); without
+                one the step checks, and syncs, at once.
+
+        Returns:
+            ``(x_next [N * num_children, *event], record)``: the transitions of batch
+            ``[N * num_children]`` (schema in the class docstring, under ``keys``), or None for
+            a deterministic step.
+
+        Raises:
+            ValueError: on a bad ``k`` or ``num_children``, noise of the wrong shape, or (without
+                ``guard``) non-finite moments or a zero std.
+            TypeError: if ``noise`` has another dtype or device than ``times``.
+
+        Examples:
+            >>> from torchrl_tmpo.modules import FlowSDE, MLPVelocity
+            >>> sampler = FlowSampler(MLPVelocity(2, hidden=8), FlowSDE(0.7), event_shape=(2,), num_steps=4)
+            >>> children, record = sampler.step(torch.zeros(3, 2), 1, num_children=2)
+            >>> children.shape, record.batch_size, record["step"].tolist()
+            (torch.Size([6, 2]), torch.Size([6]), [1, 1, 1, 1, 1, 1])
+            >>> mean, none = sampler.step(torch.zeros(3, 2), 1, stochastic=False)
+            >>> mean.shape, none
+            (torch.Size([3, 2]), None)
+        """
+        k = checked_integer("k", k)
+        if not 0 <= k < self.num_steps:
+            raise ValueError(f"k must lie in [0, {self.num_steps}), got {k}.")
+        num_children = checked_integer("num_children", num_children, minimum=1)
+        if stochastic is None:
+            stochastic = k in self.stochastic_steps
+        if not stochastic and (num_children != 1 or noise is not None):
+            raise ValueError(
+                f"step {k} is deterministic: it takes no noise and has one child per row, got "
+                f"num_children={num_children}{' and noise' if noise is not None else ''}."
+            )
+        kernel = self.kernel if stochastic else self.solver
+        rows = x.shape[0]
+        t, t_next = self.times[k], self.times[k + 1]
+        # An expanded view, not a copy: velocity nets see that the time is shared and embed one row.
+        output = self.velocity_net(x, t.expand(rows), cond)
+        if kernel.scalar_times:
+            grid = self._grid_values()
+            mean, std = kernel.moments(x, grid[k], grid[k + 1], output, cond)
+        else:
+            mean, std = kernel.moments(x, t.expand(rows), t_next.expand(rows), output, cond)
+        checks = guard if guard is not None else MomentGuard()
+        checks.observe(k, t, t_next, mean, std if stochastic else None, type(kernel).__name__)
+        if not stochastic:
+            if guard is None:
+                checks.check()
+            return mean, None
+        children = rows * num_children
+        shape = (children, *self.event_shape)
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, dtype=self.times.dtype, device=self.times.device)
+        else:
+            self._check_given_noise("noise", noise, shape)
+        if num_children > 1:
+            std = repeat_rows(std.expand_as(mean), num_children) if std.ndim else std
+            mean = repeat_rows(mean, num_children)
+        x_next = mean + std * noise
+        keys = self.keys
+        record = TensorDict(batch_size=[children])
+        record.set(keys.x, repeat_rows(x, num_children))
+        record.set(keys.x_next, x_next)
+        record.set(keys.t, t.expand(children))
+        record.set(keys.t_next, t_next.expand(children))
+        record.set(keys.step, torch.full((children,), k, dtype=torch.long, device=x.device))
+        if cond is not None:
+            record.set(keys.cond, repeat_rows(cond, num_children))
+        log_prob = gaussian_log_prob(x_next, mean, std, len(self.event_shape), self.reduction)
+        record_log_prob(record, log_prob, self.reduction, keys)
+        if guard is None:
+            checks.check()
+        return x_next, record
+
+    @torch.no_grad()
     def sample(
         self,
         cond=None,
@@ -297,7 +520,7 @@ class FlowSampler(GroupSampling, nn.Module):
         generator: torch.Generator | None = None,
         step_noise: Sequence[Tensor] | None = None,
     ) -> tuple[Tensor, TensorDict]:
-        """Samples ``[B, *event]`` and records its stochastic transitions.
+        """Samples ``[B, *event]`` and records its stochastic transitions (one :meth:`step` per grid step).
 
         Args:
             cond: ``[B, ...]`` tensor or TensorDict of batch ``[B]`` (or None).
@@ -314,7 +537,8 @@ class FlowSampler(GroupSampling, nn.Module):
 
         Raises:
             ValueError: if a step has a non-finite mean, or a stochastic step a non-finite or
-                zero std (the message gives the step and its times), or on a shape mismatch.
+                zero std (the message gives the first such step and its times; checked once,
+                after the last step), or on a shape mismatch.
             TypeError: if ``noise`` / ``step_noise`` have another dtype or device than ``times``.
         """
         size = condition_batch_size(cond, batch_size)
@@ -333,37 +557,23 @@ class FlowSampler(GroupSampling, nn.Module):
         x = noise
         records = []
         stochastic = set(self.stochastic_steps)
-        reduction_code = LOG_PROB_REDUCTION_CODES[self.reduction]
+        guard = MomentGuard()
         for k in range(self.num_steps):
-            t = self.times[k].expand(size)
-            t_next = self.times[k + 1].expand(size)
             is_stochastic = k in stochastic
-            mean, std = self.step_moments(x, t, t_next, cond, stochastic=is_stochastic)
-            kernel_name = type(self.kernel if is_stochastic else self.solver).__name__
-            check_step_moments(k, self.times[k], self.times[k + 1], mean, std if is_stochastic else None,
-                               kernel_name)
-            if not is_stochastic:
-                x = mean
-                continue
-            eps = (step_noise[len(records)] if step_noise is not None
-                   else torch.randn(mean.shape, generator=generator, dtype=dtype, device=device))
-            x_next = mean + std * eps
-            step = {"x": x, "x_next": x_next, "t": t, "t_next": t_next,
-                    "step": torch.full((size,), k, dtype=torch.long, device=device),
-                    "log_prob": gaussian_log_prob(x_next, mean, std, len(self.event_shape), self.reduction),
-                    "log_prob_reduction": torch.full((size,), reduction_code, dtype=torch.int8, device=device)}
-            if cond is not None:
-                step["cond"] = cond
-            records.append(TensorDict(step, batch_size=[size]))
-            x = x_next
+            given = step_noise[len(records)] if is_stochastic and step_noise is not None else None
+            x, record = self.step(x, k, cond, stochastic=is_stochastic, generator=generator, noise=given, guard=guard)
+            if record is not None:
+                records.append(record)
+        guard.check()
         if not records:
             return x, TensorDict(batch_size=[size, 0])
         return x, torch.stack(records, dim=1)
 
     def transition_moments(self, transitions: TensorDictBase) -> tuple[Tensor, Tensor]:
         """Mean and std of the recorded steps under the current parameters, ``[*batch, *event]``."""
-        flat = transitions.reshape(-1)
-        mean, std = self.step_moments(flat["x"], flat["t"], flat["t_next"], flat.get("cond", None))
+        flat, keys = transitions.reshape(-1), self.keys
+        mean, std = self.step_moments(flat.get(keys.x), flat.get(keys.t), flat.get(keys.t_next),
+                                      flat.get(keys.cond, None))
         std = std.expand_as(mean)
         return mean.reshape(*transitions.batch_size, *self.event_shape), std.reshape(
             *transitions.batch_size, *self.event_shape
@@ -373,51 +583,5 @@ class FlowSampler(GroupSampling, nn.Module):
         """Log-density of each recorded transition under the current parameters, ``[*batch]``."""
         mean, std = self.transition_moments(transitions)
         return gaussian_log_prob(
-            transitions["x_next"], mean, std, len(self.event_shape), reduction or self.reduction
+            transitions.get(self.keys.x_next), mean, std, len(self.event_shape), reduction or self.reduction
         )
-
-@torch.no_grad()
-def sample_independent_groups(
-    policy: nn.Module,
-    cond=None,
-    *,
-    group_size: int,
-    reward_fn: Callable[[Tensor], Tensor],
-    num_groups: int | None = None,
-    generator: torch.Generator | None = None,
-) -> TensorDict:
-    """Samples K independent trajectories per context into the trajectory-group layout.
-
-    Works with any policy whose ``sample(cond, batch_size=, generator=)`` returns
-    ``(outcome [B, *event], transitions [B, n])`` and that has ``event_shape``.
-
-    Args:
-        policy: e.g. a :class:`FlowSampler`.
-        cond: ``[G, ...]`` contexts, a tensor or a TensorDict (or None with ``num_groups``).
-        group_size: K.
-        reward_fn: final samples ``[G, K, *event]`` -> rewards ``[G, K]``.
-        num_groups: G when there is no condition.
-        generator: for reproducible sampling.
-
-    Returns:
-        TensorDict of batch ``[G]`` (see :mod:`torchrl_tmpo.data`) with the final
-        samples at ``("trajectories", "sample")``.
-
-    Examples:
-        >>> from torchrl_tmpo.modules import FlowSDE, MLPVelocity
-        >>> sampler = FlowSampler(MLPVelocity(2, hidden=8), FlowSDE(0.7), event_shape=(2,), num_steps=3)
-        >>> td = sample_independent_groups(sampler, group_size=4, reward_fn=lambda x: x[..., 0], num_groups=2)
-        >>> td["trajectories", "sample"].shape, td["transitions"].batch_size
-        (torch.Size([2, 4, 2]), torch.Size([2, 12]))
-    """
-    num_groups = condition_batch_size(cond, num_groups)
-    repeated = None
-    if cond is not None:
-        repeated = cond.unsqueeze(1).expand(num_groups, group_size, *cond.shape[1:])
-        repeated = repeated.reshape(num_groups * group_size, *cond.shape[1:])
-    outcome, transitions = policy.sample(repeated, batch_size=num_groups * group_size, generator=generator)
-    outcome = outcome.reshape(num_groups, group_size, *policy.event_shape)
-    transitions = transitions.reshape(num_groups, group_size, -1)
-    td = independent_groups(transitions, reward_fn(outcome))
-    td.set(("trajectories", "sample"), outcome)
-    return td

@@ -22,22 +22,24 @@ that each step was inverted, not global injectivity, so keep ``h * Lip(v)`` smal
 from __future__ import annotations
 
 import math
+
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_tmpo.data.trajectory_groups import LOG_PROB_REDUCTION_CODES
-from torchrl_tmpo.modules.flow_sampler import GroupSampling, condition_batch_size, time_grid
+from torchrl_tmpo.data.keys import TransitionKeys, record_log_prob, replace_keys
+from torchrl_tmpo.modules.flow_sampler import condition_batch_size, time_grid
 
 __all__ = ["OutcomeDensityFlow"]
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
-class OutcomeDensityFlow(GroupSampling, nn.Module):
+class OutcomeDensityFlow(nn.Module):
     """A deterministic flow policy whose score is the exact log-density of the outcome.
 
-    Transitions hold one entry per trajectory (``U = K``, ``L = 1``), batch ``[B, 1]``::
+    Transitions hold one entry per trajectory (``U = K``, ``L = 1``), batch ``[B, 1]``, under
+    ``keys`` (:class:`~torchrl_tmpo.data.TransitionKeys`; defaults shown)::
 
         "x_next"               [B, 1, D]     the outcome
         "cond"                 [B, 1, ...]   the condition (if any)
@@ -56,6 +58,7 @@ class OutcomeDensityFlow(GroupSampling, nn.Module):
         tolerance: largest accepted inversion residual; sampling raises beyond it. The recorded
             log-density is exact for the returned sample whatever the residual; the residual only
             bounds how far the sample is from the exact pushforward of its noise.
+        keys: where transitions are recorded and read back (:meth:`set_keys` renames some).
 
     Examples:
         >>> from torchrl_tmpo.modules import MLPVelocity
@@ -74,6 +77,8 @@ class OutcomeDensityFlow(GroupSampling, nn.Module):
         num_steps: int = 32,
         newton_iterations: int = 20,
         tolerance: float = 1e-3,
+        *,
+        keys: TransitionKeys | None = None,
     ) -> None:
         super().__init__()
         self.velocity_net = velocity_net
@@ -83,6 +88,16 @@ class OutcomeDensityFlow(GroupSampling, nn.Module):
         self.newton_iterations = newton_iterations
         self.tolerance = tolerance
         self.register_buffer("times", time_grid(num_steps))
+        self.keys = keys if keys is not None else TransitionKeys()
+
+    def set_keys(self, **renamed: NestedKey) -> OutcomeDensityFlow:
+        """Renames recorded (and rescored) entries; returns ``self``.
+
+        Args:
+            **renamed: fields of :class:`~torchrl_tmpo.data.TransitionKeys` and their new keys.
+        """
+        self.keys = replace_keys(self.keys, **renamed)
+        return self
 
     def _velocity_and_jacobian(self, x: Tensor, t: Tensor, cond) -> tuple[Tensor, Tensor]:
         """``v(x, t)`` ``[N, D]`` and ``dv/dx`` ``[N, D, D]``, differentiable when grad is enabled.
@@ -125,7 +140,7 @@ class OutcomeDensityFlow(GroupSampling, nn.Module):
     def log_prob(self, transitions: TensorDictBase, *, reduction: str = "sum") -> Tensor:
         """``log pi(x_next | cond)`` of each recorded outcome; ``"mean"`` divides by D."""
         flat = transitions.reshape(-1)
-        log_prob = self.outcome_log_prob(flat["x_next"], flat.get("cond", None))
+        log_prob = self.outcome_log_prob(flat.get(self.keys.x_next), flat.get(self.keys.cond, None))
         if reduction == "mean":
             log_prob = log_prob / self.event_dim
         elif reduction != "sum":
@@ -193,10 +208,11 @@ class OutcomeDensityFlow(GroupSampling, nn.Module):
                 f"tolerance {self.tolerance:.0e}); raise num_steps or newton_iterations."
             )
         log_prob = self.outcome_log_prob(x, cond)
+        record = TensorDict(batch_size=[size])
+        record.set(self.keys.x_next, x)
+        if cond is not None:
+            record.set(self.keys.cond, cond)
         # The recorded density is the full (summed) outcome density; log_prob(reduction="mean")
         # divides by D, so a loss scoring with "mean" must be told this record used "sum".
-        reduction = torch.full_like(log_prob, LOG_PROB_REDUCTION_CODES["sum"], dtype=torch.int8)
-        record = {"x_next": x, "log_prob": log_prob, "log_prob_reduction": reduction}
-        if cond is not None:
-            record["cond"] = cond
-        return x, TensorDict(record, batch_size=[size]).unsqueeze(1)
+        record_log_prob(record, log_prob, "sum", self.keys)
+        return x, record.unsqueeze(1)

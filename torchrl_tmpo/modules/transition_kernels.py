@@ -13,11 +13,17 @@ epsilon prediction and a schedule ``alpha_bar(t)``.
 
 Deterministic kernels (:class:`EulerODE`, ``DDIM(eta=0)``) have ``stochastic = False``
 and ``std = 0``; samplers record no log-density for their steps.
+
+Times are ``[N]`` tensors. A kernel with ``scalar_times = True`` (:class:`EulerODE`,
+:class:`FlowSDE`) also takes Python floats for a time shared by the whole batch: the sampler
+then passes its grid points as floats, so the step's coefficients are computed once on the host
+instead of once per row on the device, and their checks need no device sync.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable
 
 import torch
@@ -68,10 +74,21 @@ def gaussian_log_prob(
     raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}.")
 
 
+def _is_scalar_time(*times) -> bool:
+    """True when every time is a Python real (a time shared by the batch), not a tensor."""
+    return all(isinstance(time, numbers.Real) for time in times)
+
+
 class TransitionKernel(nn.Module):
-    """Base class: ``moments(x, t, t_next, model_output, cond) -> (mean, std)``."""
+    """Base class: ``moments(x, t, t_next, model_output, cond) -> (mean, std)``.
+
+    ``t`` and ``t_next`` are ``[N]`` tensors; a subclass that sets ``scalar_times = True`` also
+    accepts Python floats (one time for the whole batch). ``std`` is a tensor broadcastable to
+    ``mean``.
+    """
 
     stochastic: bool = True
+    scalar_times: bool = False
 
     def moments(
         self, x: Tensor, t: Tensor, t_next: Tensor, model_output: Tensor, cond=None
@@ -86,12 +103,15 @@ class EulerODE(TransitionKernel):
         >>> mean, std = EulerODE().moments(torch.ones(1, 2), torch.tensor([1.0]), torch.tensor([0.5]), torch.ones(1, 2))
         >>> mean, std
         (tensor([[0.5000, 0.5000]]), tensor(0.))
+        >>> EulerODE().moments(torch.ones(1, 2), 1.0, 0.5, torch.ones(1, 2))[0]  # a shared time as a float
+        tensor([[0.5000, 0.5000]])
     """
 
     stochastic = False
+    scalar_times = True
 
     def moments(self, x, t, t_next, model_output, cond=None):
-        dt = _per_sample(t_next - t, x)
+        dt = t_next - t if _is_scalar_time(t, t_next) else _per_sample(t_next - t, x)
         return x + model_output * dt, x.new_zeros(())
 
 
@@ -116,7 +136,12 @@ class FlowSDE(TransitionKernel):
         >>> mean, std = kernel.moments(x, torch.tensor([0.5]), torch.tensor([0.4]), v)
         >>> mean.shape, std.shape
         (torch.Size([1, 2]), torch.Size([1, 1]))
+        >>> scalar_mean, scalar_std = kernel.moments(x, 0.5, 0.4, v)  # coefficients on the host
+        >>> torch.allclose(scalar_mean, mean), torch.allclose(scalar_std, std)
+        (True, True)
     """
+
+    scalar_times = True
 
     def __init__(self, noise_level: float = 0.7) -> None:
         super().__init__()
@@ -125,6 +150,8 @@ class FlowSDE(TransitionKernel):
         self.noise_level = noise_level
 
     def moments(self, x, t, t_next, model_output, cond=None):
+        if _is_scalar_time(t, t_next):
+            return self._scalar_moments(x, float(t), float(t_next), model_output)
         if (t_next >= t).any():
             raise ValueError("FlowSDE steps go from noise to data: t_next must be < t.")
         one_minus_t = torch.where(t >= 1.0, 1.0 - t_next, 1.0 - t)
@@ -132,6 +159,19 @@ class FlowSDE(TransitionKernel):
         t_, dt, s2 = (_per_sample(value, x) for value in (t, t_next - t, noise_scale**2))
         mean = x * (1 + s2 * dt / (2 * t_)) + model_output * (1 + s2 * (1 - t_) / (2 * t_)) * dt
         return mean, torch.sqrt(s2) * torch.sqrt(-dt)
+
+    def _scalar_moments(self, x: Tensor, t: float, t_next: float, model_output: Tensor) -> tuple[Tensor, Tensor]:
+        """The same step for one time shared by the batch: coefficients in float64 on the host."""
+        if not t_next < t:
+            raise ValueError("FlowSDE steps go from noise to data: t_next must be < t.")
+        one_minus_t = 1.0 - t_next if t >= 1.0 else 1.0 - t
+        s2 = self.noise_level**2 * t / one_minus_t
+        dt = t_next - t
+        x_coefficient = 1 + s2 * dt / (2 * t)
+        velocity_coefficient = (1 + s2 * (1 - t) / (2 * t)) * dt
+        std = math.sqrt(s2) * math.sqrt(-dt)
+        # new_full writes the value on the device without a host-to-device copy.
+        return x * x_coefficient + model_output * velocity_coefficient, x.new_full((), std)
 
 
 class NoiseHead(nn.Module):

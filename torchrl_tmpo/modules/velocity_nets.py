@@ -7,6 +7,7 @@ diffusers' image transformers to the same call.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -16,16 +17,46 @@ from torch import Tensor, nn
 __all__ = ["sinusoidal_time_embedding", "MLPVelocity", "ChunkVelocity"]
 
 
+@functools.lru_cache(maxsize=64)
+def _cached_frequencies(dim: int, max_period: float, device: torch.device) -> Tensor:
+    """The embedding's ``dim // 2`` frequencies (float32), built once per (dim, period, device)."""
+    # A plain tensor even when first asked for under inference_mode: an inference tensor could
+    # not take part in a later autograd graph.
+    with torch.inference_mode(False), torch.no_grad():
+        return _frequencies(dim, max_period, device)
+
+
+def _frequencies(dim: int, max_period: float, device) -> Tensor:
+    return torch.exp(-math.log(max_period) * torch.arange(dim // 2, device=device) / (dim // 2))
+
+
 def sinusoidal_time_embedding(t: Tensor, dim: int, max_period: float = 1000.0) -> Tensor:
     """Sinusoidal features of a time in [0, 1]: ``[N] -> [N, dim]`` (dim even).
+
+    The frequencies are computed once per ``(dim, max_period, device)`` and cached. A time
+    shared by the whole batch, passed as an expanded view (stride 0, as
+    :class:`~torchrl_tmpo.modules.FlowSampler` passes it), is embedded once and the row
+    expanded: the same values, without N identical sines and cosines.
 
     Examples:
         >>> sinusoidal_time_embedding(torch.tensor([0.0, 1.0]), 4).shape
         torch.Size([2, 4])
+        >>> shared = sinusoidal_time_embedding(torch.tensor(0.3).expand(5), 4)
+        >>> shared.shape, shared.stride(), torch.equal(shared, sinusoidal_time_embedding(torch.full((5,), 0.3), 4))
+        (torch.Size([5, 4]), (0, 1), True)
     """
     if dim % 2:
         raise ValueError(f"the time embedding dim must be even, got {dim}.")
-    frequencies = torch.exp(-math.log(max_period) * torch.arange(dim // 2, device=t.device) / (dim // 2))
+    if torch.compiler.is_compiling():  # no Python-side cache of traced tensors
+        frequencies = _frequencies(dim, max_period, t.device)
+    else:
+        frequencies = _cached_frequencies(dim, float(max_period), t.device)
+    if t.ndim == 1 and t.shape[0] > 1 and t.stride(0) == 0:
+        return _embed(t[:1], frequencies).expand(t.shape[0], dim)
+    return _embed(t, frequencies)
+
+
+def _embed(t: Tensor, frequencies: Tensor) -> Tensor:
     angles = (t.float() * 1000.0).unsqueeze(-1) * frequencies
     return torch.cat([angles.sin(), angles.cos()], -1)
 

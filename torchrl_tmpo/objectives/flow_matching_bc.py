@@ -10,6 +10,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 from tqdm import tqdm
 
+from torchrl_tmpo.data.keys import DemonstrationKeys
 from torchrl_tmpo.data.trajectory_groups import MissingEntryError
 
 __all__ = ["FlowMatchingBCLoss", "fit_flow_matching"]
@@ -40,11 +41,12 @@ class FlowMatchingBCLoss(LossModule):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        """Keys: ``sample`` the demonstrations ``[B, *event]``; ``cond`` the condition."""
+    class _AcceptedKeys(DemonstrationKeys):
+        """Keys (:class:`~torchrl_tmpo.data.DemonstrationKeys`): ``sample`` the demonstrations
+        ``[B, *event]``; ``cond`` the condition."""
 
-        sample: NestedKey = "x"
-        cond: NestedKey = "cond"
+        sample: NestedKey = DemonstrationKeys.sample
+        cond: NestedKey = DemonstrationKeys.cond
 
     default_keys = _AcceptedKeys
 
@@ -106,25 +108,36 @@ def fit_flow_matching(
     batch_size: int = 512,
     lr: float = 2e-3,
     progress: bool = False,
+    keys: DemonstrationKeys | None = None,
 ) -> list[float]:
     """Pre-trains ``velocity_net`` by flow-matching BC on batches from ``data_fn(batch_size)``.
 
-    ``data_fn`` returns demonstrations ``[B, *event]`` (or a TensorDict with
-    ``"x"`` and optionally ``"cond"``). Returns the loss curve.
+    ``data_fn`` returns demonstrations ``[B, *event]`` (or a TensorDict with the demonstrations
+    at ``keys.sample`` and optionally a condition at ``keys.cond``). Returns the loss curve.
+
+    Args:
+        keys: where the batches hold demonstrations and condition (default
+            :class:`~torchrl_tmpo.data.DemonstrationKeys`: ``"x"``, ``"cond"``).
 
     Examples:
         >>> from torchrl_tmpo.modules import MLPVelocity
         >>> curve = fit_flow_matching(MLPVelocity(2, hidden=16), lambda n: torch.randn(n, 2), updates=3)
         >>> len(curve)
         3
+        >>> renamed = DemonstrationKeys(sample="action", cond="observation")
+        >>> batches = lambda n: TensorDict({"action": torch.randn(n, 2), "observation": torch.randn(n, 3)}, [n])
+        >>> len(fit_flow_matching(MLPVelocity(2, hidden=16, cond_dim=3), batches, updates=2, keys=renamed))
+        2
     """
+    keys = keys or DemonstrationKeys()
     loss = FlowMatchingBCLoss(velocity_net)
+    loss.set_keys(sample=keys.sample, cond=keys.cond)
     optimizer = torch.optim.Adam(velocity_net.parameters(), lr=lr)
     curve = []
     for _ in tqdm(range(updates), desc="flow-matching BC", disable=not progress or None, leave=False):
         batch = data_fn(batch_size)
         if not isinstance(batch, TensorDictBase):
-            batch = TensorDict({"x": batch}, batch_size=batch.shape[:1])
+            batch = TensorDict(batch_size=batch.shape[:1]).set(keys.sample, batch)
         out = loss(batch)
         optimizer.zero_grad()
         out["loss_bc"].backward()

@@ -1,0 +1,212 @@
+"""What the sampling collectors share: a resumable iteration over batches of trajectory groups.
+
+:class:`~torchrl_tmpo.collectors.TreeCollector` and
+:class:`~torchrl_tmpo.collectors.IndependentGroupCollector` subclass
+:class:`GroupCollectorBase`, which owns the noise generator, the ``iteration`` counter, the
+context draw, the reward call and the checkpoint state. A subclass implements
+:meth:`GroupCollectorBase._collect` (one batch) and may add entries to the state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import torch
+from tensordict import NestedKey, TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+
+from torchrl_tmpo.data.keys import CollectorKeys, replace_keys
+from torchrl_tmpo.modules.flow_sampler import checked_integer, condition_batch_size
+
+__all__ = ["GroupCollectorBase", "RewardFn", "call_reward"]
+
+RewardFn = Callable[[Tensor], Tensor] | TensorDictModuleBase
+"""Final samples ``[G, K, *event]`` -> rewards ``[G, K]``, or a TensorDictModule reading its first
+in_key and writing its first out_key."""
+
+
+def call_reward(reward_fn: RewardFn, samples: Tensor) -> Tensor:
+    """Rewards ``[G, K]`` of final samples ``[G, K, *event]`` (a callable or a TensorDictModule).
+
+    Examples:
+        >>> call_reward(lambda x: x.sum(-1), torch.ones(2, 3, 4)).shape
+        torch.Size([2, 3])
+    """
+    if isinstance(reward_fn, TensorDictModuleBase):
+        td = TensorDict({reward_fn.in_keys[0]: samples}, batch_size=samples.shape[:2])
+        return reward_fn(td).get(reward_fn.out_keys[0]).reshape(samples.shape[:2])
+    return reward_fn(samples)
+
+
+def _module_device(module) -> torch.device:
+    """The device of a module's first parameter or buffer (CPU for anything else)."""
+    if isinstance(module, nn.Module):
+        for tensor in module.parameters():
+            return tensor.device
+        for tensor in module.buffers():
+            return tensor.device
+    return torch.device("cpu")
+
+
+class GroupCollectorBase:
+    """A resumable iterator over batches of trajectory groups, with checkpointable randomness.
+
+    Iteration resumes where it stopped: ``iteration`` counts the batches produced so far, a
+    new ``iter(collector)`` continues from it, and the collector is exhausted once
+    ``iteration == total_iterations`` (``len(collector) == total_iterations``).
+    ``state_dict()`` / ``load_state_dict()`` save and restore the counter and the noise
+    generator (plus a subclass's entries), as tensors and plain data only, so a restored
+    collector produces bitwise the batches an uninterrupted run would (on CPU).
+
+    Args:
+        policy: the sampling policy (its weights are not part of the collector's state).
+        reward_fn: see :data:`RewardFn`.
+        contexts: ``[N, ...]`` tensor or TensorDict of contexts, or None (unconditional).
+        groups_per_batch: G; with contexts, a random subset of G contexts is drawn per batch
+            when G < N (all N, in order, otherwise).
+        total_iterations: batches to produce, an integer >= 1.
+        generator: a ``torch.Generator`` that the collector uses (and advances) itself.
+        seed: seeds the collector's own generator instead. With neither, the own generator is
+            seeded from torch's global RNG (so ``torch.manual_seed`` still makes a run reproducible).
+        generator_device: device of the own generator (default CPU).
+        keys: where the batches are written (default :class:`~torchrl_tmpo.data.CollectorKeys`).
+
+    Raises:
+        TypeError: if ``total_iterations`` or ``seed`` is not an integer, or ``generator`` is not a
+            ``torch.Generator``.
+        ValueError: if both ``generator`` and ``seed`` are given, or ``total_iterations < 1``.
+    """
+
+    def __init__(
+        self,
+        policy,
+        reward_fn: RewardFn,
+        *,
+        contexts=None,
+        groups_per_batch: int | None,
+        total_iterations: int,
+        generator: torch.Generator | None,
+        seed: int | None,
+        generator_device: torch.device | str | None = None,
+        keys: CollectorKeys | None = None,
+    ) -> None:
+        total_iterations = checked_integer("total_iterations", total_iterations, minimum=1)
+        if generator is not None and seed is not None:
+            raise ValueError("give either generator= or seed=, not both (seed= seeds the collector's own generator).")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}.")
+        self.policy, self.contexts, self.reward_fn = policy, contexts, reward_fn
+        self.total_iterations = total_iterations
+        self._groups_per_batch = groups_per_batch
+        # Always own a generator (unless one is given) so that state_dict captures every random
+        # draw; torch's global RNG would be shared with, and advanced by, everything else.
+        self.generator = generator if generator is not None else torch.Generator(device=generator_device or "cpu")
+        if generator is None:
+            if seed is None:
+                seed = int(torch.randint(0, 2**62, (), dtype=torch.long))  # reproducible under torch.manual_seed
+            self.set_seed(seed)
+        self.iteration = 0
+        self.keys = keys if keys is not None else CollectorKeys()
+
+    def set_keys(self, **renamed: NestedKey):
+        """Renames entries of the produced batches; returns ``self``.
+
+        Args:
+            **renamed: fields of :class:`~torchrl_tmpo.data.CollectorKeys` and their new keys.
+
+        Raises:
+            ValueError: on a name that is not a field of ``CollectorKeys``.
+        """
+        self.keys = replace_keys(self.keys, **renamed)
+        return self
+
+    def set_seed(self, seed: int) -> None:
+        """Reseeds the noise / context-order generator (``generator.manual_seed(seed)``).
+
+        ``iteration`` is unchanged.
+
+        Raises:
+            TypeError: if ``seed`` is not an integer.
+        """
+        self.generator.manual_seed(checked_integer("seed", seed))
+
+    _EXTRA_STATE_KEYS: tuple[str, ...] = ()
+    """The entries :meth:`_extra_state` adds to :meth:`state_dict` (required by :meth:`load_state_dict`)."""
+
+    def _extra_state(self) -> dict:
+        """A subclass's own checkpoint entries (tensors and plain data), keyed by ``_EXTRA_STATE_KEYS``."""
+        return {}
+
+    def _load_extra_state(self, state: dict) -> None:
+        """Restores :meth:`_extra_state` (``state`` holds its keys, checked present)."""
+
+    def state_dict(self) -> dict:
+        """Everything a restart needs to continue the same random stream, as plain data and tensors.
+
+        Returns:
+            ``{"iteration": int, "generator": ByteTensor, ...}``: the number of batches produced
+            so far, ``generator.get_state()`` and a subclass's entries. ``torch.save`` it and load
+            it back with ``torch.load(path, weights_only=True)``. The policy's weights are not
+            included.
+        """
+        return {"iteration": self.iteration, "generator": self.generator.get_state(), **self._extra_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restores :meth:`state_dict`: the next batch is the one the saved collector would have produced.
+
+        Raises:
+            KeyError: if ``state`` lacks an entry of :meth:`state_dict`.
+            TypeError: if ``state["iteration"]`` is not an integer or ``state["generator"]``
+                not a uint8 tensor.
+            ValueError: if ``state["iteration"]`` is outside ``[0, total_iterations]``.
+        """
+        expected = ["iteration", "generator", *self._EXTRA_STATE_KEYS]
+        missing = [key for key in expected if key not in state]
+        if missing:
+            raise KeyError(f"{type(self).__name__} state is missing {missing}; it has {sorted(state)}.")
+        iteration = checked_integer('state["iteration"]', state["iteration"], minimum=0)
+        if iteration > self.total_iterations:
+            raise ValueError(
+                f'state["iteration"]={iteration} exceeds total_iterations={self.total_iterations}.'
+            )
+        generator_state = state["generator"]
+        if not isinstance(generator_state, Tensor) or generator_state.dtype != torch.uint8:
+            raise TypeError(
+                f'state["generator"] must be a uint8 tensor (generator.get_state()), got {generator_state!r}.'
+            )
+        self.generator.set_state(generator_state)
+        self._load_extra_state(state)
+        self.iteration = iteration
+
+    def shutdown(self) -> None:
+        """Releases nothing (no workers, no env): here for the interface of TorchRL's collectors."""
+
+    def __len__(self) -> int:
+        return self.total_iterations
+
+    def __iter__(self) -> Iterator[TensorDict]:
+        while self.iteration < self.total_iterations:
+            iteration = self.iteration
+            progress = iteration / max(self.total_iterations - 1, 1)
+            batch = self._collect(iteration, progress)
+            # Counted after the batch is complete (a failed batch is not counted) and before the
+            # yield: a state_dict taken while the caller holds this batch resumes with the next one.
+            self.iteration = iteration + 1
+            yield batch
+
+    def _collect(self, iteration: int, progress: float) -> TensorDict:
+        """One batch (batch ``[G]``) for the given iteration; ``progress = iteration / (total - 1)``."""
+        raise NotImplementedError
+
+    def _context_batch(self):
+        """This batch's contexts: all of them, or a random subset of ``groups_per_batch`` (None without contexts)."""
+        if self.contexts is None:
+            return None
+        size = condition_batch_size(self.contexts, None)
+        if self._groups_per_batch is None or self._groups_per_batch >= size:
+            return self.contexts
+        index = torch.randperm(size, generator=self.generator, device=self.generator.device)[: self._groups_per_batch]
+        if self.contexts.device is not None:  # a TensorDict may have no device
+            index = index.to(self.contexts.device)
+        return self.contexts[index]

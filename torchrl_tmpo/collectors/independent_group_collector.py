@@ -1,0 +1,131 @@
+"""IndependentGroupCollector: K independent samples per context form a group."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase, RewardFn, _module_device, call_reward
+from torchrl_tmpo.data.keys import CollectorKeys
+from torchrl_tmpo.data.trajectory_groups import independent_groups
+from torchrl_tmpo.modules.flow_sampler import checked_integer, condition_batch_size
+
+__all__ = ["IndependentGroupCollector"]
+
+
+class IndependentGroupCollector(GroupCollectorBase):
+    """Groups of K trajectories that share nothing but their context, one batch per iteration.
+
+    Each iteration takes G contexts (all of them, or a random subset of ``num_groups`` when
+    there are more), repeats each one K times, and draws the ``G * K`` trajectories in one
+    ``policy.sample`` call; the rewards of the final samples and the sampler transitions form
+    the trajectory-group layout (:mod:`torchrl_tmpo.data`, identity paths). The policy only
+    samples and scores; grouping is done here.
+
+    Policy protocol: ``policy.sample(cond, *, batch_size, generator) -> (final [B, *event],
+    transitions [B, n])``, e.g. a
+    :class:`~torchrl_tmpo.modules.FlowSampler`, an
+    :class:`~torchrl_tmpo.modules.OutcomeDensityFlow` or the toys of :mod:`torchrl_tmpo.toys`.
+    The transitions are written as the policy records them (its own ``keys``).
+
+    Each batch (batch ``[G]``) holds, under ``keys`` (:class:`~torchrl_tmpo.data.CollectorKeys`):
+    ``transitions`` ``[G, K * n]``, ``episode_reward`` ``[G, K]``, ``path_index`` and
+    ``path_weight`` ``[G, K, n]``, ``sample`` ``[G, K, *event]`` (the final samples) and, with
+    contexts, ``context`` ``[G, ...]``.
+
+    Iteration, ``state_dict`` / ``load_state_dict`` (``{"iteration", "generator"}``), ``set_seed``
+    and ``shutdown``: see :class:`~torchrl_tmpo.collectors.group_collector_base.GroupCollectorBase`.
+    All randomness of a batch (the context subset and the policy's noise) comes from
+    ``generator``, which must live on the device the policy draws its noise on; the own
+    generator (``seed=`` or neither) is created on the policy's device.
+
+    Args:
+        policy: see the protocol above.
+        reward_fn: final samples ``[G, K, *event]`` -> ``[G, K]``, or a TensorDictModule reading
+            its first in_key and writing its first out_key.
+        num_groups: G per iteration (default: all contexts; required without contexts).
+        group_size: K, an integer >= 2 (required).
+
+    Keyword Args:
+        contexts: ``[N, ...]`` tensor or TensorDict of contexts, or None (unconditional).
+        total_iterations: batches to produce (default 1).
+        generator: a ``torch.Generator`` the collector uses (and advances). Give either
+            ``generator`` or ``seed``.
+        seed: seeds the collector's own generator; with neither, it is seeded from torch's
+            global RNG.
+        keys: where the batches are written (default :class:`~torchrl_tmpo.data.CollectorKeys`);
+            :meth:`set_keys` renames some.
+        sample_kwargs: extra keyword arguments of every ``policy.sample`` call (e.g. a toy's
+            ``num_steps`` or ``reduction``).
+
+    Raises:
+        TypeError: if a size or ``seed`` is not an integer, or ``generator`` is not a
+            ``torch.Generator``.
+        ValueError: if a size is out of range, ``num_groups`` exceeds the number of contexts,
+            or ``num_groups`` is missing without contexts.
+
+    Examples:
+        >>> from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity
+        >>> sampler = FlowSampler(MLPVelocity(2, hidden=8), FlowSDE(0.7), event_shape=(2,), num_steps=3)
+        >>> collector = IndependentGroupCollector(sampler, lambda x: x[..., 0], num_groups=2, group_size=4,
+        ...                                       total_iterations=3, seed=0)
+        >>> td = next(iter(collector))
+        >>> td["trajectories", "sample"].shape, td["transitions"].batch_size, td["trajectories", "path_index"].shape
+        (torch.Size([2, 4, 2]), torch.Size([2, 12]), torch.Size([2, 4, 3]))
+        >>> state = collector.state_dict()  # after one batch: resume from iteration 1
+        >>> state["iteration"], len(collector), len(list(collector)), collector.iteration
+        (1, 3, 2, 3)
+    """
+
+    def __init__(
+        self,
+        policy,
+        reward_fn: RewardFn,
+        num_groups: int | None = None,
+        group_size: int | None = None,
+        *,
+        contexts=None,
+        total_iterations: int = 1,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        keys: CollectorKeys | None = None,
+        sample_kwargs: Mapping[str, Any] | None = None,
+    ) -> None:
+        if contexts is None and num_groups is None:
+            raise ValueError("without contexts, num_groups sets the number of groups per iteration.")
+        if num_groups is not None:
+            num_groups = checked_integer("num_groups", num_groups, minimum=1)
+            if contexts is not None and num_groups > condition_batch_size(contexts, None):
+                raise ValueError(
+                    f"num_groups={num_groups} exceeds the {condition_batch_size(contexts, None)} contexts."
+                )
+        if group_size is None:
+            raise TypeError("IndependentGroupCollector needs group_size (K, the trajectories per group).")
+        self.group_size = checked_integer("group_size", group_size, minimum=2)
+        super().__init__(policy, reward_fn, contexts=contexts, groups_per_batch=num_groups,
+                         total_iterations=total_iterations, generator=generator, seed=seed,
+                         generator_device=_module_device(policy), keys=keys)
+        self.num_groups = num_groups if num_groups is not None else condition_batch_size(contexts, None)
+        self.sample_kwargs = dict(sample_kwargs or {})
+
+    @torch.no_grad()
+    def _collect(self, iteration: int, progress: float) -> TensorDict:
+        cond = self._context_batch()
+        num_groups, group_size = self.num_groups, self.group_size
+        repeated = None
+        if cond is not None:
+            repeated = cond.unsqueeze(1).expand(num_groups, group_size, *cond.shape[1:])
+            repeated = repeated.reshape(num_groups * group_size, *cond.shape[1:])
+        final, transitions = self.policy.sample(repeated, batch_size=num_groups * group_size,
+                                                generator=self.generator, **self.sample_kwargs)
+        final = final.reshape(num_groups, group_size, *final.shape[1:])
+        transitions = transitions.reshape(num_groups, group_size, -1)
+        keys = self.keys
+        td = independent_groups(transitions, call_reward(self.reward_fn, final), keys=keys)
+        td.set(keys.sample, final)
+        if cond is not None:
+            td.set(keys.context, cond)
+        return td
