@@ -155,3 +155,34 @@ def test_the_architecture_table_documents_every_key_with_its_default():
             name = f"{type(keys).__name__}.{field.name}"
             assert name in documented, name
             assert documented[name] == repr(getattr(keys, field.name)).replace("'", '"'), name
+
+
+def test_renamed_grouped_collector_keys_flow_to_the_loss():
+    """GroupedCollector writes under CollectorKeys: renamed entries reach a loss that reads them."""
+    from conftest import make_chunk_policy
+
+    from torchrl_tmpo.collectors import GroupedCollector
+    from torchrl_tmpo.envs import WallDetourEnv
+
+    def batch(**renamed):
+        collector = GroupedCollector(WallDetourEnv(4), make_chunk_policy(2, 2), num_groups=2, group_size=2,
+                                     max_steps=4, total_groups=2, record_keys=["success"])
+        collector.set_keys(**renamed)
+        out = next(iter(collector))
+        collector.shutdown()
+        return out
+
+    default = batch()
+    renamed = batch(episode_reward=("groups", "return"), path_weight=("groups", "weight"),
+                    env_steps="steps_taken", steps="per_step", steps_valid="executed")
+    assert torch.equal(renamed["groups", "return"], default["trajectories", "episode_reward"])
+    assert torch.equal(renamed["groups", "weight"], default["trajectories", "path_weight"])
+    assert torch.equal(renamed["steps_taken"], default["trajectories", "env_steps"])
+    assert torch.equal(renamed["per_step", "executed"], default["steps", "valid"])
+    assert ("trajectories", "episode_reward") not in renamed.keys(True)
+    policy = make_chunk_policy(2, 2)
+    loss = TrajectoryMatchingLoss(policy)
+    with pytest.raises(KeyError, match="episode_reward"):
+        loss(renamed)
+    loss.set_keys(episode_reward=("groups", "return"), path_weight=("groups", "weight"))
+    torch.testing.assert_close(loss(renamed)["loss_tm"], TrajectoryMatchingLoss(policy)(default)["loss_tm"])

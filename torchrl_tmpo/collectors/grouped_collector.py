@@ -17,6 +17,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.batched_envs import BatchedEnvBase
 
 from torchrl_tmpo.collectors.torchrl_internals import frames_collected, runner_output_queue, write_batches_in_place
+from torchrl_tmpo.data.keys import CollectorKeys, replace_keys
 from torchrl_tmpo.data.trajectory_groups import independent_groups
 from torchrl_tmpo.envs.shared_reset import pop_error_reports, static_attribute
 from torchrl_tmpo.modules.action_chunk_policy import GENERATOR_STATE_KEY
@@ -25,7 +26,6 @@ __all__ = ["GroupedCollector", "GroupedCollectorWorkerError", "GROUPED_STATE_KEY
 
 _EPISODE_REWARDS = ("sum", "terminal")
 PARTIAL_STEP_KEY = "_step"  # TorchRL's partial-step mask
-STEP_REWARD_KEY = "reward"  # the compacted per-step rewards inside the recorded steps
 DONE_NAME = "done"  # the last element of the env's done key that is the union of terminated/truncated
 WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
 GROUPED_STATE_KEY = "grouped_collector"  # GroupedCollector.state_dict()'s own entry
@@ -193,6 +193,8 @@ class GroupedCollector(Collector):
             ``("steps", key)`` ``[G, K, L]`` (with ``("steps", "valid")``) and their value at
             the last executed step to ``("trajectories", key)`` ``[G, K, ...]`` (e.g.
             ``"success"``, a route label for evaluation, positions for plots).
+        keys: where the batch entries are written (default
+            :class:`~torchrl_tmpo.data.CollectorKeys`; see also :meth:`set_keys`).
         total_groups: groups to collect in all, a multiple of ``num_groups`` (-1: endless); each
             iteration yields G, so ``len(collector) == total_groups // num_groups``.
         seed: base seed of the shared resets: group g of iteration i uses ``seed + i * G + g``,
@@ -233,12 +235,14 @@ class GroupedCollector(Collector):
         total_groups: int = -1,
         seed: int = 0,
         record_keys: Sequence[NestedKey] = (),
+        keys: CollectorKeys | None = None,
         frames_per_batch: int | None = None,
         total_frames: int | None = None,
         **kwargs,
     ) -> None:
         _check_positive_int("num_groups", num_groups)
         _check_positive_int("max_steps", max_steps)
+        self.keys = keys if keys is not None else CollectorKeys()
         if isinstance(group_size, bool) or not isinstance(group_size, numbers.Integral) or group_size < 2:
             raise ValueError(f"group_size must be an integer >= 2 (a group compares K trajectories), got {group_size!r}.")
         if isinstance(total_groups, bool) or not isinstance(total_groups, numbers.Integral) or not (
@@ -308,6 +312,15 @@ class GroupedCollector(Collector):
         # The env's "done" (it also lists "terminated" / "truncated"; "done" is their union).
         dones = [key for key in self.env.done_keys if (key if isinstance(key, str) else key[-1]) == DONE_NAME]
         self._done_key = dones[0] if dones else self.env.done_keys[0]
+
+    def set_keys(self, **renamed: NestedKey) -> GroupedCollector:
+        """Renames where batches are written (fields of :class:`~torchrl_tmpo.data.CollectorKeys`).
+
+        The loss reads the same entries after ``loss.set_keys(...)`` with the same new names.
+        ``traj_ids`` is read by TorchRL's multi-process runners: keep its default there.
+        """
+        self.keys = replace_keys(self.keys, **renamed)
+        return self
 
     @property
     def frames(self) -> int:
@@ -507,14 +520,14 @@ class GroupedCollector(Collector):
         """Per-slot executed steps [N, L]: env calls where a slot waited are squeezed out."""
         slots = mask.shape[0]
         position = torch.where(mask, mask.long().cumsum(-1) - 1, self.max_steps)  # waits go to a dropped column
-        steps = TensorDict({STEP_REWARD_KEY: rewards}, batch_size=mask.shape)
+        steps = TensorDict({self.keys.step_reward: rewards}, batch_size=mask.shape)
         if records:
             steps.update(torch.stack(records, 1))
         compact = steps.new_zeros(slots, self.max_steps + 1)
         rows = torch.arange(slots).unsqueeze(-1).expand_as(position)
         compact[rows.reshape(-1), position.reshape(-1)] = steps.reshape(-1)
         compact = compact[:, : self.max_steps]
-        compact.set("valid", torch.arange(self.max_steps) < mask.sum(-1, keepdim=True))
+        compact.set(self.keys.steps_valid, torch.arange(self.max_steps) < mask.sum(-1, keepdim=True))
         return compact
 
     def _layout(self, queries, executed, steps, env_steps, ended_inside) -> TensorDict:
@@ -527,25 +540,26 @@ class GroupedCollector(Collector):
         # Own memory: with T = 1 query the reshape below stays an expanded view, which the
         # multi-process runners' in-place batch writes (update_) refuse to write into.
         weight = weight.contiguous()
-        valid_steps = steps.get("valid")
-        episode_reward = self._episode_reward(steps.get(STEP_REWARD_KEY), valid_steps, steps.select(*self.record_keys))
+        keys = self.keys
+        valid_steps = steps.get(keys.steps_valid)
+        episode_reward = self._episode_reward(steps.get(keys.step_reward), valid_steps, steps.select(*self.record_keys))
         episode_reward = episode_reward.reshape(groups, size)
         td = independent_groups(
-            transitions.reshape(groups, size, -1), episode_reward, weight.reshape(groups, size, -1)
+            transitions.reshape(groups, size, -1), episode_reward, weight.reshape(groups, size, -1), keys=keys
         )
-        td.set(("trajectories", "num_queries"), num_queries.reshape(groups, size))
-        td.set(("trajectories", "env_steps"), env_steps.reshape(groups, size))
-        td.set(("trajectories", "ended_inside_chunk"), ended_inside.reshape(groups, size))
-        td.set(("queries", "valid"), valid.reshape(groups, size, -1))
-        td.set(("queries", "executed"), torch.stack(executed, -1).reshape(groups, size, -1))
+        td.set(keys.num_queries, num_queries.reshape(groups, size))
+        td.set(keys.env_steps, env_steps.reshape(groups, size))
+        td.set(keys.ended_inside_chunk, ended_inside.reshape(groups, size))
+        td.set(keys.queries_valid, valid.reshape(groups, size, -1))
+        td.set(keys.queries_executed, torch.stack(executed, -1).reshape(groups, size, -1))
         if self.record_keys:
             last = (env_steps - 1).clamp_min(0)
-            recorded = steps.select(*self.record_keys, "valid")
-            td.set("steps", recorded.reshape(groups, size, -1))
-            final = recorded.exclude("valid")[torch.arange(len(last)), last]
+            recorded = steps.select(*self.record_keys, keys.steps_valid)
+            td.set(keys.steps, recorded.reshape(groups, size, -1))
+            final = recorded.exclude(keys.steps_valid)[torch.arange(len(last)), last]
             for key, value in final.items(True, True):
                 td.set(("trajectories",) + ((key,) if isinstance(key, str) else key), value.reshape(groups, size, *value.shape[1:]))
         # One trajectory id per group, the bookkeeping TorchRL's multi-process collectors read.
         first = (self._iteration - 1) * groups
-        td.set(("collector", "traj_ids"), torch.arange(first, first + groups))
+        td.set(keys.traj_ids, torch.arange(first, first + groups))
         return td
