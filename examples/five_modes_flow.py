@@ -36,7 +36,7 @@ from tqdm import tqdm  # noqa: E402
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
-from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
+from torchrl_tmpo.metrics import MODE_KEPT_THRESHOLD, mode_mass, modes_kept, normalized_entropy  # noqa: E402
 from torchrl_tmpo.modules import (  # noqa: E402
     FlowNoise,
     FlowSampler,
@@ -46,7 +46,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     OutcomeDensityFlow,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
+from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
 MODE_RADIUS = 0.35
 METHODS = {
@@ -122,7 +122,7 @@ def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator) -> d
         "mode_mass": mass.tolist(),
         "mode_entropy": normalized_entropy(mass).item(),
         "reward": reward(samples).mean().item(),
-        "modes_kept": int((mass >= 0.08).sum()),
+        "modes_kept": modes_kept(mass),
         "samples": samples[:600].tolist(),
     }
 
@@ -160,10 +160,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
         if update == args.updates:
             break
         batch = next(batches)
-        out = loss(batch)
-        optimizer.zero_grad()
-        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
-        optimizer.step()
+        train_step(loss, optimizer, batch)
         checkpoint.save_progress(run, update + 1, {
             "loss": loss.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
             "eval_generator": eval_generator.get_state(), "history": history, "snapshots": snapshots,
@@ -203,7 +200,7 @@ def plot_comparison(results: dict, reward: FivePeakReward, out: Path) -> None:
         mass = torch.tensor(history["mode_mass"])
         for mode in range(mass.shape[1]):
             ax.plot(history["update"], mass[:, mode], label=f"h={reward.heights[mode]:.2f}")
-        ax.axhline(0.08, color="k", lw=0.5, ls=":")
+        ax.axhline(MODE_KEPT_THRESHOLD, color="k", lw=0.5, ls=":")
         ax.set(title=name, xlabel="update", ylabel="mode mass")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
@@ -218,7 +215,7 @@ def plot_reward_vs_entropy(rows: list[dict], out: Path, label_key) -> None:
         ax.scatter(row["mode_entropy"], row["reward"], marker="o" if kept else "x", s=30)
         ax.annotate(label_key(row), (row["mode_entropy"], row["reward"]), fontsize=5)
     ax.set(xlabel="normalized mode entropy", ylabel="mean reward",
-           title="reward vs mode entropy (o: all 5 modes >= 0.08)")
+           title=f"reward vs mode entropy (o: all 5 modes >= {MODE_KEPT_THRESHOLD})")
     fig.tight_layout()
     fig.savefig(out / "reward_vs_entropy.png", dpi=120)
     plt.close(fig)
@@ -246,7 +243,7 @@ def main() -> None:
     checkpoint = ExperimentCheckpoint.from_args(args, args.out)
     net = MLPVelocity(event_dim=2, hidden=128)
     net.load_state_dict(checkpoint.cache("pretrained", lambda: pretrain(args).state_dict()))
-    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k not in CHECKPOINT_ARGUMENTS}
+    config = script_config(args)
     if args.sweep or args.settings:
         settings = json.loads(args.settings) if args.settings else sweep_settings()
         rows = []
@@ -263,7 +260,7 @@ def main() -> None:
         for row in rows:
             reference = best_reward_max.get(row["setting"].get("kernel", "flow_sde"), float("nan"))
             row["keeps_modes_at_90pct_reward"] = row["modes_kept"] == 5 and row["reward"] >= 0.9 * reference
-        (args.out / "sweep.json").write_text(json.dumps({"config": config, "rows": rows}, indent=1))
+        write_json(args.out / "sweep.json", {"config": config, "rows": rows})
         plot_reward_vs_entropy(rows, args.out, lambda row: describe(row["setting"]))
         winners = [describe(r["setting"]) for r in rows if r["keeps_modes_at_90pct_reward"]]
         print(f"reward-max reward per kernel {best_reward_max}; settings keeping all 5 modes at >= 90% of it: "
@@ -278,7 +275,7 @@ def main() -> None:
     metrics = {"config": config, "peak_heights": reward.heights.tolist(), "mode_radius": MODE_RADIUS}
     for name, result in results.items():
         metrics[name] = {k: v for k, v in result.items() if k != "snapshots"}
-    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_json(args.out / "metrics.json", metrics)
     print(f"five modes on a ring, heights {[round(h, 2) for h in reward.heights.tolist()]}, {args.updates} updates, "
           f"groups {args.groups} x {args.group_size}")
     for name, result in results.items():

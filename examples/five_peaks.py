@@ -17,7 +17,6 @@ Writes ``metrics.json``, ``densities.png``, ``mode_mass.png``, TorchRL CSV logs 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import matplotlib
@@ -34,9 +33,10 @@ from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import normalized_entropy  # noqa: E402
 from torchrl_tmpo.objectives.functional import standardized_target_fixed_point  # noqa: E402
 from torchrl_tmpo.toys import HistogramPolicy  # noqa: E402
-from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
+from torchrl_tmpo.metrics import modes_kept  # noqa: E402
+from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
-METHODS = {"tmpo": (TrajectoryMatchingLoss, "loss_tm"), "reward_max": (FlowGRPOLoss, "loss_objective")}
+METHODS = {"tmpo": TrajectoryMatchingLoss, "reward_max": FlowGRPOLoss}
 
 
 def parse_args() -> argparse.Namespace:
@@ -62,7 +62,7 @@ def mode_masses(policy: HistogramPolicy, reward: FivePeakReward, radius: float) 
 
 def train(name: str, args, reward: FivePeakReward, logger: CSVLogger,
           checkpoint: ExperimentCheckpoint) -> tuple[HistogramPolicy, dict]:
-    loss_cls, loss_key = METHODS[name]
+    loss_cls = METHODS[name]
     kwargs = {"beta": args.beta} if name == "tmpo" else {"clip_epsilon": args.clip_epsilon}
     torch.manual_seed(args.seed)
     policy = HistogramPolicy(num_bins=args.bins)  # uniform start, shared by both methods
@@ -91,10 +91,7 @@ def train(name: str, args, reward: FivePeakReward, logger: CSVLogger,
             logger.log_scalar(f"{name}/mode_entropy", history["mode_entropy"][-1], step)
         if step == args.steps:
             break
-        out = loss(next(batches))
-        optimizer.zero_grad()
-        out[loss_key].backward()
-        optimizer.step()
+        train_step(loss, optimizer, next(batches))
         checkpoint.save_progress(name, step + 1, {"policy": policy.state_dict(), "optimizer": optimizer.state_dict(),
                                                   "generator": generator.get_state(), "history": history})
     return policy, history
@@ -153,8 +150,7 @@ def main() -> None:
     plot(args, reward, policies, histories, target_density, grid)
 
     metrics = {
-        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()
-                   if k not in CHECKPOINT_ARGUMENTS},
+        "config": script_config(args),
         "peak_heights": reward.heights.tolist(),
         "target_fixed_point": {"mode_mass": target_mass, "sigma": sigma},
     }
@@ -164,12 +160,12 @@ def main() -> None:
             "mode_mass": mass,
             "top_mode_mass": mass[0],
             "min_mode_mass": min(mass),
-            "modes_kept": sum(m >= 0.08 for m in mass),
+            "modes_kept": modes_kept(mass),
             "mode_entropy": history["mode_entropy"][-1],
             "expected_reward": history["expected_reward"][-1],
             "history": history,
         }
-    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    write_json(args.out / "metrics.json", metrics, indent=2)
 
     print(f"five peaks, heights {[round(h, 2) for h in reward.heights.tolist()]}, {args.steps} updates")
     print(f"  target fixed point    mode mass {[round(m, 3) for m in target_mass]}")

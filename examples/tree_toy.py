@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 from pathlib import Path
 
 import matplotlib
@@ -33,7 +32,8 @@ from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
 from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint  # noqa: E402
+from torchrl_tmpo.metrics import modes_kept  # noqa: E402
+from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
 MODE_RADIUS = 0.35
 
@@ -99,10 +99,7 @@ def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args,
         history["iteration"].append(iteration)
         history["branch_levels"].append(groups["branch_levels"][0].tolist())
         history["nfe"].append(int(groups["nfe"].sum()))
-        out = loss(groups)
-        optimizer.zero_grad()
-        out["loss_tm"].backward()
-        optimizer.step()
+        train_step(loss, optimizer, groups)
         checkpoint.save_progress(name, iteration + 1, {"loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
                                                        "collector": collector.state_dict(), "history": history})
     final = evaluate(sampler, reward, args)
@@ -110,7 +107,7 @@ def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args,
         history[key].append(value)
     history["eval_iteration"].append(args.iterations)
     independent_nfe = args.trees * args.branch_factor**args.levels * args.steps
-    return {**final, "modes_kept": sum(m >= 0.08 for m in final["mode_mass"]),
+    return {**final, "modes_kept": modes_kept(final["mode_mass"]),
             "mean_nfe_per_iteration": sum(history["nfe"]) / len(history["nfe"]),
             "independent_nfe_per_iteration": independent_nfe, "history": history}
 
@@ -159,8 +156,7 @@ def main() -> None:
             checkpoint.finish(name, result)
         results[name] = result
     plot(results, args)
-    config = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k not in CHECKPOINT_ARGUMENTS}
-    (args.out / "metrics.json").write_text(json.dumps({"config": config, **results}, indent=1))
+    write_json(args.out / "metrics.json", {"config": script_config(args), **results})
     print(f"tree toy: {args.trees} trees x {args.branch_factor}^{args.levels} leaves, {args.iterations} iterations")
     for name, result in results.items():
         print(f"  {name:<15} mode mass {[round(m, 3) for m in result['mode_mass']]}  kept {result['modes_kept']}/5  "
