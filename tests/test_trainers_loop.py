@@ -10,7 +10,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_tmpo import TrajectoryMatchingLoss
-from torchrl_tmpo.testing import GaussianStepActor, random_groups
+from torchrl_tmpo.collectors import IndependentGroupCollector
+from torchrl_tmpo.toys import GaussianStepActor
 from torchrl_tmpo.trainers import script_config, total_loss, train_step, write_json
 
 
@@ -18,7 +19,9 @@ def _loss_and_batch():
     torch.manual_seed(0)
     actor = GaussianStepActor(event_dim=2)
     loss = TrajectoryMatchingLoss(actor, reference_actor=copy.deepcopy(actor), kl_to_ref_coeff=0.5)
-    return actor, loss, random_groups(actor, num_groups=3, group_size=4, steps=2)
+    collector = IndependentGroupCollector(actor, lambda x: x[..., 0], 3, 4, contexts=torch.randn(3, 2),
+                                          sample_kwargs={"num_steps": 2})
+    return actor, loss, next(iter(collector))
 
 
 def test_total_loss_sums_exactly_the_loss_entries():

@@ -67,10 +67,14 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         ``advantage_abs_mean``, ``frac_informative`` (+ ``kl_to_ref``).
 
     Examples:
-        >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
+        >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+        >>> from torchrl_tmpo.toys import GaussianStepActor
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = FlowGRPOLoss(actor, clip_epsilon=0.2)
-        >>> out = loss(random_groups(actor, num_groups=4, group_size=8, steps=3))
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=4, group_size=8,
+        ...                                       contexts=torch.zeros(4, 2), sample_kwargs={"num_steps": 3})
+        >>> td = next(iter(collector))
+        >>> out = loss(td)
         >>> out["loss_objective"].backward()
         >>> round(out["ratio_mean"].item(), 5)  # on-policy: the ratio is exactly 1
         1.0

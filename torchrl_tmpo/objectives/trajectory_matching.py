@@ -82,10 +82,13 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         ``policy_max_prob``, ``score_std`` (+ ``kl_to_ref``).
 
     Examples:
-        >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
+        >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+        >>> from torchrl_tmpo.toys import GaussianStepActor
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = TrajectoryMatchingLoss(actor, beta=1.0)
-        >>> td = random_groups(actor, num_groups=4, group_size=8, steps=3)
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=4, group_size=8,
+        ...                                       contexts=torch.zeros(4, 2), sample_kwargs={"num_steps": 3})
+        >>> td = next(iter(collector))
         >>> out = loss(td)
         >>> out["loss_tm"].backward()
         >>> sorted(out.keys())[:4]
@@ -194,10 +197,14 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
 
         Examples:
             >>> import copy
-            >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
+            >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+            >>> from torchrl_tmpo.toys import GaussianStepActor
             >>> actor = GaussianStepActor(event_dim=2)
             >>> loss = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=copy.deepcopy(actor))
-            >>> td = loss.cache_reference_log_prob(random_groups(actor, num_groups=2, group_size=4, steps=3))
+            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=2, group_size=4,
+            ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
+            >>> batch = next(iter(collector))
+            >>> td = loss.cache_reference_log_prob(batch)
             >>> td["transitions", "reference_log_prob"].shape
             torch.Size([2, 12])
         """

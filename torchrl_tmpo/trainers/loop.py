@@ -56,10 +56,14 @@ def train_step(
 
     Examples:
         >>> from torchrl_tmpo.objectives import TrajectoryMatchingLoss
-        >>> from torchrl_tmpo.testing import GaussianStepActor, random_groups
+        >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+        >>> from torchrl_tmpo.toys import GaussianStepActor
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = TrajectoryMatchingLoss(actor)
-        >>> out = train_step(loss, torch.optim.Adam(loss.parameters()), random_groups(actor, 2, 4, 3), num_epochs=2)
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=2, group_size=4,
+        ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
+        >>> batch = next(iter(collector))
+        >>> out = train_step(loss, torch.optim.Adam(loss.parameters()), batch, num_epochs=2)
         >>> sorted(out.keys())[:3]
         ['frac_informative', 'grad_norm', 'kl']
     """
