@@ -15,22 +15,30 @@ gymnasium envs), so a chunk cut short by a done counts what it executed.
 
 Then the worker scaling of ``MultiSyncCollector(collector_class=partial(GroupedCollector, ...))``
 over ``GymnasiumGroupEnv`` on FetchReach: env steps/s with 1 and 2 workers (each worker owns
-G x K slots).
+G x K slots), beside a raw-process calibration with no collector at all, interleaved in the
+same rounds: 1 and 2 processes each running (a) the raw gymnasium loop of one worker's batch
+(same envs, same policy, same steps) and (b) a CPU-bound torch loop. Their 2-over-1 throughput
+is what the machine gives two processes (about 2 on two idle cores, less on a loaded or
+smaller machine); the collector's scaling is judged against it, so that a machine limit is
+not read as a collector limit.
 
-    python benchmarks/bench_grouped.py [--rounds 3] [--scaling-batches 5] [--threads 1] [--out results.json]
+    python benchmarks/bench_grouped.py [--rounds 7] [--threads 1] [--out results.json] [--smoke]
 
 ``--threads`` sets torch's intra-op threads of this process (default 1: the policy is a small
 MLP on a batch of G x K, and two threads on a 2-core machine that runs anything else slow
-every policy query ~50x through contention); the scaling workers use one thread each.
+every policy query ~50x through contention); the scaling workers and the calibration
+processes use one thread each. Ratios are per round (benchmarks/timing.py); a ratio of env
+steps/s is the per-round time ratio times the ratio of mean env steps per call.
 
 Targets: grouped >= 1.0x stock; grouped >= 0.85x raw on the simulator-bound env (FetchReach);
-near-linear worker scaling. Prints JSON.
+worker scaling >= 0.9x the raw-process scaling of the same machine. Prints one JSON document.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import multiprocessing
 
 import gymnasium
 import numpy as np
@@ -45,11 +53,13 @@ from torchrl_tmpo.collectors import GroupedCollector
 from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
-from timing import emit, median_times  # benchmarks/timing.py
+from timing import add_arguments, emit, machine, measure, pin_threads, summarize, target  # benchmarks/timing.py
 
 GROUPS, SLOTS, HORIZON, EXECUTE, MAX_STEPS = 2, 4, 4, 4, 40
+SMOKE_MAX_STEPS = 8
 ENVS = {"pointmaze": ("PointMaze_UMaze-v3", "observation"), "fetch_reach": ("FetchReach-v4", "observation")}
 SCALING_ENV, SCALING_WORKERS = "fetch_reach", (1, 2)
+TORCH_LOOP = {"size": 256, "iterations": 300}  # the CPU-bound calibration loop of one call (~0.1 s)
 
 
 def make_policy(observation_dim: int, action_dim: int) -> ActionChunkPolicy:
@@ -100,132 +110,235 @@ def counted_call(run):
     return call, record
 
 
-def grouped_runner(env: EnvBase, policy):
+def grouped_runner(env: EnvBase, policy, max_steps: int):
     """One batch of GroupedCollector per call (env and collector built once)."""
-    collector = GroupedCollector(env, policy, num_groups=GROUPS, group_size=SLOTS, max_steps=MAX_STEPS)
+    collector = GroupedCollector(env, policy, num_groups=GROUPS, group_size=SLOTS, max_steps=max_steps)
     batches = iter(collector)
     return (lambda: next(batches)), collector.shutdown
 
 
-def stock_runner(env: EnvBase, policy):
+def stock_runner(env: EnvBase, policy, max_steps: int):
     """One batch of TorchRL's Collector (with MultiAction) per call."""
     env = TransformedEnv(env, MultiAction())
-    queries = MAX_STEPS // EXECUTE
+    queries = max_steps // EXECUTE
     collector = Collector(env, policy, frames_per_batch=GROUPS * SLOTS * queries, total_frames=-1)
     batches = iter(collector)
     return (lambda: next(batches)), collector.shutdown
 
 
-def raw_runner(env_id: str, observation_key: str, policy):
-    """A Python loop over gymnasium envs (built once), the same policy every H' steps."""
+def raw_loop(envs: list[gymnasium.Env], observation_key: str, policy, max_steps: int) -> int:
+    """A Python loop over gymnasium envs, the same policy every H' steps; returns the env steps."""
+    observations = [env.reset(seed=i // SLOTS)[0][observation_key] for i, env in enumerate(envs)]
+    for _ in range(max_steps // EXECUTE):
+        obs = torch.as_tensor(np.stack(observations), dtype=torch.float32)
+        with torch.no_grad():
+            chunk = policy(TensorDict({"observation": obs}, [len(envs)]))["action"].numpy()
+        for i, env in enumerate(envs):
+            for j in range(EXECUTE):
+                observation, *_ = env.step(chunk[i, j])
+            observations[i] = observation[observation_key]
+    return len(envs) * (max_steps // EXECUTE) * EXECUTE
+
+
+def raw_runner(env_id: str, observation_key: str, policy, max_steps: int):
+    """``raw_loop`` over G x K counted gymnasium envs (built once)."""
     envs = [make_counted(env_id) for _ in range(GROUPS * SLOTS)]
-
-    def run() -> None:
-        observations = [env.reset(seed=i // SLOTS)[0][observation_key] for i, env in enumerate(envs)]
-        for _ in range(MAX_STEPS // EXECUTE):
-            obs = torch.as_tensor(np.stack(observations), dtype=torch.float32)
-            with torch.no_grad():
-                chunk = policy(TensorDict({"observation": obs}, [len(envs)]))["action"].numpy()
-            for i, env in enumerate(envs):
-                for j in range(EXECUTE):
-                    observation, *_ = env.step(chunk[i, j])
-                observations[i] = observation[observation_key]
-
-    return run, lambda: [env.close() for env in envs]
+    return (lambda: raw_loop(envs, observation_key, policy, max_steps)), lambda: [env.close() for env in envs]
 
 
-def bench_env(env_id: str, observation_key: str, rounds: int) -> dict:
+def env_dims(env_id: str, observation_key: str) -> tuple[int, int]:
     probe = gymnasium.make(env_id)
-    observation_dim = probe.observation_space[observation_key].shape[0]
-    action_dim = probe.action_space.shape[0]
+    dims = probe.observation_space[observation_key].shape[0], probe.action_space.shape[0]
     probe.close()
-    policy = make_policy(observation_dim, action_dim)
-    runners = {"grouped": grouped_runner(serial_env(env_id), policy),
-               "stock": stock_runner(serial_env(env_id), policy),
-               "grouped_group_env": grouped_runner(group_env_factory(env_id)(), policy),
-               "stock_group_env": stock_runner(group_env_factory(env_id)(), policy),
-               "raw": raw_runner(env_id, observation_key, policy)}
-    calls = {name: counted_call(run) for name, (run, _) in runners.items()}
-    for call, _ in calls.values():
-        call()  # builds what the collectors build lazily
-    seconds = median_times({name: call for name, (call, _) in calls.items()}, rounds)
-    for _, close in runners.values():
-        close()
+    return dims
+
+
+def rate_ratio(time_ratio: dict, work_factor: float) -> dict:
+    """The per-round ratio of throughputs ``rate_a / rate_b`` from the per-round time ratio ``t_b / t_a``
+    and the ratio of mean work per call ``work_a / work_b`` (a positive factor keeps the quartiles)."""
+    per_round = [value * work_factor for value in time_ratio["per_round"]]
+    return {"of": f"{time_ratio['of']} x {work_factor:.4g} (work per call)", **summarize(per_round),
+            "per_round": [float(f"{value:.4g}") for value in per_round]}
+
+
+def bench_env(env_id: str, observation_key: str, args, max_steps: int) -> dict:
+    policy = make_policy(*env_dims(env_id, observation_key))
+    runners = {"grouped": grouped_runner(serial_env(env_id), policy, max_steps),
+               "stock": stock_runner(serial_env(env_id), policy, max_steps),
+               "grouped_group_env": grouped_runner(group_env_factory(env_id)(), policy, max_steps),
+               "stock_group_env": stock_runner(group_env_factory(env_id)(), policy, max_steps),
+               "raw": raw_runner(env_id, observation_key, policy, max_steps)}
+    try:
+        calls = {name: counted_call(run) for name, (run, _) in runners.items()}
+        pairs = {"grouped_over_stock": ("grouped", "stock"), "grouped_over_raw": ("grouped", "raw"),
+                 "group_env.grouped_over_stock": ("grouped_group_env", "stock_group_env"),
+                 "group_env.grouped_over_raw": ("grouped_group_env", "raw"),
+                 "group_env.grouped_over_grouped_serial_env": ("grouped_group_env", "grouped")}
+        result = measure({name: call for name, (call, _) in calls.items()}, args.rounds, warmup=args.warmup,
+                         ratios={name: (b, a) for name, (a, b) in pairs.items()})  # t_b / t_a
+    finally:
+        for _, close in runners.values():
+            close()
     # Mean env steps per call (all calls; equal for all but the stock collector, which continues
     # its episodes across batches), over the median seconds per call.
     steps = {name: record["steps"] / record["calls"] for name, (_, record) in calls.items()}
-    rate = {name: steps[name] / seconds[name] for name in steps}
-    return {"env_steps": steps, "median_seconds": seconds, "env_steps_per_second": rate,
-            "grouped_over_stock": rate["grouped"] / rate["stock"], "grouped_over_raw": rate["grouped"] / rate["raw"],
-            "group_env": {"grouped_over_stock": rate["grouped_group_env"] / rate["stock_group_env"],
-                          "grouped_over_raw": rate["grouped_group_env"] / rate["raw"],
-                          "grouped_over_grouped_serial_env": rate["grouped_group_env"] / rate["grouped"]}}
+    seconds = {name: value["median"] for name, value in result["seconds_per_call"].items()}
+    ratios = {name: rate_ratio(result["ratios"][name], steps[a] / steps[b]) for name, (a, b) in pairs.items()}
+    return {"env_steps_per_call": steps, "seconds_per_call": result["seconds_per_call"],
+            "calls_per_sample": result["calls_per_sample"],
+            "env_steps_per_second_at_median": {name: steps[name] / seconds[name] for name in steps}, "ratios": ratios}
 
 
-def bench_scaling(env_id: str, observation_key: str, batches: int) -> dict:
-    """Env steps/s of MultiSyncCollector over GroupedCollector workers (one GymnasiumGroupEnv each).
+def _calibration_process(connection, kind: str, env_id: str, observation_key: str, max_steps: int) -> None:
+    """A process with no collector: on each "run", one worker batch's raw loop, or the torch loop."""
+    torch.set_num_threads(1)
+    if kind == "raw_gym":
+        envs = [gymnasium.make(env_id) for _ in range(GROUPS * SLOTS)]
+        policy = make_policy(*env_dims(env_id, observation_key))
+        work = functools.partial(raw_loop, envs, observation_key, policy, max_steps)
+    else:
+        a = torch.randn(TORCH_LOOP["size"], TORCH_LOOP["size"])
 
-    Both collectors are built first and their batches interleaved (median_times): the workers of
-    a MultiSyncCollector idle until asked for a batch, so only the timed one runs.
+        def work() -> int:
+            b = a
+            for _ in range(TORCH_LOOP["iterations"]):
+                b = torch.tanh(a @ b)
+            return TORCH_LOOP["iterations"]
+
+    connection.send("ready")
+    while connection.recv() == "run":
+        connection.send(work())
+
+
+class CalibrationProcesses:
+    """``count`` processes doing the same work at once; a call returns the work done (env steps or loop iterations)."""
+
+    def __init__(self, count: int, kind: str, env_id: str, observation_key: str, max_steps: int) -> None:
+        context = multiprocessing.get_context("spawn")
+        self.connections, self.processes = [], []
+        for _ in range(count):
+            parent, child = context.Pipe()
+            process = context.Process(target=_calibration_process, daemon=True,
+                                      args=(child, kind, env_id, observation_key, max_steps))
+            process.start()
+            self.connections.append(parent)
+            self.processes.append(process)
+        for connection in self.connections:
+            if connection.recv() != "ready":
+                raise RuntimeError("a calibration process failed to start")
+        self.work = self.calls = 0
+
+    def __call__(self) -> None:
+        for connection in self.connections:
+            connection.send("run")
+        self.work += sum(connection.recv() for connection in self.connections)
+        self.calls += 1
+
+    def close(self) -> None:
+        for connection, process in zip(self.connections, self.processes):
+            try:
+                connection.send("stop")
+            except (BrokenPipeError, OSError):
+                pass
+            process.join(timeout=10)
+            if process.is_alive():
+                process.terminate()
+
+
+def _next_batch(batches, record: dict) -> None:
+    """Collects one batch of a multi-process collector and counts its env steps."""
+    record["work"] += int(next(batches)["trajectories", "env_steps"].sum())
+    record["calls"] += 1
+
+
+def bench_scaling(env_id: str, observation_key: str, args, max_steps: int) -> dict:
+    """Env steps/s of MultiSyncCollector over GroupedCollector workers (one GymnasiumGroupEnv each),
+    beside 1 and 2 calibration processes with no collector.
+
+    Everything is built first and the calls interleaved: the workers of a MultiSyncCollector and
+    the calibration processes idle until asked, so only the timed candidate runs.
     """
-    probe = gymnasium.make(env_id)
-    observation_dim, action_dim = probe.observation_space[observation_key].shape[0], probe.action_space.shape[0]
-    probe.close()
-    policy = make_policy(observation_dim, action_dim)
+    policy = make_policy(*env_dims(env_id, observation_key))
     policy.generator = None  # a torch.Generator does not pickle to the workers
-    collectors, schemes, calls = [], [], {}
-    for workers in SCALING_WORKERS:
-        # The collector's default weight sync, held here to be shut down explicitly: left to its
-        # __del__ at interpreter exit, it starts a queue thread during finalization and the
-        # process never exits (torchrl 0.15). atomic=False: the current default, without its warning.
-        schemes.append(SharedMemWeightSyncScheme(atomic=False))
-        collector = MultiSyncCollector(
-            [group_env_factory(env_id, counted=False)] * workers, policy,
-            collector_class=functools.partial(GroupedCollector, num_groups=GROUPS, group_size=SLOTS,
-                                              max_steps=MAX_STEPS),
-            frames_per_batch=workers * GROUPS * SLOTS, total_frames=-1, cat_results=0, use_buffers=True,
-            weight_sync_schemes={"policy": schemes[-1]},
-        )
-        collectors.append(collector)
-        record = {"steps": 0, "calls": 0}
+    collectors, schemes, pools, candidates, records = [], [], [], {}, {}
+    try:
+        for workers in SCALING_WORKERS:
+            # The collector's default weight sync, held here to be shut down explicitly: left to its
+            # __del__ at interpreter exit, it starts a queue thread during finalization and the
+            # process never exits (torchrl 0.15). atomic=False: the current default, without its warning.
+            schemes.append(SharedMemWeightSyncScheme(atomic=False))
+            collector = MultiSyncCollector(
+                [group_env_factory(env_id, counted=False)] * workers, policy,
+                collector_class=functools.partial(GroupedCollector, num_groups=GROUPS, group_size=SLOTS,
+                                                  max_steps=max_steps),
+                # Frames are trajectory groups: a batch holds workers x G groups.
+                frames_per_batch=workers * GROUPS, total_frames=-1, cat_results=0, use_buffers=True,
+                weight_sync_schemes={"policy": schemes[-1]},
+            )
+            collectors.append(collector)
+            record = records[f"collector_{workers}_workers"] = {"work": 0, "calls": 0}
 
-        def call(batches=iter(collector), record=record) -> None:
-            record["steps"] += int(next(batches)["trajectories", "env_steps"].sum())
-            record["calls"] += 1
-
-        calls[f"{workers}_workers"] = (call, record)
-    for call, _ in calls.values():
-        call()  # starts the workers, builds their envs
-    seconds = median_times({name: call for name, (call, _) in calls.items()}, batches)
-    for collector, scheme in zip(collectors, schemes):
-        collector.shutdown()
-        scheme.shutdown()
-    rate = {name: record["steps"] / record["calls"] / seconds[name] for name, (_, record) in calls.items()}
-    low, high = SCALING_WORKERS
-    return {"env": env_id, "batches_timed": batches, "median_seconds_per_batch": seconds,
-            "env_steps_per_second": rate,
-            f"ratio_{high}_over_{low}_workers": rate[f"{high}_workers"] / rate[f"{low}_workers"]}
+            candidates[f"collector_{workers}_workers"] = functools.partial(_next_batch, iter(collector), record)
+        for kind in ("raw_gym", "torch_loop"):
+            for count in SCALING_WORKERS:
+                pool = CalibrationProcesses(count, kind, env_id, observation_key, max_steps)
+                pools.append(pool)
+                candidates[f"{kind}_{count}_processes"] = pool
+        low, high = SCALING_WORKERS
+        families = {"collector": "collector_{}_workers", "raw_gym": "raw_gym_{}_processes",
+                    "torch_loop": "torch_loop_{}_processes"}
+        result = measure(candidates, args.rounds, warmup=args.warmup,
+                         ratios={family: (name.format(low), name.format(high)) for family, name in families.items()})
+    finally:
+        for collector in collectors:
+            collector.shutdown()
+        for scheme in schemes:
+            scheme.shutdown()
+        for pool in pools:
+            pool.close()
+    for pool, name in zip(pools, [n for n in candidates if not n.startswith("collector")]):
+        records[name] = {"work": pool.work, "calls": pool.calls}
+    work = {name: record["work"] / record["calls"] for name, record in records.items()}
+    scaling = {f"{family}_{high}_over_{low}": rate_ratio(result["ratios"][family],
+                                                         work[name.format(high)] / work[name.format(low)])
+               for family, name in families.items()}
+    collector, raw = scaling[f"collector_{high}_over_{low}"], scaling[f"raw_gym_{high}_over_{low}"]
+    relative = [c / r for c, r in zip(collector["per_round"], raw["per_round"])]
+    scaling["collector_scaling_over_raw_gym_scaling"] = {"of": "per round", **summarize(relative),
+                                                         "per_round": [float(f"{v:.4g}") for v in relative]}
+    return {"env": env_id, "work_per_call": work, "work_unit": "env steps (torch_loop: loop iterations)",
+            "seconds_per_call": result["seconds_per_call"], "calls_per_sample": result["calls_per_sample"],
+            "ratios": scaling}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--scaling-batches", type=int, default=5, help="timed batches per worker count")
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads of this process")
-    parser.add_argument("--out", type=str, default=None)
+    add_arguments(parser)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    pin_threads(args.threads)
     if not HAS_GYMNASIUM_ROBOTICS:
         raise SystemExit("bench_grouped needs gymnasium-robotics (pip install 'torchrl-tmpo[robotics]').")
-    report = {"settings": {"groups": GROUPS, "slots_per_group": SLOTS, "horizon": HORIZON, "execute": EXECUTE,
-                           "max_steps": MAX_STEPS, "torch_threads": args.threads,
+    max_steps = SMOKE_MAX_STEPS if args.smoke else MAX_STEPS
+    report = {"benchmark": "bench_grouped", "machine": machine(args),
+              "settings": {"groups": GROUPS, "slots_per_group": SLOTS, "horizon": HORIZON, "execute": EXECUTE,
+                           "max_steps": max_steps, "scaling_workers": list(SCALING_WORKERS),
+                           "torch_loop": TORCH_LOOP,
                            "note": "envs are built once; each timed call collects one batch; env steps counted at "
-                                   "the simulators"},
-              "targets": {"grouped_over_stock": ">= 1.0", "grouped_over_raw (simulator-bound)": ">= 0.85",
-                          "worker scaling (2 cores)": "near-linear"}}
+                                   "the simulators"}}
     for name, (env_id, observation_key) in ENVS.items():
-        report[name] = bench_env(env_id, observation_key, args.rounds)
-    report["worker_scaling"] = bench_scaling(*ENVS[SCALING_ENV], args.scaling_batches)
+        report[name] = bench_env(env_id, observation_key, args, max_steps)
+    report["worker_scaling"] = bench_scaling(*ENVS[SCALING_ENV], args, max_steps)
+    scaling = report["worker_scaling"]["ratios"]
+    report["targets"] = {
+        **{f"{name}.grouped_over_stock": target(report[name]["ratios"]["grouped_over_stock"], ">=", 1.0)
+           for name in ENVS},
+        f"{SCALING_ENV}.grouped_over_raw": target(report[SCALING_ENV]["ratios"]["grouped_over_raw"], ">=", 0.85),
+        f"{SCALING_ENV}.group_env.grouped_over_raw":
+            target(report[SCALING_ENV]["ratios"]["group_env.grouped_over_raw"], ">=", 0.85),
+        "worker_scaling.collector_scaling_over_raw_gym_scaling":
+            target(scaling["collector_scaling_over_raw_gym_scaling"], ">=", 0.9),
+    }
+    report["targets_met"] = {name: value["met"] for name, value in report["targets"].items()}
     emit(report, args.out)
 
 

@@ -1,70 +1,123 @@
-"""Overhead and memory of TrajectoryMatchingLoss, measured side by side in one run.
+"""Time and memory overhead of TrajectoryMatchingLoss over the actor's own scoring.
 
-1. Time: loss forward+backward divided by the actor's own ``log_prob``
-   forward+backward on the same transitions (G=8, K=27), rounds interleaved so
-   machine noise hits both alike. Target: one pass <= 1.10.
-2. Memory: extra peak RSS of one pass vs ``micro_batch`` at K=27 and K=108, each
-   configuration in a fresh subprocess (CPU has no allocator peak counter): peak
-   RSS (VmHWM, reset through /proc/self/clear_refs) minus the RSS before the loss. The
-   child runs with ``MALLOC_MMAP_THRESHOLD_=65536`` so that freed tensors go back
-   to the OS and the peak RSS follows live memory.
+For two actor sizes, both ``FlowSampler`` s whose transitions come from ``sampler.sample``:
 
-    python benchmarks/bench_loss.py [--rounds 30] [--out results.json]
+* ``chunk_small``: the README's action expert, ``ChunkVelocity(horizon=8, action_dim=2,
+  observation_dim=2, hidden=64)``, ``FlowSDE(0.5)``, 4 steps, G=8 groups of K=8;
+* ``mlp_large``: ``MLPVelocity(event_dim=256, hidden=1024)``, ``FlowSDE(0.7)``, 10 steps,
+  G=8 groups of K=27,
 
-Prints JSON.
+one timed round runs, in turn: the actor's ``log_prob`` forward+backward on the batch's
+transitions; the reference's ``log_prob`` forward (no grad); the one-pass loss forward+backward;
+the ``micro_batch`` (two-pass) loss; the anchored loss (``target="anchored"``,
+``reference_actor=copy.deepcopy(actor)``) on a batch without its cached reference scores (what
+the first epoch over a batch pays); the anchored loss on a batch with them (later epochs).
+Ratios are per round (benchmarks/timing.py). Targets, for every actor size:
+
+* one-pass loss <= 1.10 x the actor's ``log_prob`` forward+backward;
+* anchored loss <= 1.10 x (actor forward+backward + one reference forward).
+
+Memory (``mlp_large``): extra peak RSS of one pass vs ``micro_batch`` at K=27 and K=108, each
+in a fresh subprocess (CPU has no allocator peak counter): peak RSS (VmHWM, reset through
+/proc/self/clear_refs) minus the RSS before the loss, with ``MALLOC_MMAP_THRESHOLD_=65536`` so
+that freed tensors go back to the OS and the peak RSS follows live memory.
+
+    python benchmarks/bench_loss.py [--rounds 15] [--threads 1] [--out results.json] [--smoke]
+
+Prints one JSON document.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import subprocess
 import sys
 
 import torch
+from tensordict import TensorDict
 
 from torchrl_tmpo import TrajectoryMatchingLoss
-from torchrl_tmpo.testing import GaussianStepActor, random_groups
-from timing import emit, median_times  # benchmarks/timing.py
+from torchrl_tmpo.data import independent_groups
+from torchrl_tmpo.modules import ChunkVelocity, FlowSampler, FlowSDE, MLPVelocity
+from timing import add_arguments, emit, machine, measure, pin_threads, target  # benchmarks/timing.py
 
-NUM_GROUPS, STEPS, EVENT_DIM, HIDDEN = 8, 10, 256, 1024
+# name: (groups, group size, steps, micro_batch, velocity-net description)
+ACTORS = {
+    "chunk_small": {"groups": 8, "group_size": 8, "steps": 4, "micro_batch": 64,
+                    "net": "ChunkVelocity(horizon=8, action_dim=2, observation_dim=2, hidden=64), FlowSDE(0.5)"},
+    "mlp_large": {"groups": 8, "group_size": 27, "steps": 10, "micro_batch": 512,
+                  "net": "MLPVelocity(event_dim=256, hidden=1024), FlowSDE(0.7)"},
+}
+SMOKE = {"chunk_small": {"groups": 2, "group_size": 3, "steps": 2, "micro_batch": 4},
+         "mlp_large": {"groups": 2, "group_size": 3, "steps": 2, "micro_batch": 4, "event_dim": 8, "hidden": 16}}
+MEMORY_GROUP_SIZES = (27, 108)
 
 
-def make_problem(group_size: int, seed: int = 0):
+def make_problem(name: str, config: dict, seed: int = 0) -> tuple[FlowSampler, TensorDict]:
+    """The actor and one batch of G groups of K independent trajectories, sampled by the actor."""
     torch.manual_seed(seed)
-    actor = GaussianStepActor(event_dim=EVENT_DIM, hidden=HIDDEN)
-    td = random_groups(actor, NUM_GROUPS, group_size, STEPS, generator=torch.Generator().manual_seed(seed))
+    groups, group_size, steps = config["groups"], config["group_size"], config["steps"]
+    rows = groups * group_size
+    if name == "chunk_small":
+        net = ChunkVelocity(horizon=8, action_dim=2, observation_dim=2, hidden=64)
+        actor = FlowSampler(net, FlowSDE(0.5), event_shape=(8, 2), num_steps=steps)
+        observation = torch.randn(groups, 2).repeat_interleave(group_size, 0)  # a group shares its reset
+        cond = TensorDict({"observation": observation}, [rows])
+    else:
+        event_dim = config.get("event_dim", 256)
+        actor = FlowSampler(MLPVelocity(event_dim, hidden=config.get("hidden", 1024)), FlowSDE(0.7),
+                            event_shape=(event_dim,), num_steps=steps)
+        cond = None
+    x, transitions = actor.sample(cond, batch_size=rows, generator=torch.Generator().manual_seed(seed))
+    reward = -x.flatten(1).pow(2).mean(-1)
+    td = independent_groups(transitions.reshape(groups, group_size, -1), reward.reshape(groups, group_size))
     return actor, td
 
 
-def timing(rounds: int, group_size: int = 27) -> dict:
-    actor, td = make_problem(group_size)
+def bench_actor(name: str, config: dict, args) -> dict:
+    actor, td = make_problem(name, config)
+    reference = copy.deepcopy(actor).requires_grad_(False)
     one_pass = TrajectoryMatchingLoss(actor, beta=1.0)
-    micro = TrajectoryMatchingLoss(actor, beta=1.0, micro_batch=512)
+    micro = TrajectoryMatchingLoss(actor, beta=1.0, micro_batch=config["micro_batch"])
+    anchored = TrajectoryMatchingLoss(actor, beta=1.0, target="anchored", reference_actor=copy.deepcopy(actor))
+    cached = anchored.cache_reference_log_prob(td.clone())  # a later epoch: reference scores in the batch
+    fresh = {}  # the anchored loss writes its cache into the batch: each call gets a batch without it
 
-    def bare():
+    def log_prob():
         actor.zero_grad()
         actor.log_prob(td["transitions"]).sum().backward()
 
-    def with_loss(loss):
+    def reference_forward():
+        with torch.no_grad():
+            reference.log_prob(td["transitions"])
+
+    def with_loss(loss, batch=lambda: td):
         def run():
             actor.zero_grad()
-            loss(td)["loss_tm"].backward()
-
+            loss(batch())["loss_tm"].backward()
         return run
 
-    candidates = {"log_prob_only": bare, "one_pass": with_loss(one_pass), "micro_batch": with_loss(micro)}
-    median = median_times(candidates, rounds)
-    return {
-        "num_groups": NUM_GROUPS,
-        "group_size": group_size,
-        "transitions": NUM_GROUPS * group_size * STEPS,
-        "median_seconds": median,
-        "ratio_one_pass_over_log_prob": median["one_pass"] / median["log_prob_only"],
-        "ratio_micro_batch_over_log_prob": median["micro_batch"] / median["log_prob_only"],
-        "target_one_pass": 1.10,
-    }
+    result = measure(
+        {"log_prob": log_prob, "reference_forward": reference_forward, "one_pass": with_loss(one_pass),
+         "micro_batch": with_loss(micro), "anchored_first_epoch": with_loss(anchored, lambda: fresh["td"]),
+         "anchored_cached_reference": with_loss(anchored, lambda: cached)},
+        args.rounds, warmup=args.warmup,
+        setup={"anchored_first_epoch": lambda: fresh.update(td=td.clone(False))},  # shallow: no tensor copied
+        ratios={"one_pass_over_log_prob": ("one_pass", "log_prob"),
+                "micro_batch_over_log_prob": ("micro_batch", "log_prob"),
+                "anchored_over_log_prob_plus_reference": ("anchored_first_epoch", ("log_prob", "reference_forward")),
+                "anchored_cached_over_log_prob": ("anchored_cached_reference", "log_prob")},
+    )
+    ratios = result["ratios"]
+    return {"actor": config["net"], "groups": config["groups"], "group_size": config["group_size"],
+            "steps": config["steps"], "transitions": config["groups"] * config["group_size"] * config["steps"],
+            "micro_batch": config["micro_batch"], **result,
+            "targets": {"one_pass_over_log_prob": target(ratios["one_pass_over_log_prob"], "<=", 1.10),
+                        "anchored_over_log_prob_plus_reference":
+                            target(ratios["anchored_over_log_prob_plus_reference"], "<=", 1.10)}}
 
 
 def _status_kib(field: str) -> int:
@@ -75,10 +128,10 @@ def _status_kib(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def memory_child(group_size: int, micro_batch: int | None) -> None:
+def memory_child(config: dict) -> None:
     """Runs in a subprocess: prints the extra peak RSS (MiB) of one loss backward."""
-    actor, td = make_problem(group_size)
-    loss = TrajectoryMatchingLoss(actor, beta=1.0, micro_batch=micro_batch)
+    actor, td = make_problem("mlp_large", config)
+    loss = TrajectoryMatchingLoss(actor, beta=1.0, micro_batch=config["micro_batch"])
     before = _status_kib("VmRSS")
     with open("/proc/self/clear_refs", "w") as clear_refs:
         clear_refs.write("5")  # resets the peak RSS (VmHWM) to the current RSS
@@ -86,36 +139,39 @@ def memory_child(group_size: int, micro_batch: int | None) -> None:
     print(json.dumps({"extra_peak_mib": (_status_kib("VmHWM") - before) / 1024}))
 
 
-def memory() -> dict:
+def memory(config: dict, group_sizes: tuple[int, ...], threads: int) -> dict:
     results = {}
-    for group_size in (27, 108):
+    for group_size in group_sizes:
         row = {}
-        for label, micro_batch in (("one_pass", None), ("micro_batch_512", 512)):
-            command = [sys.executable, __file__, "--memory-child", str(group_size), str(micro_batch or 0)]
+        for label, micro_batch in (("one_pass", None), (f"micro_batch_{config['micro_batch']}", config["micro_batch"])):
+            child = {**config, "group_size": group_size, "micro_batch": micro_batch}
+            command = [sys.executable, __file__, "--threads", str(threads), "--memory-child", json.dumps(child)]
             env = {**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"}
             output = subprocess.run(command, capture_output=True, text=True, check=True, env=env).stdout
             row[label] = json.loads(output.strip().splitlines()[-1])["extra_peak_mib"]
-        row["transitions"] = NUM_GROUPS * group_size * STEPS
-        row["ratio_micro_over_one_pass"] = row["micro_batch_512"] / max(row["one_pass"], 1e-9)
+        row["transitions"] = config["groups"] * group_size * config["steps"]
+        row["ratio_micro_over_one_pass"] = row[f"micro_batch_{config['micro_batch']}"] / max(row["one_pass"], 1e-9)
         results[f"K={group_size}"] = row
     return results
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--rounds", type=int, default=30)
-    parser.add_argument("--out", type=str, default=None)
-    parser.add_argument("--memory-child", nargs=2, type=int, default=None, help=argparse.SUPPRESS)
+    add_arguments(parser, rounds=15)
+    parser.add_argument("--memory-child", type=str, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    pin_threads(args.threads)
     if args.memory_child:
-        memory_child(args.memory_child[0], args.memory_child[1] or None)
+        memory_child(json.loads(args.memory_child))
         return
-    report = {
-        "torch_threads": torch.get_num_threads(),
-        "actor": f"GaussianStepActor(event_dim={EVENT_DIM}, hidden={HIDDEN}), {STEPS} steps per trajectory",
-        "time": timing(args.rounds),
-        "peak_memory_mib": memory(),
-    }
+    actors = {name: {**config, **(SMOKE[name] if args.smoke else {})} for name, config in ACTORS.items()}
+    report = {"benchmark": "bench_loss", "machine": machine(args)}
+    for name, config in actors.items():
+        report[name] = bench_actor(name, config, args)
+    report["peak_memory_mib"] = memory(actors["mlp_large"], (3,) if args.smoke else MEMORY_GROUP_SIZES,
+                                       args.threads)
+    report["targets"] = {f"{name}.{key}": value for name in actors for key, value in report[name].pop("targets").items()}
+    report["targets_met"] = {name: value["met"] for name, value in report["targets"].items()}
     emit(report, args.out)
 
 
