@@ -20,3 +20,41 @@ def make_chunk_policy(observation_dim: int = 3, action_dim: int = 1, *, horizon:
     return ActionChunkPolicy(sampler, execute_horizon=execute,
                              instruction_key="instruction" if instruction_dim else None,
                              generator=torch.Generator().manual_seed(seed) if generator else None, **policy_kwargs)
+
+
+def make_gaussian_actor(seed: int = 0, **kwargs):
+    """A seeded ``GaussianStepActor`` on 3-d states (the losses' test actor)."""
+    from torchrl_tmpo.toys import GaussianStepActor
+
+    torch.manual_seed(seed)
+    return GaussianStepActor(event_dim=3, hidden=16, **kwargs)
+
+
+def gaussian_groups(actor, num_groups: int = 4, group_size: int = 6, steps: int = 3, seed: int = 0,
+                    reduction: str | None = None):
+    """One batch of ``num_groups`` groups of ``group_size`` chained-step trajectories, one start per group."""
+    from torchrl_tmpo.collectors import IndependentGroupCollector
+
+    generator = torch.Generator().manual_seed(seed)
+    starts = torch.randn(num_groups, actor.event_dim, generator=generator)  # one shared start per group
+    sample_kwargs = {"num_steps": steps} if reduction is None else {"num_steps": steps, "reduction": reduction}
+    collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups, group_size, contexts=starts,
+                                          generator=generator, sample_kwargs=sample_kwargs)
+    return next(iter(collector))
+
+
+def parameter_grads(module):
+    """Each parameter's gradient (zeros where there is none), cloned."""
+    return [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in module.parameters()]
+
+
+def perturbed_copy(actor, scale: float = 0.3, seed: int = 5):
+    """A reference that differs from the actor, so the reference KL is non-zero."""
+    import copy
+
+    reference = copy.deepcopy(actor)
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in reference.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=generator))
+    return reference

@@ -21,7 +21,10 @@ from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.data import LOG_PROB_REDUCTION_CODES, check_layout, independent_groups
 from torchrl_tmpo.objectives import functional as F
-from torchrl_tmpo.toys import GaussianStepActor, HistogramPolicy
+from torchrl_tmpo.toys import HistogramPolicy
+from conftest import gaussian_groups as _groups  # noqa: E402
+from conftest import make_gaussian_actor as _actor  # noqa: E402
+from conftest import parameter_grads as _grads  # noqa: E402
 
 settings.register_profile("tmpo", deadline=None, max_examples=60, derandomize=True)
 settings.load_profile("tmpo")
@@ -30,24 +33,6 @@ REWARD = ("trajectories", "episode_reward")
 WEIGHT = ("trajectories", "path_weight")
 INDEX = ("trajectories", "path_index")
 HALF_DTYPES = [torch.float16, torch.bfloat16]
-
-
-def _actor(seed=0, **kwargs):
-    torch.manual_seed(seed)
-    return GaussianStepActor(event_dim=3, hidden=16, **kwargs)
-
-
-def _groups(actor, num_groups=4, group_size=6, steps=3, seed=0, reduction="sum"):
-    generator = torch.Generator().manual_seed(seed)
-    starts = torch.randn(num_groups, actor.event_dim, generator=generator)  # one shared start per group
-    collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups, group_size, contexts=starts,
-                                          generator=generator,
-                                          sample_kwargs={"num_steps": steps, "reduction": reduction})
-    return next(iter(collector))
-
-
-def _grads(module):
-    return [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in module.parameters()]
 
 
 def _loss_value(loss, td):

@@ -18,11 +18,14 @@ from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
-from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.objectives import functional as F
 from torchrl_tmpo.objectives import trajectory_matching
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_terms_gradient, linear_two_pass_loss
 from torchrl_tmpo.toys import GaussianStepActor
+from conftest import gaussian_groups as _groups  # noqa: E402
+from conftest import make_gaussian_actor as _actor  # noqa: E402
+from conftest import parameter_grads as _grads  # noqa: E402
+from conftest import perturbed_copy as _perturbed_copy  # noqa: E402
 
 settings.register_profile("tmpo", deadline=None, max_examples=60, derandomize=True)
 settings.load_profile("tmpo")
@@ -38,32 +41,6 @@ def float64():
     torch.set_default_dtype(torch.float64)
     yield
     torch.set_default_dtype(previous)
-
-
-def _actor(seed=0, **kwargs):
-    torch.manual_seed(seed)
-    return GaussianStepActor(event_dim=3, hidden=16, **kwargs)
-
-
-def _groups(actor, num_groups=4, group_size=6, steps=3, seed=0):
-    generator = torch.Generator().manual_seed(seed)
-    starts = torch.randn(num_groups, actor.event_dim, generator=generator)  # one shared start per group
-    collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups, group_size, contexts=starts,
-                                          generator=generator, sample_kwargs={"num_steps": steps})
-    return next(iter(collector))
-
-
-def _grads(module):
-    return [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in module.parameters()]
-
-
-def _perturbed_copy(actor, scale=0.3, seed=5):
-    reference = copy.deepcopy(actor)
-    generator = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in reference.parameters():
-            p.add_(scale * torch.randn(p.shape, generator=generator))
-    return reference
 
 
 def _total(out):
