@@ -45,6 +45,9 @@ def _signature(obj) -> str:
 
 
 def _entry(name: str, obj) -> str:
+    if inspect.ismodule(obj):  # its repr holds the install path: name it, and link its own page if any
+        summary = (inspect.getdoc(obj) or "").split("\n")[0]
+        return "\n".join([f"### `{name}`", "", f"module `{obj.__name__}`: {summary}", ""])
     if inspect.isclass(obj):
         kind, signature = "class", _signature(obj)
     elif callable(obj):
