@@ -15,13 +15,14 @@ logger's position in the same file.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import pickle
 import random
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -30,6 +31,7 @@ __all__ = [
     "CHECKPOINT_ARGUMENTS",
     "CheckpointError",
     "ExperimentCheckpoint",
+    "atomic_file",
     "load_checkpoint",
     "random_state",
     "save_checkpoint",
@@ -45,8 +47,38 @@ class CheckpointError(RuntimeError):
     """A checkpoint file cannot be read back as tensors and plain data."""
 
 
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+    """Opens a temporary file beside ``path``; on a clean exit it is synced and renamed over ``path``.
+
+    Readers see the old file or the new one, never half of one; on an exception (a kill
+    during the write included) the temporary file is removed and ``path`` is untouched.
+    The folder is created if needed. Every writer of this library goes through it.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "notes.txt"
+        >>> with atomic_file(path, "w") as file:
+        ...     _ = file.write("done")
+        >>> path.read_text()
+        'done'
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, mode) as file:
+            yield file
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)  # atomic on POSIX and Windows
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
 def save_checkpoint(state: Mapping[str, Any], path: str | os.PathLike) -> None:
-    """Writes ``state`` to ``path`` atomically (temporary file in the same folder, then rename).
+    """Writes ``state`` to ``path`` atomically (:func:`atomic_file`: temporary file, then rename).
 
     Args:
         state: tensors and plain Python data only.
@@ -59,18 +91,8 @@ def save_checkpoint(state: Mapping[str, Any], path: str | os.PathLike) -> None:
         >>> load_checkpoint(path)["iteration"]
         3
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(handle, "wb") as file:
-            torch.save(dict(state), file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)  # atomic on POSIX and Windows: readers see old or new, never half
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, "wb") as file:
+        torch.save(dict(state), file)
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
@@ -148,11 +170,8 @@ def _rewrite_csv_scalars(logger, scalars: Mapping[str, list]) -> None:
         if name not in scalars:
             existing.unlink()
     for name, rows in scalars.items():
-        path = folder / f"{name}.csv"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = path.with_name(f".{path.name}.tmp")
-        temporary.write_text("".join(f"{step},{value}\n" for step, value in rows))
-        os.replace(temporary, path)
+        with atomic_file(folder / f"{name}.csv", "w") as file:
+            file.write("".join(f"{step},{value}\n" for step, value in rows))
 
 
 class ExperimentCheckpoint:

@@ -77,11 +77,11 @@ def train_step(
         objective = total_loss(losses)
         optimizer.zero_grad()
         objective.backward()
-        grads = [p.grad for p in parameters if p.grad is not None]
-        grad_norm = (torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
-                     if grads else torch.zeros(()))
+        # clip_grad_norm_ returns the norm before clipping: one norm computation either way.
         if max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
+            grad_norm = torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
+        else:
+            grad_norm = torch.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
         optimizer.step()
     out = losses.detach()
     out.set("loss", objective.detach())

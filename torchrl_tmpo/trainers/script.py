@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from torchrl_tmpo.trainers.checkpoint import CHECKPOINT_ARGUMENTS
+from torchrl_tmpo.trainers.checkpoint import CHECKPOINT_ARGUMENTS, atomic_file
 
 __all__ = ["script_config", "write_json"]
 
@@ -28,7 +28,7 @@ def script_config(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def write_json(path: str | os.PathLike, data: Any, *, indent: int = 1) -> Path:
-    """Writes ``data`` as JSON atomically (temporary file in the same folder, then rename).
+    """Writes ``data`` as JSON atomically (:func:`~torchrl_tmpo.trainers.checkpoint.atomic_file`).
 
     Examples:
         >>> import tempfile
@@ -36,9 +36,6 @@ def write_json(path: str | os.PathLike, data: Any, *, indent: int = 1) -> Path:
         >>> json.loads(path.read_text())
         {'reward': 0.5}
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_text(json.dumps(data, indent=indent))
-    os.replace(temporary, path)
-    return path
+    with atomic_file(path, "w") as file:
+        file.write(json.dumps(data, indent=indent))
+    return Path(path)
