@@ -58,3 +58,17 @@ def perturbed_copy(actor, scale: float = 0.3, seed: int = 5):
         for p in reference.parameters():
             p.add_(scale * torch.randn(p.shape, generator=generator))
     return reference
+
+
+class NaNBelow(torch.nn.Module):
+    """A velocity that turns NaN for t < threshold (a diverged network)."""
+
+    def __init__(self, threshold):
+        super().__init__()
+        from torchrl_tmpo.modules import MLPVelocity
+
+        self.net, self.threshold = MLPVelocity(2, hidden=8), threshold
+
+    def forward(self, x, t, cond=None):
+        out = self.net(x, t, cond)
+        return torch.where((t < self.threshold).unsqueeze(-1), torch.full_like(out, float("nan")), out)

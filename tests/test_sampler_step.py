@@ -3,7 +3,6 @@ frontier; per-step time math stays on scalars and the moment checks sync once pe
 
 import pytest
 import torch
-from torch import nn
 
 from torchrl_tmpo.collectors import FixedScheduler, TreeCollector
 from torchrl_tmpo.modules import (
@@ -17,6 +16,8 @@ from torchrl_tmpo.modules import (
     NoiseHead,
     sinusoidal_time_embedding,
 )
+
+from conftest import NaNBelow  # noqa: E402
 
 KERNELS = {
     "flow_sde": lambda: (FlowSDE(0.7), None),
@@ -102,18 +103,6 @@ def test_step_branches_children_with_their_own_noise():
 def test_step_refuses_bad_arguments(kwargs, error, pattern):
     with pytest.raises(error, match=pattern):
         _sampler(cond_dim=0).step(torch.zeros(2, 2), **kwargs)
-
-
-class NaNBelow(nn.Module):
-    """A velocity that turns NaN for t < threshold (a diverged network)."""
-
-    def __init__(self, threshold):
-        super().__init__()
-        self.net, self.threshold = MLPVelocity(2, hidden=8), threshold
-
-    def forward(self, x, t, cond=None):
-        out = self.net(x, t, cond)
-        return torch.where((t < self.threshold).unsqueeze(-1), torch.full_like(out, float("nan")), out)
 
 
 def test_the_deferred_check_names_the_first_failing_step_not_a_later_one():

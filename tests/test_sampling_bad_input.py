@@ -5,7 +5,6 @@ import math
 
 import pytest
 import torch
-from torch import nn
 
 from torchrl_tmpo.collectors import (
     BranchScheduler,
@@ -28,6 +27,8 @@ from torchrl_tmpo.modules import (
     OutcomeDensityFlow,
     vp_alpha_bar,
 )
+
+from conftest import NaNBelow  # noqa: E402
 
 # t = 1e-7 -> 1e-8: in float32 alpha_bar rounds to 1 at both times, so DDIM's variance is 0 / 0.
 NEAR_ZERO_GRID = torch.tensor([1.0, 0.5, 1e-7, 1e-8, 0.0])
@@ -56,18 +57,6 @@ def _tree(sampler, levels, *, scheduler=None, **kwargs):
     return TreeCollector(sampler, kwargs.pop("contexts", None), reward_fn=lambda x: -x.norm(dim=-1),
                          branch_factor=kwargs.pop("branch_factor", 2),
                          scheduler=scheduler or FixedScheduler(levels, sampler.num_steps), **kwargs)
-
-
-class NaNBelow(nn.Module):
-    """A velocity that turns NaN for t < threshold (a diverged network)."""
-
-    def __init__(self, threshold):
-        super().__init__()
-        self.net, self.threshold = MLPVelocity(2, hidden=8), threshold
-
-    def forward(self, x, t, cond=None):
-        out = self.net(x, t, cond)
-        return torch.where((t < self.threshold).unsqueeze(-1), torch.full_like(out, float("nan")), out)
 
 
 # ---------------------------------------------------------------- 6: non-finite moments
