@@ -49,10 +49,15 @@ from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
 MODE_RADIUS = 0.35
+# Chosen by examples/frontier.py on the tuning seeds 100-102 of this toy (docs/findings.md, section 7).
+TOY_RECOMMENDED_BETA = 10.0
+TOY_REWARD_MAX_KL_COEFF = 0.1
 METHODS = {
     "tmpo": {"loss": "tmpo"},
     "tmpo_anchored": {"loss": "tmpo", "target": "anchored"},
+    "tmpo_recommended": {"loss": "tmpo_recommended", "loss_kwargs": {"beta": TOY_RECOMMENDED_BETA}},
     "reward_max": {"loss": "reward_max"},
+    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": TOY_REWARD_MAX_KL_COEFF},
 }
 
 
@@ -102,9 +107,15 @@ def make_loss(setting: dict, sampler: FlowSampler, args):
     reduction = setting.get("score_reduction", "sum")
     reference = copy.deepcopy(sampler)
     kl_to_ref_coeff = setting.get("kl_to_ref_coeff") or None
+    kl_in_reward_coeff = setting.get("kl_in_reward_coeff")
+    if setting["loss"] == "tmpo_recommended":
+        return TrajectoryMatchingLoss.recommended(sampler, reference, score_reduction=reduction,
+                                                  **setting.get("loss_kwargs", {}))
     if setting["loss"] == "reward_max":
+        anchored = kl_to_ref_coeff is not None or kl_in_reward_coeff is not None
         return FlowGRPOLoss(sampler, clip_epsilon=0.2, score_reduction=reduction,
-                            reference_actor=reference if kl_to_ref_coeff else None, kl_to_ref_coeff=kl_to_ref_coeff)
+                            reference_actor=reference if anchored else None, kl_to_ref_coeff=kl_to_ref_coeff,
+                            kl_in_reward_coeff=kl_in_reward_coeff)
     target = setting.get("target", "paper")
     use_reference = kl_to_ref_coeff is not None or target == "anchored"
     return TrajectoryMatchingLoss(
@@ -160,7 +171,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
         if update == args.updates:
             break
         batch = next(batches)
-        train_step(loss, optimizer, batch)
+        train_step(loss, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
         checkpoint.save_progress(run, update + 1, {
             "loss": loss.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
             "eval_generator": eval_generator.get_state(), "history": history, "snapshots": snapshots,

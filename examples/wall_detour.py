@@ -62,16 +62,20 @@ from torchrl_tmpo.modules import (  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
+# Chosen by examples/frontier.py on the tuning seeds 100-102 (docs/findings.md, section 7).
+REWARD_MAX_KL_COEFF = 1.0
 METHODS = {
     "tmpo": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True},
     "tmpo_raw": {"loss": "tmpo", "kernel": "flow_sde", "beta": 10.0, "standardize": False},
     "tmpo_anchored": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True, "target": "anchored"},
     "tmpo_anchored_raw": {"loss": "tmpo", "kernel": "flow_sde", "beta": 10.0, "standardize": False,
                           "target": "anchored"},
+    "tmpo_recommended": {"loss": "tmpo_recommended", "kernel": "flow_sde"},
+    "reward_max_kl": {"loss": "reward_max", "kernel": "flow_sde", "kl_to_ref_coeff": REWARD_MAX_KL_COEFF},
     "reward_max_flow_sde": {"loss": "reward_max", "kernel": "flow_sde"},
     "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
 }
-DEFAULT_METHODS = ["tmpo", "tmpo_anchored_raw", "reward_max_flow_sde", "reward_max_flow_noise"]
+DEFAULT_METHODS = ["tmpo", "tmpo_recommended", "reward_max_kl", "reward_max_flow_sde", "reward_max_flow_noise"]
 
 
 def parse_args() -> argparse.Namespace:
@@ -83,7 +87,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--settings", type=str, default=None,
                         help='extra methods as JSON, e.g. \'{"anchored_b3": {"loss": "tmpo", "kernel": "flow_sde", '
                              '"beta": 3, "standardize": false, "target": "anchored"}}\'')
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=3, help="how many seeds (--first-seed, --first-seed + 1, ...)")
+    parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=300, help="RL updates (one collected batch each)")
     parser.add_argument("--groups", type=int, default=8)
     parser.add_argument("--group-size", type=int, default=8)
@@ -150,19 +155,29 @@ def make_policy(args, net: ChunkVelocity, kernel: str, seed: int) -> ActionChunk
 
 
 def make_loss(setting: dict, policy: ActionChunkPolicy):
+    reference = copy.deepcopy(policy)  # the SFT policy, frozen (used where the setting anchors to it)
+    kl_to_ref_coeff, kl_in_reward_coeff = setting.get("kl_to_ref_coeff"), setting.get("kl_in_reward_coeff")
+    if setting["loss"] == "tmpo_recommended":
+        return TrajectoryMatchingLoss.recommended(policy, reference, **setting.get("loss_kwargs", {}))
     if setting["loss"] == "reward_max":
-        return FlowGRPOLoss(policy, clip_epsilon=0.2)
+        anchored = kl_to_ref_coeff is not None or kl_in_reward_coeff is not None
+        return FlowGRPOLoss(policy, clip_epsilon=0.2, reference_actor=reference if anchored else None,
+                            kl_to_ref_coeff=kl_to_ref_coeff, kl_in_reward_coeff=kl_in_reward_coeff)
     target = setting.get("target", "paper")
-    reference = copy.deepcopy(policy) if target == "anchored" else None  # the SFT policy, frozen
+    anchored = target == "anchored" or kl_to_ref_coeff is not None
     return TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"],
-                                  target=target, reference_actor=reference)
+                                  target=target, reference_actor=reference if anchored else None,
+                                  kl_to_ref_coeff=kl_to_ref_coeff)
 
 
-def collector(args, policy, env, seed: int, batches: int) -> GroupedCollector:
+def collector(args, policy, env, seed: int, batches: int, group_size: int | None = None) -> GroupedCollector:
+    """G x K = groups x group-size episodes per batch; another ``group_size`` keeps G x K (fewer, larger groups)."""
     task = wall_detour_task(args.env)
+    group_size = group_size or args.group_size
+    num_groups = args.groups * args.group_size // group_size
     return GroupedCollector(
-        env, policy, num_groups=args.groups, group_size=args.group_size, max_steps=args.max_steps,
-        total_groups=batches * args.groups, seed=seed, record_keys=list(task.record_keys),
+        env, policy, num_groups=num_groups, group_size=group_size, max_steps=args.max_steps,
+        total_groups=batches * num_groups, seed=seed, record_keys=list(task.record_keys),
         episode_reward=task.episode_reward(),
     )
 
@@ -188,7 +203,7 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
     loss_module = make_loss(setting, policy)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
     env = make_env(args, args.groups * args.group_size)
-    data = collector(args, policy, env, 1000 * seed + 17, args.iterations)
+    data = collector(args, policy, env, 1000 * seed + 17, args.iterations, setting.get("group_size"))
     curve, start = [], 0
     if (saved := checkpoint.progress(run)) is not None:
         state, start = saved["state"], saved["iteration"]
@@ -199,7 +214,7 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
     progress = tqdm(data, total=args.iterations, initial=start, desc=f"{name} seed {seed}", leave=False,
                     disable=None)
     for iteration, batch in enumerate(progress, start):
-        losses = train_step(loss_module, optimizer, batch)
+        losses = train_step(loss_module, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
         coverage = route_coverage(*wall_detour_task(args.env).routes_and_success(batch))
         row = {"reward": batch["trajectories", "episode_reward"].float().mean().item(), "success": coverage["success"],
                "left_mass": coverage["route_mass"][0], "loss": losses["loss"].item()}
@@ -279,7 +294,7 @@ def main() -> None:
     checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
     results = {name: {"setting": args.method_settings.get(name), "runs": []} for name in ["sft", *args.methods]}
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         net = sft_velocity(args, seed, checkpoint)
         if (run := checkpoint.finished(f"sft/seed{seed}")) is None:
             sft_policy = make_policy(args, net, "flow_sde", seed)
@@ -289,9 +304,11 @@ def main() -> None:
         results["sft"]["runs"].append(run)
         for name in args.methods:
             if (run := checkpoint.finished(f"{name}/seed{seed}")) is None:
+                run_started = time.perf_counter()
                 policy, curve = train(args, name, args.method_settings[name], net, seed, logger, checkpoint)
                 run = {"id": evaluate(args, policy, 10_000 + seed, False),
-                       "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve}
+                       "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve,
+                       "seconds": time.perf_counter() - run_started}
                 checkpoint.finish(f"{name}/seed{seed}", run)
             results[name]["runs"].append(run)
     results["sft"]["setting"] = {"loss": "flow-matching BC only", "kernel": "flow_sde"}
@@ -301,6 +318,7 @@ def main() -> None:
     metrics = {
         "config": script_config(args),
         "seconds": time.perf_counter() - started,
+        "seconds_per_run": {name: [run.get("seconds") for run in r["runs"]] for name, r in results.items()},
         "methods": {name: {"setting": r["setting"], **r["summary"]} for name, r in results.items()},
     }
     write_json(args.out / "metrics.json", metrics, indent=2)

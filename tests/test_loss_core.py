@@ -436,7 +436,7 @@ def test_a_locked_batch_is_scored_without_writing_the_cache():
 
 def test_cache_reference_log_prob_refuses_the_paper_target_and_the_flat_layout():
     actor = _actor()
-    with pytest.raises(ValueError, match="for target='anchored'"):
+    with pytest.raises(ValueError, match="TrajectoryMatchingLoss\(target='anchored'\)"):
         TrajectoryMatchingLoss(actor).cache_reference_log_prob(_groups(actor))
     _, _, loss = _anchored_pair()
     td = _groups(actor, num_groups=2, group_size=3, steps=2)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
 
@@ -178,7 +178,16 @@ class TrajectoryGroupLoss(LossModule):
             path_weight: ``[G, K, L]`` weights, finite and ``>= 0`` (0 = padding; every
                 trajectory needs at least one weight > 0); ones when absent.
             group_id: ``[N]`` group label; when present the input is the flat layout.
+            reference_log_prob: key *inside* ``transitions`` of the reference actor's
+                log-densities ``[G, U]`` (read by the losses that use them: the anchored
+                matching target, Flow-GRPO's KL-in-reward): read when present, written by
+                the first forward on a batch without it (and by
+                :meth:`~TrajectoryGroupLoss.cache_reference_log_prob`), so further epochs
+                over the batch do not rescore the reference. 0 at transitions that no path
+                reads with a non-zero weight.
         """
+
+        reference_log_prob: NestedKey = "reference_log_prob"
 
     default_keys = _AcceptedKeys
 
@@ -453,6 +462,92 @@ class TrajectoryGroupLoss(LossModule):
         """``[*groups, U]`` values at the used transitions, ``[num_used]`` (the rows of ``used_index``)."""
         flat = values.reshape(-1)
         return flat if batch.used_index is None else flat[batch.used_index]
+
+    # ------------------------------------------------------------------ reference log-densities
+
+    @property
+    def _reads_reference_log_prob(self) -> bool:
+        """Whether this loss, as configured, reads the reference actor's log-densities."""
+        return False
+
+    def cache_reference_log_prob(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Scores the reference actor on a batch once and stores it there.
+
+        For the losses that read reference log-densities (``TrajectoryMatchingLoss`` with
+        ``target="anchored"``, ``FlowGRPOLoss`` with ``kl_in_reward_coeff``).
+
+        Writes ``tensor_keys.reference_log_prob`` inside ``tensor_keys.transitions``
+        (``[G, U]``; 0 at transitions no path reads with a non-zero weight), which every
+        forward reads instead of calling the reference actor. ``forward`` does this by
+        itself on a batch it sees twice; call this method before splitting a batch into
+        minibatches (or extending a replay buffer with it), whose copies would otherwise be
+        scored one by one. The cache does not follow the reference actor: if it changes,
+        call this method again (it always rescores) or delete the entry.
+        Only the grouped layout holds the cache (a flat layout is regrouped into a new
+        TensorDict on every call: regroup it once with ``group_by_id``).
+
+        Args:
+            tensordict: a grouped trajectory-group batch.
+
+        Returns:
+            ``tensordict``, with the entry written in place.
+
+        Examples:
+            >>> import copy
+            >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+            >>> from torchrl_tmpo import TrajectoryMatchingLoss
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> actor = GaussianStepActor(event_dim=2)
+            >>> loss = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=copy.deepcopy(actor))
+            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=2, group_size=4,
+            ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
+            >>> batch = next(iter(collector))
+            >>> td = loss.cache_reference_log_prob(batch)
+            >>> td["transitions", "reference_log_prob"].shape
+            torch.Size([2, 12])
+        """
+        if not self._reads_reference_log_prob:
+            raise ValueError(
+                f"{type(self).__name__} as configured does not read reference log-densities; "
+                "cache_reference_log_prob is for TrajectoryMatchingLoss(target='anchored') and "
+                "FlowGRPOLoss(kl_in_reward_coeff=...)."
+            )
+        if self._is_flat_layout(tensordict):
+            raise ValueError(
+                "cache_reference_log_prob needs the grouped layout; a flat layout (with "
+                f"{self.tensor_keys.group_id!r}) is regrouped into a new TensorDict on every call, which "
+                "would not keep the cache. Regroup it once with torchrl_tmpo.data.group_by_id."
+            )
+        batch = self._read_groups(tensordict, read_sample_log_prob=True)
+        batch.transitions.set(self.tensor_keys.reference_log_prob, self._compute_reference_log_prob(batch))
+        return tensordict
+
+    def _reference_log_prob(self, batch: GroupBatch) -> torch.Tensor:
+        """The reference log-densities ``[*groups, U]``: cached in the batch, or computed and cached."""
+        key, transitions = self.tensor_keys.reference_log_prob, batch.transitions
+        cached = transitions.get(key, None)
+        if cached is not None:
+            # Like the recorded log-density, a trailing singleton ([*groups, U, 1]) is accepted.
+            if cached.ndim == transitions.batch_dims + 1 and cached.shape[-1] == 1:
+                cached = cached.squeeze(-1)
+            if cached.shape != transitions.batch_size:
+                raise ValueError(
+                    f"{key!r} inside {self.tensor_keys.transitions!r} (the cached reference log-density) has shape "
+                    f"{tuple(cached.shape)}, expected one per transition, {tuple(transitions.batch_size)}. "
+                    "Delete it to have it recomputed."
+                )
+            return cached.detach()
+        reference_log_prob = self._compute_reference_log_prob(batch)
+        if not transitions.is_locked:  # a locked batch is scored on every call
+            transitions.set(key, reference_log_prob)
+        return reference_log_prob
+
+    def _compute_reference_log_prob(self, batch: GroupBatch) -> torch.Tensor:
+        with torch.no_grad():
+            return self._per_transition(self._reference_transition_log_prob, batch)
+
+    def _reference_transition_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
+        return self.reference_actor.log_prob(transitions, **self._log_prob_kwargs)
 
     # ------------------------------------------------------------------ reference KL
 

@@ -12,6 +12,8 @@ from torchrl_tmpo.objectives.functional import (
     _check_eps,
     group_relative_policy_credit,
     group_relative_policy_loss,
+    informative_groups,
+    kl_penalized_rewards,
     masked_mean,
     path_scores,
     statistics_dtype,
@@ -49,9 +51,19 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         reward_eps: informative-group threshold: groups with ``max R - min R <= reward_eps``
             get advantage 0 (and count as uninformative in ``frac_informative``).
         score_reduction, reference_actor, kl_to_ref_coeff: as in
-            :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The recorded
+            :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss` (``kl_to_ref_coeff``
+            is Flow-GRPO's own KL term, added to the objective). The recorded
             ``sample_log_prob`` must use the same ``score_reduction``: a batch whose
             recorded reduction code (``sample_log_prob_reduction``) differs is refused.
+        kl_in_reward_coeff: the other form of the KL anchor (None: off): each
+            trajectory's reward becomes ``R - kl_in_reward_coeff * (s_old - s_ref)``
+            (:func:`~torchrl_tmpo.objectives.functional.kl_penalized_rewards`, path scores
+            of the recorded and the reference log-densities) before the group
+            standardization, so the penalty competes with the reward inside the
+            advantage instead of beside it. Needs ``reference_actor`` (scored once per
+            batch and cached like the anchored matching target's). The optimum is
+            ``pi ∝ pi_ref exp(R / kl_in_reward_coeff)``: the anchored matching target's
+            fixed point at ``beta = 1 / kl_in_reward_coeff``. A schedulable buffer.
         micro_batch: if set (a positive int), the two-pass exact gradient, as in
             :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The clipped surrogate
             is not linear in ``log_prob``, but after the no-grad pass its derivative w.r.t.
@@ -64,7 +76,8 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
     Returns (from ``forward``):
         TensorDict with ``loss_objective`` (+ ``loss_kl_to_ref``) and detached
         diagnostics ``ratio_mean``, ``clip_fraction``, ``kl_approx``,
-        ``advantage_abs_mean``, ``frac_informative`` (+ ``kl_to_ref``).
+        ``advantage_abs_mean``, ``frac_informative`` (+ ``kl_to_ref``; + ``kl_in_reward``,
+        the mean ``s_old - s_ref`` over trajectories, with ``kl_in_reward_coeff``).
 
     Examples:
         >>> from torchrl_tmpo.collectors import IndependentGroupCollector
@@ -80,7 +93,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         1.0
     """
 
-    _schedulable_buffers = frozenset({"clip_epsilon", "kl_to_ref_coeff"})
+    _schedulable_buffers = frozenset({"clip_epsilon", "kl_to_ref_coeff", "kl_in_reward_coeff"})
 
     def __init__(
         self,
@@ -92,8 +105,18 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
         kl_to_ref_coeff: float | None = None,
+        kl_in_reward_coeff: float | None = None,
         micro_batch: int | None = None,
     ) -> None:
+        if kl_in_reward_coeff is not None:
+            if reference_actor is None:
+                raise ValueError("kl_in_reward_coeff was given but reference_actor is None.")
+            if isinstance(kl_in_reward_coeff, bool) or not (
+                isinstance(kl_in_reward_coeff, (int, float)) and 0 <= kl_in_reward_coeff < float("inf")
+            ):
+                raise ValueError(f"kl_in_reward_coeff must be a finite number >= 0, got {kl_in_reward_coeff!r}.")
+        elif reference_actor is not None and kl_to_ref_coeff is None:
+            raise ValueError("reference_actor is unused: give kl_to_ref_coeff or kl_in_reward_coeff.")
         super().__init__(
             actor,
             score_reduction=score_reduction,
@@ -107,6 +130,14 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         _check_eps(advantage_eps, "advantage_eps")
         self.register_coeff_buffer("clip_epsilon", clip_epsilon)
         self.advantage_eps = advantage_eps
+        if kl_in_reward_coeff is None:
+            self.kl_in_reward_coeff = None
+        else:
+            self.register_coeff_buffer("kl_in_reward_coeff", kl_in_reward_coeff)
+
+    @property
+    def _reads_reference_log_prob(self) -> bool:
+        return self.kl_in_reward_coeff is not None
 
     @property
     def in_keys(self) -> list:
@@ -116,20 +147,26 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
     def out_keys(self) -> list[str]:
         keys = ["loss_objective", "ratio_mean", "clip_fraction", "kl_approx",
                 "advantage_abs_mean", "frac_informative"]
-        return keys + (["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else [])
+        keys += ["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else []
+        return keys + (["kl_in_reward"] if self.kl_in_reward_coeff is not None else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         batch = self._read_groups(tensordict, read_sample_log_prob=True)
+        kl_in_reward = reference_scores = None
+        if self.kl_in_reward_coeff is not None:
+            batch, reference_scores, kl_in_reward = self._penalize_rewards(batch)
         advantage = _advantage(batch.reward, self.advantage_eps, batch.informative)
         if self.micro_batch is None:
             log_prob = self._log_prob(batch)
-            self._check_scores(path_scores(log_prob.detach(), batch.path_index, batch.path_weight), batch.informative)
+            self._check_scores(path_scores(log_prob.detach(), batch.path_index, batch.path_weight), batch.informative,
+                              reference_scores)
             out = {"loss_objective": self._objective(log_prob, advantage, batch)}
             out.update(self._reference_kl_terms(batch))
         else:
             with torch.no_grad():
                 log_prob = self._log_prob(batch)
-                self._check_scores(path_scores(log_prob, batch.path_index, batch.path_weight), batch.informative)
+                self._check_scores(path_scores(log_prob, batch.path_index, batch.path_weight), batch.informative,
+                                  reference_scores)
                 value = self._objective(log_prob, advantage, batch)
                 credit = group_relative_policy_credit(
                     log_prob, batch.sample_log_prob, advantage, batch.path_index, batch.path_weight,
@@ -148,7 +185,19 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             out["kl_approx"] = masked_mean((ratio - 1) - log_ratio, used)
             out["advantage_abs_mean"] = advantage.abs().mean()
             out["frac_informative"] = batch.informative.to(dtype).mean()
+            if kl_in_reward is not None:
+                out["kl_in_reward"] = kl_in_reward
         return TensorDict(out, batch_size=[])
+
+    def _penalize_rewards(self, batch: GroupBatch) -> tuple[GroupBatch, torch.Tensor, torch.Tensor]:
+        """The batch with KL-penalized rewards (and their informative mask), the reference
+        scores (checked with the policy's) and the mean path KL."""
+        sample_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
+        reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
+        reward = kl_penalized_rewards(batch.reward, sample_scores, reference_scores, self.kl_in_reward_coeff.detach())
+        kl_in_reward = (sample_scores.to(reward.dtype) - reference_scores.to(reward.dtype)).mean()
+        batch = batch._replace(reward=reward, informative=informative_groups(reward, self.reward_eps))
+        return batch, reference_scores, kl_in_reward
 
     def _log_prob(self, batch: GroupBatch) -> torch.Tensor:
         """``log_prob`` on the used transitions; unused ones hold the recorded value (ratio 1,

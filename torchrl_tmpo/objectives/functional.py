@@ -35,6 +35,7 @@ __all__ = [
     "group_standardize",
     "group_advantage",
     "informative_groups",
+    "kl_penalized_rewards",
     "indistinguishable_groups",
     "boltzmann_log_target",
     "boltzmann_target",
@@ -219,6 +220,37 @@ def _advantage(rewards: Tensor, eps: float, informative: Tensor) -> Tensor:
     """:func:`group_advantage` given the ``[*groups]`` informative mask (computed once by the caller)."""
     standardized = _standardize(rewards, eps)
     return torch.where(informative.unsqueeze(-1), standardized, torch.zeros_like(standardized))
+
+
+def kl_penalized_rewards(
+    rewards: Tensor, sample_scores: Tensor, reference_scores: Tensor, coeff: float | Tensor
+) -> Tensor:
+    """Rewards with the path KL to a reference folded in: ``R - coeff * (s_old - s_ref)``.
+
+    The KL-in-reward form of KL-regularized reward maximization (as in RLHF's PPO):
+    ``s_old - s_ref`` is a one-sample estimate of ``KL(pi_old || pi_ref)`` over the
+    trajectory's stochastic transitions, so maximizing the penalized reward maximizes
+    ``E[R] - coeff * KL(pi || pi_ref)``, whose optimum is ``pi ∝ pi_ref exp(R / coeff)``:
+    the fixed point of the anchored matching target with ``beta = 1 / coeff`` on raw
+    rewards. Computed in :func:`statistics_dtype`; the result is detached (a reward).
+
+    Args:
+        rewards: ``[*groups, K]``.
+        sample_scores: ``[*groups, K]`` path scores under the sampling policy (recorded).
+        reference_scores: ``[*groups, K]`` path scores under the reference policy.
+        coeff: the KL coefficient (>= 0).
+
+    Returns:
+        Tensor of shape ``[*groups, K]``.
+
+    Examples:
+        >>> kl_penalized_rewards(torch.tensor([[1.0, 0.5]]), torch.tensor([[-2.0, -1.0]]),
+        ...                      torch.tensor([[-3.0, -1.0]]), 0.1)
+        tensor([[0.9000, 0.5000]])
+    """
+    dtype = statistics_dtype(rewards, sample_scores, reference_scores)
+    log_ratio = sample_scores.detach().to(dtype) - reference_scores.detach().to(dtype)
+    return rewards.detach().to(dtype) - coeff * log_ratio
 
 
 def informative_groups(rewards: Tensor, reward_eps: float = 1e-6) -> Tensor:

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
-from tensordict import NestedKey, TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
@@ -24,9 +22,13 @@ from torchrl_tmpo.objectives.functional import (
 )
 from torchrl_tmpo.objectives.two_pass import LinearTerm
 
-__all__ = ["TrajectoryMatchingLoss"]
+__all__ = ["RECOMMENDED_BETA", "TrajectoryMatchingLoss"]
 
 _TARGETS = ("paper", "anchored")
+
+#: Inverse temperature of :meth:`TrajectoryMatchingLoss.recommended` (raw rewards), chosen by
+#: ``examples/frontier.py`` on the tuning seeds (100-102) of WallDetour.
+RECOMMENDED_BETA = 3.0
 
 
 class TrajectoryMatchingLoss(TrajectoryGroupLoss):
@@ -98,23 +100,6 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         ('trajectories', 'reward')
     """
 
-    @dataclass
-    class _AcceptedKeys(TrajectoryGroupLoss._AcceptedKeys):
-        """Configurable keys: those of :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`, and
-
-        Attributes:
-            reference_log_prob: key *inside* ``transitions`` of the reference actor's
-                log-densities ``[G, U]`` (``target="anchored"``): read when present, written
-                by the first forward on a batch without it (and by
-                :meth:`~TrajectoryMatchingLoss.cache_reference_log_prob`), so further epochs
-                over the batch do not rescore the reference. 0 at transitions that no path
-                reads with a non-zero weight.
-        """
-
-        reference_log_prob: NestedKey = "reference_log_prob"
-
-    default_keys = _AcceptedKeys
-
     _schedulable_buffers = frozenset({"beta", "kl_to_ref_coeff"})
 
     def __init__(
@@ -152,6 +137,52 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         self.standardize_rewards = standardize_rewards
         self.standardize_eps = standardize_eps
 
+    @classmethod
+    def recommended(
+        cls, actor: nn.Module, reference_actor: nn.Module, *, beta: float = RECOMMENDED_BETA, **kwargs
+    ) -> TrajectoryMatchingLoss:
+        """The configuration we recommend for flow and diffusion policies with Gaussian path scores.
+
+        The target anchored at a frozen reference (the SFT policy) on raw rewards,
+        ``q ∝ pi_ref(tau) exp(beta R)`` within each group, whose population fixed point is
+        the KL-regularized optimum ``pi ∝ pi_ref exp(beta R)``. The paper-faithful settings
+        (the default constructor: ``target="paper"``, standardized rewards) collapse onto
+        the best mode with Gaussian path scores, like reward maximization; see
+        ``docs/findings.md``. ``beta`` (:data:`RECOMMENDED_BETA`) is the setting
+        ``examples/frontier.py`` chose on its tuning seeds for WallDetour; it is an inverse
+        temperature on the reward's own scale, so rescale it with your reward (a success
+        bonus of 1 against efficiency differences of ~0.02 here). Train with one optimizer
+        step per collected batch (``num_epochs=1``), the setting the frontier chose.
+
+        Args:
+            actor: the policy being trained.
+            reference_actor: a frozen copy of the starting policy (``copy.deepcopy(actor)``).
+            beta: inverse temperature on raw rewards.
+            **kwargs: any other :class:`TrajectoryMatchingLoss` argument (``micro_batch``,
+                ``score_reduction``, ...).
+
+        Returns:
+            A ``TrajectoryMatchingLoss`` with ``target="anchored"`` and
+            ``standardize_rewards=False``.
+
+        Examples:
+            >>> import copy
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> actor = GaussianStepActor(event_dim=2)
+            >>> loss = TrajectoryMatchingLoss.recommended(actor, copy.deepcopy(actor))
+            >>> loss.target, loss.standardize_rewards, loss.beta.item() == RECOMMENDED_BETA
+            ('anchored', False, True)
+        """
+        for name in ("target", "standardize_rewards", "reference_actor"):
+            if name in kwargs:
+                raise TypeError(f"TrajectoryMatchingLoss.recommended fixes {name}; use the constructor to change it.")
+        return cls(actor, beta=beta, target="anchored", standardize_rewards=False, reference_actor=reference_actor,
+                   **kwargs)
+
+    @property
+    def _reads_reference_log_prob(self) -> bool:
+        return self.target == "anchored"
+
     @property
     def in_keys(self) -> list:
         keys = super().in_keys
@@ -175,50 +206,6 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             out, terms, scores = self._two_pass_forward(batch)
         out.update(diagnostics_from_terms(terms, scores))
         return TensorDict(out, batch_size=[])
-
-    def cache_reference_log_prob(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Scores the reference actor on a batch once and stores it there (``target="anchored"``).
-
-        Writes ``tensor_keys.reference_log_prob`` inside ``tensor_keys.transitions``
-        (``[G, U]``; 0 at transitions no path reads with a non-zero weight), which every
-        forward reads instead of calling the reference actor. ``forward`` does this by
-        itself on a batch it sees twice; call this method before splitting a batch into
-        minibatches (or extending a replay buffer with it), whose copies would otherwise be
-        scored one by one. The cache does not follow the reference actor: if it changes,
-        call this method again (it always rescores) or delete the entry.
-        Only the grouped layout holds the cache (a flat layout is regrouped into a new
-        TensorDict on every call: regroup it once with ``group_by_id``).
-
-        Args:
-            tensordict: a grouped trajectory-group batch.
-
-        Returns:
-            ``tensordict``, with the entry written in place.
-
-        Examples:
-            >>> import copy
-            >>> from torchrl_tmpo.collectors import IndependentGroupCollector
-            >>> from torchrl_tmpo.toys import GaussianStepActor
-            >>> actor = GaussianStepActor(event_dim=2)
-            >>> loss = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=copy.deepcopy(actor))
-            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=2, group_size=4,
-            ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
-            >>> batch = next(iter(collector))
-            >>> td = loss.cache_reference_log_prob(batch)
-            >>> td["transitions", "reference_log_prob"].shape
-            torch.Size([2, 12])
-        """
-        if self.target != "anchored":
-            raise ValueError("cache_reference_log_prob is for target='anchored' (the only target that reads it).")
-        if self._is_flat_layout(tensordict):
-            raise ValueError(
-                "cache_reference_log_prob needs the grouped layout; a flat layout (with "
-                f"{self.tensor_keys.group_id!r}) is regrouped into a new TensorDict on every call, which "
-                "would not keep the cache. Regroup it once with torchrl_tmpo.data.group_by_id."
-            )
-        batch = self._read_groups(tensordict, read_sample_log_prob=True)
-        batch.transitions.set(self.tensor_keys.reference_log_prob, self._compute_reference_log_prob(batch))
-        return tensordict
 
     def _coefficient_checks(self):
         # beta is schedulable (loss.beta = ...): checked with the batch, in the same host sync.
@@ -248,33 +235,6 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             batch.informative, statistics_dtype(scores, batch.reward, prior),
         )
         return terms_from_log_target(scores, log_target, batch.informative), scores
-
-    def _reference_log_prob(self, batch: GroupBatch) -> torch.Tensor:
-        """The reference log-densities ``[*groups, U]``: cached in the batch, or computed and cached."""
-        key, transitions = self.tensor_keys.reference_log_prob, batch.transitions
-        cached = transitions.get(key, None)
-        if cached is not None:
-            # Like the recorded log-density, a trailing singleton ([*groups, U, 1]) is accepted.
-            if cached.ndim == transitions.batch_dims + 1 and cached.shape[-1] == 1:
-                cached = cached.squeeze(-1)
-            if cached.shape != transitions.batch_size:
-                raise ValueError(
-                    f"{key!r} inside {self.tensor_keys.transitions!r} (the cached reference log-density) has shape "
-                    f"{tuple(cached.shape)}, expected one per transition, {tuple(transitions.batch_size)}. "
-                    "Delete it to have it recomputed."
-                )
-            return cached.detach()
-        reference_log_prob = self._compute_reference_log_prob(batch)
-        if not transitions.is_locked:  # a locked batch is scored on every call
-            transitions.set(key, reference_log_prob)
-        return reference_log_prob
-
-    def _compute_reference_log_prob(self, batch: GroupBatch) -> torch.Tensor:
-        with torch.no_grad():
-            return self._per_transition(self._reference_transition_log_prob, batch)
-
-    def _reference_transition_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
-        return self.reference_actor.log_prob(transitions, **self._log_prob_kwargs)
 
     def _two_pass_forward(self, batch: GroupBatch):
         with torch.no_grad():
