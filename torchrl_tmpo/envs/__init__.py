@@ -1,5 +1,13 @@
 """Environments and reward landscapes."""
 
+from torchrl_tmpo.envs.digit_classifier import (
+    DigitClassifier,
+    DigitClassifierTraining,
+    load_or_train_digit_classifier,
+    train_digit_classifier,
+)
+from torchrl_tmpo.envs.digit_rewards import DigitCorrectnessReward, StrokeReward
+from torchrl_tmpo.envs.digits import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitsData, load_digits_images
 from torchrl_tmpo.envs.five_peaks import FivePeakReward
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
 from torchrl_tmpo.envs.metaworld_env import (
@@ -14,6 +22,7 @@ from torchrl_tmpo.envs.metaworld_env import (
     metaworld_observation,
     set_metaworld_state,
 )
+from torchrl_tmpo.envs.reward_mix import ScheduledRewardMix
 from torchrl_tmpo.envs.robosuite_env import HAS_ROBOSUITE, SUCCESS_KEY, robosuite_env, robosuite_group_env
 from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS, grouped_env, pointmaze_env
 from torchrl_tmpo.envs.wall_detour import ROUTE_LEFT, ROUTE_NONE, ROUTE_RIGHT, WallDetourEnv
@@ -21,6 +30,12 @@ from torchrl_tmpo.envs.wall_detour_demos import scripted_rollout, wall_detour_de
 from torchrl_tmpo.envs.wall_detour_task import WALL_DETOUR_TASKS, WallDetourTask, wall_detour_task
 
 __all__ = [
+    "DIGIT_IMAGE_SHAPE",
+    "DIGIT_NUM_CLASSES",
+    "DigitClassifier",
+    "DigitClassifierTraining",
+    "DigitCorrectnessReward",
+    "DigitsData",
     "FivePeakReward",
     "GymnasiumGroupEnv",
     "HAS_GYMNASIUM_ROBOTICS",
@@ -34,11 +49,15 @@ __all__ = [
     "ROUTE_NONE",
     "ROUTE_RIGHT",
     "SUCCESS_KEY",
+    "ScheduledRewardMix",
+    "StrokeReward",
     "WALL_DETOUR_TASKS",
     "WallDetourEnv",
     "WallDetourTask",
     "get_metaworld_state",
     "grouped_env",
+    "load_digits_images",
+    "load_or_train_digit_classifier",
     "metaworld_expert_policy",
     "metaworld_group_env",
     "metaworld_observation",
@@ -47,6 +66,7 @@ __all__ = [
     "robosuite_group_env",
     "scripted_rollout",
     "set_metaworld_state",
+    "train_digit_classifier",
     "wall_detour_demonstrations",
     "wall_detour_task",
 ]
