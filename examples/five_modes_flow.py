@@ -6,9 +6,13 @@ Gaussian, then post-trained on a five-peak reward (peaks on a circle, heights
 
 * ``tmpo``: ``TrajectoryMatchingLoss``, paper-faithful (Flow-SDE, beta=1, exact sum scores);
 * ``tmpo_anchored``: the same loss with ``target="anchored"`` (q ∝ pi_ref exp(beta R~) / pi_old);
-* ``reward_max``: ``FlowGRPOLoss`` (group-standardized advantage, clipped ratio).
+* ``tmpo_recommended``: ``TrajectoryMatchingLoss.recommended`` (anchored, raw rewards) at the beta
+  ``examples/frontier.py`` chose for this toy on its tuning seeds;
+* ``reward_max``: ``FlowGRPOLoss`` (group-standardized advantage, clipped ratio);
+* ``reward_max_kl``: ``FlowGRPOLoss`` with its KL term to the starting policy, at the coefficient
+  the frontier chose.
 
-    python examples/five_modes_flow.py --out runs/five_modes            # the comparison (make demo)
+    python examples/five_modes_flow.py --out runs/five_modes            # the comparison
     python examples/five_modes_flow.py --sweep --out runs/five_modes_sweep
     python examples/five_modes_flow.py --settings '[{"loss": "reward_max", "kernel": "outcome_density"}]'
 
@@ -46,6 +50,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     OutcomeDensityFlow,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
+from torchrl_tmpo.objectives.functional import boltzmann_log_target  # noqa: E402
 from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
 MODE_RADIUS = 0.35
@@ -70,7 +75,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=10, help="denoising steps (all stochastic)")
     parser.add_argument("--beta", type=float, default=1.0)
     parser.add_argument("--noise-level", type=float, default=0.7, help="Flow-SDE a")
-    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (the frontier's; 1e-3 before 0.6)")
     parser.add_argument("--pretrain-updates", type=int, default=1500)
     parser.add_argument("--broad-std", type=float, default=0.8, help="std of the pre-training Gaussian")
     parser.add_argument("--eval-samples", type=int, default=4000)
@@ -242,6 +247,32 @@ def sweep_settings() -> list[dict]:
     return settings
 
 
+@torch.no_grad()
+def predicted_fixed_point(setting: dict, net: MLPVelocity, reward: FivePeakReward, args) -> dict | None:
+    """The population fixed point ``pi_ref exp(beta R)`` of an anchored raw-reward setting.
+
+    Estimated by self-normalized importance weights ``softmax(beta R)`` over 20000 samples of the
+    starting (reference) policy: the K -> infinity limit of the group-normalized target. For the
+    KL-in-reward form the optimum is the same with ``beta = 1 / coefficient``. None for other settings.
+    """
+    if setting.get("kl_in_reward_coeff"):
+        beta = 1.0 / setting["kl_in_reward_coeff"]
+    elif setting.get("target") == "anchored" and not setting.get("standardize", True):
+        beta = setting["beta"]
+    elif setting["loss"] == "tmpo_recommended":
+        beta = setting.get("loss_kwargs", {}).get("beta", TrajectoryMatchingLoss.recommended.__kwdefaults__["beta"])
+    else:
+        return None
+    sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, "sum")
+    samples, _ = sampler.sample(batch_size=20_000, generator=torch.Generator().manual_seed(args.seed + 4))
+    rewards = reward(samples)
+    weights = boltzmann_log_target(rewards, beta, standardize=False).exp()
+    modes = reward.mode_of(samples, MODE_RADIUS)
+    mass = torch.stack([weights[modes == m].sum() for m in range(reward.num_modes)])
+    return {"beta": beta, "mode_mass": mass.tolist(), "reward": (weights * rewards).sum().item(),
+            "modes_kept": modes_kept(mass), "mode_entropy": normalized_entropy(mass).item()}
+
+
 def describe(setting: dict) -> str:
     """A compact label of a setting."""
     return ",".join(f"{k}={v}" for k, v in setting.items() if k != "loss") or setting["loss"]
@@ -261,6 +292,7 @@ def main() -> None:
         for index, setting in enumerate(settings):
             result = run_once(checkpoint, f"sweep {index}", setting, net, reward, args)
             result.pop("snapshots")
+            result["predicted_fixed_point"] = predicted_fixed_point(setting, net, reward, args)
             rows.append(result)
             print(f"{setting['loss']:<10} {describe(setting):<90} kept {result['modes_kept']}  "
                   f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}", flush=True)

@@ -33,7 +33,7 @@ def _without_run_specifics(value, key=None):
     """Drops wall-clock times and the output folder: they differ between any two runs."""
     if isinstance(value, dict):
         return {k: _without_run_specifics(v, k) for k, v in value.items()
-                if k not in ("seconds", "out") and not k.endswith("_seconds")}
+                if k != "out" and "seconds" not in k}
     if isinstance(value, list):
         return [_without_run_specifics(v) for v in value]
     return value

@@ -108,3 +108,44 @@ def test_wall_detour_reward_max_collapses_and_anchored_raw_keeps_both_routes(tmp
     assert reward_max["left_mass"]["mean"] >= 0.9 and reward_max["block_left_success"]["mean"] <= 0.1
     assert anchored["route_entropy"]["mean"] >= 0.7 and anchored["block_left_success"]["mean"] >= 0.2
     assert anchored["id_success"]["mean"] >= 0.8
+
+
+def test_frontier_quick_run_writes_one_record_per_setting_and_seed(tmp_path):
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import frontier
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    command = [sys.executable, str(ROOT / "examples" / "frontier.py"), "--quick", "--out", str(tmp_path)]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "chosen on seeds [100], reported on seeds [0]" in result.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["tuning_seeds"] == [100] and metrics["report_seeds"] == [0]
+    for task, spec in frontier.TASKS.items():
+        result = metrics["tasks"][task]
+        # --quick: the two reference points and two values of each swept family, each with 1 and 4 epochs.
+        swept = sum(1 for parameter, _, _ in spec["families"].values() if parameter)
+        expected_settings = 2 * (len(spec["families"]) - swept) + 2 * 2 * swept
+        assert len(result["settings"]) == expected_settings
+        assert len(result["records"]) == 2 * expected_settings  # one per setting and seed (a tuning, a reported)
+        assert {r["split"] for r in result["records"]} == {"tuning", "report"}
+        assert set(result["chosen"]) == set(spec["families"])
+        for family, name in result["chosen"].items():
+            assert result["settings"][name]["family"] == family
+        for entry in result["report"].values():
+            assert entry["reward"]["std"] >= 0.0 and 0.0 <= entry["diversity"]["mean"] <= 1.0
+        assert len(result["group_size"]) == 1 + len(spec["other_group_sizes"])
+        assert (tmp_path / f"frontier_{task}.png").stat().st_size > 1000
+        assert (tmp_path / f"group_size_{task}.png").stat().st_size > 1000
+    convergence = metrics["tasks"]["five_modes"]["fixed_point_convergence"]
+    assert len(convergence) == 2 * 2 * 2  # the anchored settings of the reported seed
+    assert (tmp_path / "fixed_point_five_modes.png").stat().st_size > 1000
+    # The toy's anchored settings carry their predicted fixed point pi_ref exp(beta R) (beta = 1 / c in reward).
+    anchored = [r for r in metrics["tasks"]["five_modes"]["records"]
+                if r["family"] in ("matching_anchored", "reward_max_kl_reward")]
+    assert len(anchored) == 2 * 2 * 2 * 2  # two families x two values x two epochs x two seeds
+    for record in anchored:
+        predicted = record["predicted_fixed_point"]
+        beta = record["value"] if record["family"] == "matching_anchored" else 1.0 / record["value"]
+        assert predicted["beta"] == pytest.approx(beta)
+        assert all(m >= 0.0 for m in predicted["mode_mass"]) and sum(predicted["mode_mass"]) <= 1.0 + 1e-5

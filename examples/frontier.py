@@ -1,0 +1,381 @@
+"""Reward-vs-diversity frontiers: anchored trajectory matching against reward-max with a KL anchor.
+
+The fair test of mode keeping. On each task every method family sweeps the one parameter
+that trades reward for diversity, with ``num_epochs`` in {1, 4} (PPO-style reuse of each
+collected batch), from the same start, with the same number of collected groups per run:
+
+* ``matching_anchored``: ``TrajectoryMatchingLoss(target="anchored")`` on raw rewards, beta swept
+  (fixed point ``pi_ref exp(beta R)``);
+* ``reward_max_kl``: ``FlowGRPOLoss`` with Flow-GRPO's reference KL term, its coefficient swept;
+* ``reward_max_kl_reward``: ``FlowGRPOLoss`` with the KL folded into the reward,
+  ``R - c (s_old - s_ref)``, c swept over 1 / (the matching betas): the same fixed points;
+* reference points, not swept: ``reward_max`` (plain ``FlowGRPOLoss``) and ``tmpo`` (the paper's
+  settings: paper target, standardized rewards, beta 1).
+
+Hyperparameters are chosen on the tuning seeds (100-102) by a rule fixed before any reported
+seed was run (``SELECTION_RULE``): per family, the most diverse setting whose reward is within the
+task's tolerance of the best ``reward_max`` setting; the frontier and the chosen settings are
+reported on seeds 0-2. Each task runs its example script (``examples/wall_detour.py``,
+``examples/five_modes_flow.py``) once per seed with the whole grid, ``--workers`` at a time.
+
+    python examples/frontier.py --out runs/frontier                  # both tasks, ~60 min on 2 cores
+    python examples/frontier.py --task five_modes --out runs/frontier
+    python examples/frontier.py --quick --out runs/frontier_quick    # a smoke run
+
+Writes ``metrics.json`` (one record per run: task, family, setting, seed, split, reward, diversity,
+Block-Left success, wall time; per-setting mean and spread over the reported seeds; the chosen
+settings), ``frontier_<task>.png`` (reward on x, diversity on y, one curve per family and
+``num_epochs``, the start marked, chosen settings circled), ``group_size_<task>.png`` (the
+finite-K check: the chosen matching setting with larger groups) and, for the toy,
+``fixed_point_five_modes.png`` (distance of each anchored run to its predicted fixed point). ``--resume`` continues: every child run checkpoints into ``<out>/<task>/seed<S>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from torchrl_tmpo.trainers import script_config, write_json  # noqa: E402
+
+EXAMPLES = Path(__file__).resolve().parent
+TUNING_SEEDS, REPORT_SEEDS = (100, 101, 102), (0, 1, 2)
+EPOCHS = (1, 4)
+SELECTION_RULE = (
+    "per family, on the tuning seeds: the setting with the highest mean diversity among those whose mean "
+    "reward is at least the best reward_max setting's minus the task's tolerance (WallDetour: ID success "
+    "- 0.01; five modes: 0.9 x reward); if none qualifies, the family's highest-reward setting. Ties: higher reward."
+)
+
+# family -> (swept parameter, values, base setting). Settings are the example scripts' JSON settings.
+TASKS = {
+    "wall_detour": {
+        "script": "wall_detour.py",
+        "reward": "ID success", "diversity": "route entropy",
+        "tolerance": ("minus", 0.01),
+        "families": {
+            "reward_max": (None, [None], {"loss": "reward_max", "kernel": "flow_sde"}),
+            "tmpo": (None, [None], {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True}),
+            "matching_anchored": ("beta", [1.0, 3.0, 10.0, 30.0],
+                                  {"loss": "tmpo", "kernel": "flow_sde", "standardize": False, "target": "anchored"}),
+            "reward_max_kl": ("kl_to_ref_coeff", [0.3, 1.0, 3.0, 10.0], {"loss": "reward_max", "kernel": "flow_sde"}),
+            "reward_max_kl_reward": ("kl_in_reward_coeff", [1.0, 0.3, 0.1, 0.03],
+                                     {"loss": "reward_max", "kernel": "flow_sde"}),
+        },
+        "group_size": 8, "other_group_sizes": (32, 64),
+    },
+    "five_modes": {
+        "script": "five_modes_flow.py",
+        "reward": "mean reward", "diversity": "mode entropy",
+        "tolerance": ("times", 0.9),
+        "families": {
+            "reward_max": (None, [None], {"loss": "reward_max"}),
+            "tmpo": (None, [None], {"loss": "tmpo"}),
+            # Grids placed on tuning seed 100 (beta 10 does not move in 300 updates, beta 30 collapses).
+            "matching_anchored": ("beta", [10.0, 15.0, 20.0, 30.0],
+                                  {"loss": "tmpo", "standardize": False, "target": "anchored"}),
+            "reward_max_kl": ("kl_to_ref_coeff", [0.1, 0.3, 1.0, 3.0], {"loss": "reward_max"}),
+            "reward_max_kl_reward": ("kl_in_reward_coeff", [0.1, 0.067, 0.05, 0.033], {"loss": "reward_max"}),
+        },
+        "group_size": 16, "other_group_sizes": (64, 128),
+    },
+}
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/frontier"))
+    parser.add_argument("--task", choices=[*TASKS, "all"], default="all")
+    parser.add_argument("--workers", type=int, default=2, help="child runs at a time (one thread each)")
+    parser.add_argument("--resume", action="store_true", help="continue from the children's checkpoints")
+    parser.add_argument("--quick", action="store_true", help="smoke run: one seed per split, two values per family")
+    parser.add_argument("--lr-five-modes", type=float, default=3e-3,
+                        help="learning rate of every five-mode run (chosen on the tuning seeds)")
+    args = parser.parse_args()
+    args.tasks = list(TASKS) if args.task == "all" else [args.task]
+    args.tuning_seeds, args.report_seeds = (TUNING_SEEDS[:1], REPORT_SEEDS[:1]) if args.quick else \
+        (TUNING_SEEDS, REPORT_SEEDS)
+    return args
+
+
+def grid(task: str, quick: bool) -> dict[str, dict]:
+    """Setting name -> {family, parameter, value, num_epochs, setting} for one task."""
+    settings = {}
+    for family, (parameter, values, base) in TASKS[task]["families"].items():
+        for value in values[:2] if quick else values:
+            for epochs in EPOCHS:
+                setting = {**base, "num_epochs": epochs, **({parameter: value} if parameter else {})}
+                label = "beta" if parameter == "beta" else "coef"
+                name = family + (f"_{label}{value:g}" if parameter else "") + f"_e{epochs}"
+                settings[name] = {"family": family, "parameter": parameter, "value": value,
+                                  "num_epochs": epochs, "setting": setting}
+    return settings
+
+
+def child_command(args, task: str, seed: int, settings: dict[str, dict], out: Path) -> list[str]:
+    command = [sys.executable, str(EXAMPLES / TASKS[task]["script"]), "--out", str(out)]
+    if args.resume:
+        command.append("--resume")
+    if task == "wall_detour":
+        command += ["--seeds", "1", "--first-seed", str(seed), "--methods", *settings,
+                    "--settings", json.dumps({name: entry["setting"] for name, entry in settings.items()})]
+        if args.quick:
+            command.append("--quick")
+    else:
+        command += ["--seed", str(seed), "--lr", str(args.lr_five_modes),
+                    "--settings", json.dumps([entry["setting"] for entry in settings.values()])]
+        if args.quick:
+            command += ["--updates", "3", "--pretrain-updates", "20", "--eval-samples", "200", "--eval-every", "1"]
+    return command
+
+
+def run_child(command: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(log, "w") as handle:
+        result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=environment)
+    if result.returncode != 0:
+        raise RuntimeError(f"{' '.join(command[:3])} ... failed with exit code {result.returncode}; see {log}")
+
+
+def read_child(task: str, out: Path, settings: dict[str, dict]) -> tuple[list[dict], dict]:
+    """One record per setting of a finished child, and the start's (SFT / base) numbers."""
+    if task == "wall_detour":
+        metrics = json.loads((out / "metrics.json").read_text())
+        methods, seconds = metrics["methods"], metrics["seconds_per_run"]
+
+        def numbers(name):
+            summary = methods[name]
+            return {"reward": summary["id_success"]["mean"], "diversity": summary["route_entropy"]["mean"],
+                    "left_mass": summary["left_mass"]["mean"],
+                    "block_left_success": summary["block_left_success"]["mean"]}
+
+        records = [{"setting_name": name, **numbers(name), "seconds": seconds[name][0]} for name in settings]
+        return records, numbers("sft")
+    rows = json.loads((out / "sweep.json").read_text())["rows"]
+    records = [{"setting_name": name, "reward": row["reward"], "diversity": row["mode_entropy"],
+                "modes_kept": row["modes_kept"], "mode_mass": row["mode_mass"], "seconds": row["seconds"],
+                "predicted_fixed_point": row.get("predicted_fixed_point"),
+                "history": {key: row["history"][key] for key in ("update", "mode_mass", "reward")}}
+               for name, row in zip(settings, rows)]
+    history = rows[0]["history"]
+    return records, {"reward": history["reward"][0], "diversity": history["mode_entropy"][0],
+                     "mode_mass": history["mode_mass"][0]}
+
+
+def summarize(records: list[dict]) -> dict:
+    """Mean and spread (population std over seeds) of each numeric field."""
+    out = {}
+    for key in ("reward", "diversity", "block_left_success", "left_mass", "modes_kept", "seconds"):
+        values = [r[key] for r in records if key in r]
+        if values:
+            tensor = torch.tensor(values, dtype=torch.float64)
+            out[key] = {"mean": tensor.mean().item(), "std": tensor.std(unbiased=False).item(), "per_seed": values}
+    if "mode_mass" in records[0]:
+        out["mode_mass"] = torch.tensor([r["mode_mass"] for r in records]).mean(0).tolist()
+    predicted = [r["predicted_fixed_point"] for r in records if r.get("predicted_fixed_point")]
+    if predicted:  # the population fixed point pi_ref exp(beta R), averaged over seeds
+        out["predicted_fixed_point"] = {
+            "beta": predicted[0]["beta"],
+            "mode_mass": torch.tensor([p["mode_mass"] for p in predicted]).mean(0).tolist(),
+            "reward": sum(p["reward"] for p in predicted) / len(predicted),
+            "mode_entropy": sum(p["mode_entropy"] for p in predicted) / len(predicted),
+        }
+    return out
+
+
+def choose(task: str, tuning: dict[str, dict], settings: dict[str, dict]) -> dict[str, str]:
+    """SELECTION_RULE on the tuning seeds' summaries: family -> chosen setting name."""
+    kind, tolerance = TASKS[task]["tolerance"]
+    best = max(tuning[name]["reward"]["mean"] for name, e in settings.items() if e["family"] == "reward_max")
+    floor = best - tolerance if kind == "minus" else best * tolerance
+    chosen = {}
+    for family in TASKS[task]["families"]:
+        names = [name for name, e in settings.items() if e["family"] == family]
+        qualifying = [name for name in names if tuning[name]["reward"]["mean"] >= floor]
+        key = (lambda n: (tuning[n]["diversity"]["mean"], tuning[n]["reward"]["mean"])) if qualifying else \
+            (lambda n: (tuning[n]["reward"]["mean"], tuning[n]["diversity"]["mean"]))
+        chosen[family] = max(qualifying or names, key=key)
+    return chosen
+
+
+def plot_frontier(task: str, report: dict[str, dict], settings: dict[str, dict], start: dict, chosen: dict,
+                  path: Path) -> None:
+    fig, axis = plt.subplots(figsize=(6.4, 4.8))
+    colors = dict(zip(TASKS[task]["families"], ["k", "tab:gray", "tab:blue", "tab:red", "tab:orange"]))
+    for family in TASKS[task]["families"]:
+        for epochs, style in zip(EPOCHS, ("-", "--")):
+            names = [n for n, e in settings.items() if e["family"] == family and e["num_epochs"] == epochs]
+            x = [report[n]["reward"]["mean"] for n in names]
+            y = [report[n]["diversity"]["mean"] for n in names]
+            axis.errorbar(x, y, xerr=[report[n]["reward"]["std"] for n in names],
+                          yerr=[report[n]["diversity"]["std"] for n in names], ls=style, marker="o", ms=4,
+                          color=colors[family], capsize=2, lw=1, label=f"{family}, {epochs} epoch(s)")
+            for name in names:
+                entry = settings[name]
+                if entry["parameter"]:
+                    axis.annotate(f"{entry['value']:g}", (report[name]["reward"]["mean"],
+                                                          report[name]["diversity"]["mean"]), fontsize=6)
+    for name in chosen.values():
+        axis.scatter(report[name]["reward"]["mean"], report[name]["diversity"]["mean"], s=160, facecolors="none",
+                     edgecolors="green", lw=1.5)
+    axis.scatter([start["reward"]], [start["diversity"]], marker="*", s=180, c="green", label="start (SFT / base)")
+    axis.set(xlabel=f"{TASKS[task]['reward']} (seeds {REPORT_SEEDS[0]}-{REPORT_SEEDS[-1]})",
+             ylabel=TASKS[task]["diversity"],
+             title=f"{task}: mean ± std over the reported seeds; circled: chosen on seeds 100-102")
+    axis.title.set_fontsize(8)
+    axis.legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def fixed_point_convergence(records: list[dict]) -> dict[str, dict]:
+    """Per anchored setting (reported seeds): total-variation distance between the measured mode
+    masses and the predicted fixed point's, at every evaluation: does reuse get there faster?"""
+    out = {}
+    for record in records:
+        predicted = record.get("predicted_fixed_point")
+        if record["split"] != "report" or not predicted:
+            continue
+        target = torch.tensor(predicted["mode_mass"])
+        distance = [0.5 * (torch.tensor(mass) - target).abs().sum().item() for mass in record["history"]["mode_mass"]]
+        entry = out.setdefault(record["setting_name"], {"update": record["history"]["update"], "per_seed": []})
+        entry["per_seed"].append(distance)
+    for entry in out.values():
+        entry["mean"] = torch.tensor(entry["per_seed"]).mean(0).tolist()
+    return out
+
+
+def plot_convergence(task: str, convergence: dict, settings: dict, path: Path) -> None:
+    fig, axis = plt.subplots(figsize=(6.4, 4))
+    for name, entry in convergence.items():
+        style = "-" if settings[name]["num_epochs"] == 1 else "--"
+        axis.plot(entry["update"], entry["mean"], style, label=name)
+    axis.set(xlabel="update", ylabel="TV(measured, predicted) over the five modes",
+             title=f"{task}: distance to the predicted fixed point pi_ref exp(beta R) (reported seeds)")
+    axis.title.set_fontsize(8)
+    axis.legend(fontsize=5)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_group_size(task: str, group_size: dict, path: Path) -> None:
+    sizes = [int(name.removeprefix("group_size")) for name in group_size]
+    fig, axes = plt.subplots(1, 2, figsize=(7, 3))
+    for axis, key in zip(axes, ("reward", "diversity")):
+        axis.errorbar(sizes, [e[key]["mean"] for e in group_size.values()],
+                      yerr=[e[key]["std"] for e in group_size.values()], marker="o", capsize=3)
+        axis.set(xscale="log", xlabel="group size K (same trajectories per batch)",
+                 ylabel=TASKS[task][key], title=f"{task}: chosen matching setting")
+        axis.title.set_fontsize(8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def group_size_settings(task: str, chosen_setting: dict) -> dict[str, dict]:
+    """The chosen matching setting at larger group sizes (same trajectories per batch): the finite-K check.
+
+    With one context per batch (the five-mode toy) the largest size normalizes the target over every
+    trajectory that shares the context.
+    """
+    return {f"group_size{size}": {"family": "matching_anchored", "parameter": "group_size", "value": size,
+                                  "num_epochs": chosen_setting["num_epochs"],
+                                  "setting": {**chosen_setting, "group_size": size}}
+            for size in TASKS[task]["other_group_sizes"]}
+
+
+def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
+    task_dir = args.out / task
+    settings = grid(task, args.quick)
+    jobs = {(split, seed): pool.submit(run_child, child_command(args, task, seed, settings, task_dir / f"seed{seed}"),
+                                       task_dir / f"seed{seed}.log")
+            for split, seeds in (("tuning", args.tuning_seeds), ("report", args.report_seeds)) for seed in seeds}
+    for future in tqdm(as_completed(jobs.values()), total=len(jobs), desc=f"{task} seeds", disable=None):
+        future.result()
+    records, starts = [], {}
+    for (split, seed) in jobs:
+        child_records, starts[seed] = read_child(task, task_dir / f"seed{seed}", settings)
+        for record in child_records:
+            entry = settings[record["setting_name"]]
+            records.append({"task": task, "split": split, "seed": seed, "family": entry["family"],
+                            "parameter": entry["parameter"], "value": entry["value"],
+                            "num_epochs": entry["num_epochs"], "setting": entry["setting"], **record})
+
+    def per_setting(split):
+        return {name: summarize([r for r in records if r["split"] == split and r["setting_name"] == name])
+                for name in settings}
+
+    tuning, report = per_setting("tuning"), per_setting("report")
+    chosen = choose(task, tuning, settings)
+    start = {key: torch.tensor([starts[s][key] for s in args.report_seeds]).mean().item()
+             for key in ("reward", "diversity")}
+    plot_frontier(task, report, settings, start, chosen, args.out / f"frontier_{task}.png")
+
+    # The finite-K check, after the choice: the chosen matching setting at larger groups (reported seeds).
+    chosen_matching = chosen["matching_anchored"]
+    sizes = group_size_settings(task, settings[chosen_matching]["setting"])
+    size_jobs = [pool.submit(run_child, child_command(args, task, seed, sizes, task_dir / f"group_size_seed{seed}"),
+                             task_dir / f"group_size_seed{seed}.log") for seed in args.report_seeds]
+    for future in size_jobs:
+        future.result()
+    size_records = [record for seed in args.report_seeds
+                    for record in read_child(task, task_dir / f"group_size_seed{seed}", sizes)[0]]
+    group_size = {f"group_size{TASKS[task]['group_size']}": {"setting": chosen_matching, **report[chosen_matching]}}
+    for name in sizes:
+        group_size[name] = {"setting": chosen_matching, **summarize([r for r in size_records
+                                                                      if r["setting_name"] == name])}
+    plot_group_size(task, group_size, args.out / f"group_size_{task}.png")
+    convergence = fixed_point_convergence(records)
+    if convergence:
+        plot_convergence(task, convergence, settings, args.out / f"fixed_point_{task}.png")
+    for record in records:  # the histories live in the children's files; metrics.json keeps one line per run
+        record.pop("history", None)
+    return {"settings": settings, "records": records, "fixed_point_convergence": convergence,
+            "tuning": tuning, "report": report, "chosen": chosen,
+            "chosen_report": {family: {"setting": name, **report[name]} for family, name in chosen.items()},
+            "start": {"per_seed": {str(s): starts[s] for s in starts}, "report_mean": start},
+            "group_size": group_size}
+
+
+def main() -> None:
+    args = parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    results = {}
+    with ThreadPoolExecutor(max_workers=args.workers) as pool:
+        for task in args.tasks:
+            results[task] = run_task(args, task, pool)
+    metrics = {"config": script_config(args), "tuning_seeds": list(args.tuning_seeds),
+               "report_seeds": list(args.report_seeds), "selection_rule": SELECTION_RULE,
+               "seconds": time.perf_counter() - started, "tasks": results}
+    write_json(args.out / "metrics.json", metrics, indent=1)
+    print(f"frontier: {', '.join(args.tasks)}; hyperparameters chosen on seeds {list(args.tuning_seeds)}, "
+          f"reported on seeds {list(args.report_seeds)}; {metrics['seconds']:.0f} s")
+    for task, result in results.items():
+        print(f"{task} ({TASKS[task]['reward']} / {TASKS[task]['diversity']}), start "
+              f"{result['start']['report_mean']['reward']:.2f} / {result['start']['report_mean']['diversity']:.2f}")
+        for family, entry in result["chosen_report"].items():
+            extra = f"  Block-Left {entry['block_left_success']['mean']:.2f}" if "block_left_success" in entry else \
+                f"  modes kept {entry['modes_kept']['mean']:.1f}"
+            print(f"  {family:22s} {entry['setting']:38s} {entry['reward']['mean']:.3f} ± {entry['reward']['std']:.3f}"
+                  f"  {entry['diversity']['mean']:.2f} ± {entry['diversity']['std']:.2f}{extra}")
+    print(f"wrote {args.out / 'metrics.json'} and frontier_<task>.png")
+
+
+if __name__ == "__main__":
+    main()
