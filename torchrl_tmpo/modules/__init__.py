@@ -1,8 +1,16 @@
 """Stochastic flow/diffusion policies: transition kernels, sampler, velocity networks."""
 
 from torchrl_tmpo.modules.action_chunk_policy import ActionChunkPolicy
+from torchrl_tmpo.modules.class_conditioning import ClassPromptEmbedding
 from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity, latent_image_ids, pack_latents, unpack_latents
 from torchrl_tmpo.modules.flow_sampler import FlowSampler, MomentGuard, time_grid
+from torchrl_tmpo.modules.lora import (
+    DEFAULT_LORA_TARGET_MODULES,
+    AdapterDisabledReference,
+    adapters_disabled,
+    add_lora_adapters,
+    lora_parameters,
+)
 from torchrl_tmpo.modules.outcome_density_flow import OutcomeDensityFlow
 from torchrl_tmpo.modules.transition_kernels import (
     DDIM,
@@ -18,7 +26,10 @@ from torchrl_tmpo.modules.velocity_nets import ChunkVelocity, MLPVelocity, sinus
 
 __all__ = [
     "ActionChunkPolicy",
+    "AdapterDisabledReference",
     "ChunkVelocity",
+    "ClassPromptEmbedding",
+    "DEFAULT_LORA_TARGET_MODULES",
     "DiffusersVelocity",
     "DDIM",
     "EulerODE",
@@ -30,8 +41,11 @@ __all__ = [
     "NoiseHead",
     "OutcomeDensityFlow",
     "TransitionKernel",
+    "adapters_disabled",
+    "add_lora_adapters",
     "gaussian_log_prob",
     "latent_image_ids",
+    "lora_parameters",
     "pack_latents",
     "sinusoidal_time_embedding",
     "time_grid",

@@ -179,6 +179,10 @@ class DiffusersVelocity(nn.Module):
             ``[B, S, joint_attention_dim]``.
         pooled_prompt_embeds_key: key in ``cond`` of the pooled text embedding,
             ``[B, pooled_projection_dim]``.
+        cond_encoder: optional module applied to ``cond`` first, returning the TensorDict of
+            both embeddings (e.g. :class:`~torchrl_tmpo.modules.ClassPromptEmbedding`, which
+            maps class labels ``[B]`` to learned embeddings: a class-conditional model whose
+            "prompt" is the class). It becomes a submodule, trained with the transformer.
 
     Raises:
         ImportError: if diffusers is not installed.
@@ -219,6 +223,7 @@ class DiffusersVelocity(nn.Module):
         guidance: float | None = None,
         prompt_embeds_key: NestedKey = "prompt_embeds",
         pooled_prompt_embeds_key: NestedKey = "pooled_prompt_embeds",
+        cond_encoder: nn.Module | None = None,
     ) -> None:
         super().__init__()
         try:
@@ -266,19 +271,21 @@ class DiffusersVelocity(nn.Module):
         self.guidance = guidance
         self.prompt_embeds_key = prompt_embeds_key
         self.pooled_prompt_embeds_key = pooled_prompt_embeds_key
+        self.cond_encoder = cond_encoder
         # Unpacked latent channels: Flux packs C channels into C * 4 before the transformer.
         self.latent_channels = config.in_channels
         if self.is_flux:
             self.latent_channels //= _FLUX_PACK**2
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: TensorDictBase) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: TensorDictBase | torch.Tensor) -> torch.Tensor:
         """Predicts the velocity ``noise - x_data`` at ``(x, t)``.
 
         Args:
             x: latents ``[B, C, H, W]``.
             t: flow time / sigma in ``[0, 1]``, shape ``[B]`` (a scalar is broadcast).
             cond: TensorDict with batch ``[B]`` holding the prompt embeddings
-                under ``prompt_embeds_key`` and ``pooled_prompt_embeds_key``.
+                under ``prompt_embeds_key`` and ``pooled_prompt_embeds_key``; with a
+                ``cond_encoder``, whatever it reads (e.g. class labels ``[B]``).
 
         Returns:
             The velocity, shaped like ``x``.
@@ -296,6 +303,8 @@ class DiffusersVelocity(nn.Module):
                 f"Expected t of shape [{batch}] for latents of shape {tuple(x.shape)}; "
                 f"got shape {tuple(t.shape)}."
             )
+        if self.cond_encoder is not None:
+            cond = self.cond_encoder(cond)
         prompt_embeds, pooled_prompt_embeds = self._read_cond(cond, batch)
 
         if self.is_flux:
@@ -355,6 +364,12 @@ class DiffusersVelocity(nn.Module):
                 )
 
     def _read_cond(self, cond: TensorDictBase, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if not isinstance(cond, TensorDictBase):
+            raise TypeError(
+                f"cond must be a TensorDict holding {self.prompt_embeds_key!r} and "
+                f"{self.pooled_prompt_embeds_key!r}; got {type(cond).__name__}. To condition on class "
+                "labels, pass DiffusersVelocity(..., cond_encoder=ClassPromptEmbedding(...))."
+            )
         config = self.transformer.config
         expected = (
             (self.prompt_embeds_key, 3, config.joint_attention_dim, "[B, S, joint_attention_dim]"),

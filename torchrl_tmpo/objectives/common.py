@@ -145,7 +145,10 @@ class TrajectoryGroupLoss(LossModule):
             ``actor.log_prob`` as ``reduction=`` and used for the reference KL.
         reference_actor: a frozen copy of the initial policy (optional). It is
             frozen in place (``requires_grad_(False)``) and not returned by
-            :meth:`parameters`.
+            :meth:`parameters`. A reference sharing parameters with the actor is
+            refused unless it declares ``frozen_view_of = actor`` and every shared
+            parameter is already frozen (a LoRA actor's adapter-disabled view,
+            :class:`~torchrl_tmpo.modules.AdapterDisabledReference`).
         kl_to_ref_coeff: coefficient of ``loss_kl_to_ref`` (None: no KL term).
         reward_eps: informative-group threshold epsilon_R: a group enters the loss
             only if ``max R - min R > reward_eps``.
@@ -234,12 +237,21 @@ class TrajectoryGroupLoss(LossModule):
             self.reference_actor = None
             self.kl_to_ref_coeff = None
             return
-        if reference_actor is actor or {id(p) for p in actor.parameters()} & {
-            id(p) for p in reference_actor.parameters()
-        }:
+        actor_parameters = {id(p): name for name, p in actor.named_parameters()}
+        shared = [actor_parameters[id(p)] for p in reference_actor.parameters() if id(p) in actor_parameters]
+        is_frozen_view = getattr(reference_actor, "frozen_view_of", None) is actor
+        if reference_actor is actor or (shared and not is_frozen_view):
             raise ValueError(
                 "reference_actor shares parameters with the actor; pass a frozen copy "
-                "(copy.deepcopy(actor))."
+                "(copy.deepcopy(actor)), or a frozen view of the actor that declares itself with "
+                "frozen_view_of = actor (e.g. torchrl_tmpo.modules.AdapterDisabledReference for LoRA)."
+            )
+        trainable = [name for name in shared if actor.get_parameter(name).requires_grad]
+        if trainable:
+            raise ValueError(
+                f"reference_actor is a frozen view of the actor, but it shares trainable parameters with it "
+                f"({trainable[:3]}{' ...' if len(trainable) > 3 else ''}): training would move the reference. "
+                "Freeze them (add_lora_adapters does) or pass a frozen copy."
             )
         self.reference_actor = reference_actor.requires_grad_(False)
         if kl_to_ref_coeff is None:  # a reference used only by a subclass (e.g. an anchored target)
