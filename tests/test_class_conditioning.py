@@ -7,7 +7,12 @@ from tensordict import TensorDict
 diffusers = pytest.importorskip("diffusers")
 
 from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
-from torchrl_tmpo.modules import ClassPromptEmbedding, DiffusersVelocity, FlowSampler, FlowSDE  # noqa: E402
+from torchrl_tmpo.modules import (  # noqa: E402
+    ClassPromptEmbedding,
+    DiffusersVelocity,
+    FlowSampler,
+    FlowSDE,
+)
 
 NUM_CLASSES = 10
 

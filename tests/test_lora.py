@@ -118,7 +118,7 @@ def test_a_loss_backward_reaches_only_the_adapters(lora_policy, loss_name, micro
             assert parameter.grad is None, name
     assert sum(p.grad.abs().sum() for p in adapters) > 0
     # The reference was really the adapter-disabled model, which the perturbed actor is not.
-    if "kl_to_ref" in out.keys():
+    if "kl_to_ref" in out:
         assert out["kl_to_ref"] > 0
     else:
         reference_log_prob = batch["transitions", "reference_log_prob"]
@@ -255,6 +255,5 @@ def test_bad_lora_input_is_named():
         add_lora_adapters(nn.Linear(2, 2), rank=2)
     with pytest.raises(ValueError, match="no peft adapter|has none"):
         AdapterDisabledReference(class_conditional_policy())
-    with pytest.raises(ValueError, match="no peft adapter"):
-        with adapters_disabled(nn.Linear(2, 2)):
-            pass
+    with pytest.raises(ValueError, match="no peft adapter"), adapters_disabled(nn.Linear(2, 2)):
+        pass

@@ -15,7 +15,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from torchrl_tmpo.envs.digits import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, load_digits_images
+from torchrl_tmpo.envs.digits import (
+    DIGIT_IMAGE_SHAPE,
+    DIGIT_NUM_CLASSES,
+    load_digits_images,
+)
 
 __all__ = ["DigitClassifier", "DigitClassifierTraining", "load_or_train_digit_classifier", "train_digit_classifier"]
 
@@ -196,7 +200,9 @@ def load_or_train_digit_classifier(cache_dir: str | os.PathLike,
         accuracy = stored["heldout_accuracy"]
     else:
         classifier, accuracy = train_digit_classifier(training)
-        from torchrl_tmpo.trainers.checkpoint import atomic_file  # lazy: trainers sit above envs
+        from torchrl_tmpo.trainers.checkpoint import (
+            atomic_file,  # lazy: trainers sit above envs
+        )
 
         with atomic_file(path) as file:
             torch.save({"format": _CACHE_FORMAT, "config": classifier.config(), "state_dict": classifier.state_dict(),
