@@ -1,0 +1,161 @@
+"""The dual-target placement experiment's simulators behind one interface.
+
+A :class:`DualTargetTask` bundles what a dual-target experiment needs from one simulator: the
+batched env with shared resets (in distribution or with LEFT blocked), scripted
+demonstrations of both targets, the observation the policy reads, what the collector records
+and how it scores an episode (``0.9 * success + 0.1 * efficiency``,
+:class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward`), which target each episode reached
+(evaluation only), the end-effector paths seen from above, and how the table is drawn. Two
+simulators:
+
+* ``"fetch"``: gymnasium-robotics Fetch (:mod:`torchrl_tmpo.envs.dual_target_fetch`), a
+  :class:`~torchrl_tmpo.envs.GymnasiumGroupEnv`; ~1k steps/s, episodes of 15-20 steps;
+* ``"robosuite"``: robosuite Panda (:mod:`torchrl_tmpo.envs.dual_target_robosuite`), a
+  ``SerialEnv`` of robosuite envs; ~100-150 steps/s, episodes of 50-60 steps.
+
+Examples:
+    >>> task = dual_target_task("fetch")
+    >>> env = task.make_env(4)
+    >>> task.observation_key, task.record_keys, tuple(env.batch_size), task.action_dim
+    ('observation', ('observation', 'success'), (4,), 4)
+    >>> env.close()
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
+
+from torchrl_tmpo.envs import dual_target_fetch as fetch
+from torchrl_tmpo.envs import dual_target_robosuite as robosuite
+from torchrl_tmpo.envs.dual_target_fetch import TARGET_LEFT, TARGET_RIGHT, reached_target
+
+__all__ = ["DUAL_TARGET_TASKS", "DualTargetTask", "dual_target_task"]
+
+
+@dataclass(frozen=True)
+class DualTargetTask:
+    """One dual-target simulator: env, demonstrations, recording, target labels, paths, drawing.
+
+    Attributes:
+        name: ``"fetch"`` or ``"robosuite"``.
+        max_steps, horizon, execute: default step budget L, chunk length H and executed prefix H'.
+        action_dim, observation_dim: the policy's action and observation sizes.
+        observation_key: the entry the policy reads.
+        record_keys: entries the collector records per step.
+        block_position, effector_position: ``(start, stop)`` of the block and the end-effector position in
+            the observation.
+    """
+
+    name: str
+    max_steps: int
+    horizon: int
+    execute: int
+    action_dim: int
+    observation_dim: int
+    observation_key: NestedKey = "observation"
+    record_keys: tuple = ("observation", "success")
+    block_position: tuple[int, int] = (3, 6)
+    effector_position: tuple[int, int] = (0, 3)
+
+    def make_env(self, num_envs: int, *, block_left: bool = False, max_steps: int | None = None,
+                 group_size: int = 8) -> EnvBase:
+        """The batched env of ``num_envs`` slots (LEFT blocked if asked); ``group_size`` for robosuite."""
+        max_steps = max_steps or self.max_steps
+        if self.name == "robosuite":
+            return robosuite.dual_target_robosuite_env(num_envs, block_left=block_left, max_episode_steps=max_steps,
+                                                       group_size=group_size)
+        return fetch.dual_target_fetch_env(num_envs, block_left=block_left, max_episode_steps=max_steps)
+
+    def demonstrations(self, episodes_per_target: int, *, horizon: int, seed: int,
+                       max_steps: int | None = None) -> TensorDict:
+        """Scripted LEFT and RIGHT pick-and-place demonstrations (equal numbers) in the BC layout."""
+        max_steps = max_steps or self.max_steps
+        if self.name == "robosuite":
+            return robosuite.dual_target_robosuite_demonstrations(episodes_per_target, horizon=horizon, seed=seed,
+                                                                  max_episode_steps=max_steps)
+        return fetch.dual_target_fetch_demonstrations(episodes_per_target, horizon=horizon, seed=seed,
+                                                      max_episode_steps=max_steps)
+
+    def scripted_episode(self, env, target: int, *, seed: int) -> dict:
+        """One noiseless scripted episode to ``target`` in a single env (:meth:`make_single_env`)."""
+        if self.name == "robosuite":
+            return robosuite.scripted_robosuite_episode(env, target, seed=seed)
+        return fetch.scripted_fetch_episode(env, target, seed=seed)
+
+    def make_single_env(self, *, block_left: bool = False, max_steps: int | None = None):
+        """One unbatched env, as the scripted controller drives it."""
+        max_steps = max_steps or self.max_steps
+        if self.name == "robosuite":
+            return robosuite.make_dual_target_robosuite(block_left, max_steps)
+        return fetch.make_dual_target_fetch(block_left, max_steps)
+
+    def episode_reward(self):
+        """What ``GroupedCollector(episode_reward=...)`` uses: ``0.9 * success + 0.1 * efficiency``."""
+        from torchrl_tmpo.collectors.episode_rewards import SuccessEfficiencyReward
+
+        return SuccessEfficiencyReward()
+
+    def goal_positions(self) -> dict[int, np.ndarray]:
+        """The LEFT and RIGHT goals' world ``(x, y)``."""
+        return robosuite.robosuite_goal_positions() if self.name == "robosuite" else fetch.goal_positions()
+
+    def targets_and_success(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-trajectory reached target (evaluation only; 0 = none) and success of a collected batch."""
+        valid = batch["steps", "valid"]
+        length = valid.shape[-1]
+        observation = batch["steps", "observation"].reshape(-1, length, self.observation_dim)
+        success = batch["steps", "success"].reshape(-1, length)
+        valid = valid.reshape(-1, length)
+        goals = self.goal_positions()
+        labels = reached_target(observation[..., slice(*self.block_position)], success, valid, goals=goals)
+        return labels, batch["trajectories", "success"].reshape(-1).bool()
+
+    def effector_paths(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """End-effector ``(x, y)`` paths ``[N, L, 2]`` seen from above and their valid steps ``[N, L]``."""
+        valid = batch["steps", "valid"]
+        length = valid.shape[-1]
+        observation = batch["steps", "observation"].reshape(-1, length, self.observation_dim)
+        return observation[..., slice(*self.effector_position)][..., :2].float(), valid.reshape(-1, length)
+
+    def draw(self, axis, *, block_left: bool = False) -> None:
+        """Draws the table from above: the two goals (green) and, blocked, the obstacle (grey)."""
+        from matplotlib.patches import Circle, Rectangle
+
+        goals = self.goal_positions()
+        for target, (x, y) in goals.items():
+            axis.add_patch(Circle((y, x), 0.05, color="tab:green", alpha=0.35))
+            axis.annotate("LEFT" if target == TARGET_LEFT else "RIGHT", (y, x), fontsize=6, ha="center")
+        if block_left:
+            x, y = goals[TARGET_LEFT]
+            axis.add_patch(Rectangle((y - 0.05, x - 0.05), 0.1, 0.1, color="0.3"))
+        start = fetch.FETCH_BLOCK_START if self.name == "fetch" else robosuite.ROBOSUITE_BLOCK_START
+        axis.add_patch(Rectangle((start[1] - 0.025, start[0] - 0.025), 0.05, 0.05, color="tab:red", alpha=0.5))
+        # Seen from behind the robot: its left (+y) is drawn on the left (x axis = -y).
+        axis.set_xlim(start[1] + 0.3, start[1] - 0.35), axis.set_ylim(start[0] - 0.25, start[0] + 0.25)
+        axis.set_aspect("equal"), axis.set_xticks([]), axis.set_yticks([])
+
+
+DUAL_TARGET_TASKS = {
+    "fetch": DualTargetTask("fetch", max_steps=24, horizon=8, execute=4, action_dim=4, observation_dim=25),
+    "robosuite": DualTargetTask("robosuite", max_steps=70, horizon=8, execute=4, action_dim=7, observation_dim=16),
+}
+
+
+def dual_target_task(name: str) -> DualTargetTask:
+    """The dual-target simulator called ``name`` (``"fetch"`` or ``"robosuite"``).
+
+    Raises:
+        ValueError: for an unknown name (the message lists the known ones).
+
+    Examples:
+        >>> dual_target_task("robosuite").action_dim
+        7
+    """
+    if name not in DUAL_TARGET_TASKS:
+        raise ValueError(f"unknown dual-target task {name!r}; known: {sorted(DUAL_TARGET_TASKS)}.")
+    return DUAL_TARGET_TASKS[name]
