@@ -8,6 +8,23 @@ from torchrl_tmpo.envs.digit_classifier import (
 )
 from torchrl_tmpo.envs.digit_rewards import DigitCorrectnessReward, StrokeReward
 from torchrl_tmpo.envs.digits import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitsData, load_digits_images
+from torchrl_tmpo.envs.dual_target_fetch import (
+    TARGET_LEFT,
+    TARGET_NONE,
+    TARGET_RIGHT,
+    dual_target_fetch_demonstrations,
+    dual_target_fetch_env,
+    make_dual_target_fetch,
+    reached_target,
+    scripted_fetch_episode,
+)
+from torchrl_tmpo.envs.dual_target_robosuite import (
+    dual_target_robosuite_demonstrations,
+    dual_target_robosuite_env,
+    make_dual_target_robosuite,
+    scripted_robosuite_episode,
+)
+from torchrl_tmpo.envs.dual_target_task import DUAL_TARGET_TASKS, DualTargetTask, dual_target_task
 from torchrl_tmpo.envs.five_peaks import FivePeakReward
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
 from torchrl_tmpo.envs.metaworld_env import (
@@ -36,6 +53,8 @@ __all__ = [
     "DigitClassifierTraining",
     "DigitCorrectnessReward",
     "DigitsData",
+    "DUAL_TARGET_TASKS",
+    "DualTargetTask",
     "FivePeakReward",
     "GymnasiumGroupEnv",
     "HAS_GYMNASIUM_ROBOTICS",
@@ -49,21 +68,34 @@ __all__ = [
     "ROUTE_NONE",
     "ROUTE_RIGHT",
     "SUCCESS_KEY",
+    "TARGET_LEFT",
+    "TARGET_NONE",
+    "TARGET_RIGHT",
     "ScheduledRewardMix",
     "StrokeReward",
     "WALL_DETOUR_TASKS",
     "WallDetourEnv",
     "WallDetourTask",
+    "dual_target_fetch_demonstrations",
+    "dual_target_fetch_env",
+    "dual_target_robosuite_demonstrations",
+    "dual_target_robosuite_env",
+    "dual_target_task",
     "get_metaworld_state",
     "grouped_env",
     "load_digits_images",
     "load_or_train_digit_classifier",
+    "make_dual_target_fetch",
+    "make_dual_target_robosuite",
     "metaworld_expert_policy",
     "metaworld_group_env",
     "metaworld_observation",
     "pointmaze_env",
+    "reached_target",
     "robosuite_env",
     "robosuite_group_env",
+    "scripted_fetch_episode",
+    "scripted_robosuite_episode",
     "scripted_rollout",
     "set_metaworld_state",
     "train_digit_classifier",
