@@ -15,16 +15,19 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.batched_envs import BatchedEnvBase
+from torchrl.envs.utils import set_exploration_type
 
 from torchrl_tmpo.collectors.torchrl_internals import frames_collected, runner_output_queue, write_batches_in_place
 from torchrl_tmpo.data.keys import CollectorKeys, replace_keys
 from torchrl_tmpo.data.trajectory_groups import independent_groups
 from torchrl_tmpo.envs.shared_reset import pop_error_reports, static_attribute
 from torchrl_tmpo.modules.action_chunk_policy import GENERATOR_STATE_KEY
+from torchrl_tmpo.modules.distribution_actor import DistributionActor
 
 __all__ = ["GroupedCollector", "GroupedCollectorWorkerError", "GROUPED_STATE_KEY"]
 
 _EPISODE_REWARDS = ("sum", "terminal")
+_TRAJECTORY_SCORES = ("length_normalized", "exact")
 PARTIAL_STEP_KEY = "_step"  # TorchRL's partial-step mask
 DONE_NAME = "done"  # the last element of the env's done key that is the union of terminated/truncated
 WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
@@ -87,6 +90,19 @@ def _plain_state(value: Any, key: str) -> Any:
     return _DROPPED
 
 
+def _group_policy(policy: Any) -> Any:
+    """The policy as the collector queries it: an ActionChunkPolicy (anything with an
+    ``execute_horizon``) as is, a TorchRL stochastic policy wrapped in a DistributionActor."""
+    if hasattr(policy, "execute_horizon") or isinstance(policy, DistributionActor):
+        return policy
+    if callable(getattr(policy, "get_dist", None)):
+        return DistributionActor(policy)
+    raise TypeError(
+        "GroupedCollector needs an ActionChunkPolicy or a single-step TorchRL stochastic policy (a ProbabilisticActor, "
+        f"any module with get_dist, or a torchrl_tmpo.modules.DistributionActor), got {type(policy).__name__}."
+    )
+
+
 def _check_positive_int(name: str, value: Any) -> None:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
@@ -132,10 +148,20 @@ class GroupedCollector(Collector):
     chunk or the step budget ``max_steps`` runs out), then it re-observes. A finished slot
     waits (partial steps) until its group is done.
 
+    **Single-step TorchRL policies.** A ``ProbabilisticActor`` (any module with ``get_dist``)
+    is taken as is, wrapped in a :class:`~torchrl_tmpo.modules.DistributionActor` (or pass
+    one): one action per query (H = H' = 1), each query's transition (the actor's inputs, the
+    action, the sampling-time log-density and its reduction code) recorded for the loss to
+    rescore; the losses take the same ``DistributionActor``. It samples under the collector's
+    ``exploration_type`` (TorchRL's ``Collector`` argument, default ``RANDOM``), as TorchRL's
+    collectors do; ``ExplorationType.DETERMINISTIC`` makes the K trajectories of a group
+    identical, which the losses warn about.
+
     Yields one trajectory-group TensorDict (batch ``[G]``, :mod:`torchrl_tmpo.data`) per
     iteration, padded to ``T = ceil(max_steps / H')`` queries so that every batch has the same
     shape: each trajectory's transitions are its T_i queries' sampler transitions, with
-    ``path_weight = 1 / T_i`` (the paper's length-normalized chunk score), plus
+    ``path_weight = 1 / T_i`` (the paper's length-normalized chunk score; see
+    ``trajectory_score``), plus
     ``("trajectories", "num_queries" | "env_steps" | "ended_inside_chunk")`` ``[G, K]`` and the
     per-query data ``("queries", "valid" | "executed")`` ``[G, K, T]``.
 
@@ -179,7 +205,7 @@ class GroupedCollector(Collector):
         create_env_fn: a ``SerialEnv`` / ``ParallelEnv`` of ``G * K`` envs, or an env with a
             ``group_seed_key`` and batch ``[G * K]`` (either possibly inside a ``TransformedEnv``),
             or a factory of one.
-        policy: an ActionChunkPolicy.
+        policy: an ActionChunkPolicy, or a single-step TorchRL stochastic policy (see above).
 
     Keyword Args:
         num_groups, group_size: G (>= 1) and K (>= 2).
@@ -193,6 +219,17 @@ class GroupedCollector(Collector):
             ``("steps", key)`` ``[G, K, L]`` (with ``("steps", "valid")``) and their value at
             the last executed step to ``("trajectories", key)`` ``[G, K, ...]`` (e.g.
             ``"success"``, a route label for evaluation, positions for plots).
+        trajectory_score: how the layout's ``path_weight`` scores a trajectory from its queries'
+            log-densities: ``"length_normalized"`` (default; the paper's score, weight
+            ``1 / T_i``: the mean over its T_i queries) or ``"exact"`` (weight 1: the sum, the
+            trajectory's exact log-density). The default matters most for step-level policies,
+            whose T_i is the episode length: with the exact sum over T = 100 Gaussian steps the
+            K scores of a group differ mostly by the sum of their noise magnitudes (a spread
+            growing like sqrt(T), unrelated to the reward), so ``p = softmax(s)`` is peaked on
+            whichever trajectory drew the smallest noise (``policy_max_prob`` 0.80 on Pendulum,
+            and no learning in 50 iterations), while the length-normalized score keeps the
+            scores comparable and learned as well as ``FlowGRPOLoss``. ``FlowGRPOLoss`` averages
+            its per-transition terms with these weights, so it is unaffected by the scale.
         keys: where the batch entries are written (default
             :class:`~torchrl_tmpo.data.CollectorKeys`; see also :meth:`set_keys`).
         total_groups: groups to collect in all, a multiple of ``num_groups`` (-1: endless); each
@@ -236,6 +273,7 @@ class GroupedCollector(Collector):
         seed: int = 0,
         record_keys: Sequence[NestedKey] = (),
         keys: CollectorKeys | None = None,
+        trajectory_score: str = "length_normalized",
         frames_per_batch: int | None = None,
         total_frames: int | None = None,
         **kwargs,
@@ -265,11 +303,15 @@ class GroupedCollector(Collector):
                 "MultiaSyncCollector: frames_per_batch = num_groups; total_frames then counts groups). "
                 "Bound a single collector's run with total_groups."
             )
+        if policy is not None:  # refused before TorchRL's Collector tries to wrap it
+            _group_policy(policy)
         if not isinstance(create_env_fn, EnvBase):  # a factory, e.g. from MultiSyncCollector's workers
             create_env_fn = create_env_fn(**(kwargs.pop("create_env_kwargs", None) or {}))
         kwargs.pop("use_buffers", None)  # set by MultiCollector; this collector builds its own batches
         if not callable(episode_reward) and episode_reward not in _EPISODE_REWARDS:
             raise ValueError(f"episode_reward must be one of {_EPISODE_REWARDS} or a callable, got {episode_reward!r}.")
+        if trajectory_score not in _TRAJECTORY_SCORES:
+            raise ValueError(f"trajectory_score must be one of {_TRAJECTORY_SCORES}, got {trajectory_score!r}.")
         source = _group_seed_source(create_env_fn)
         if source is None:
             raise ValueError(
@@ -296,17 +338,17 @@ class GroupedCollector(Collector):
         self._base_seed = int(seed)
         self.seed = self._base_seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
         self.record_keys = list(record_keys)
+        self.trajectory_score = trajectory_score
         # MultiCollector workers may get the policy through policy_factory: use the built one.
-        self.chunk_policy = policy if policy is not None else self.policy
-        self.max_queries = -(-max_steps // getattr(self.chunk_policy, "execute_horizon", 1))
+        self.chunk_policy = _group_policy(policy if policy is not None else self.policy)
+        # A DistributionActor acts one step per query (H = H' = 1).
+        self._single_step = isinstance(self.chunk_policy, DistributionActor)
+        self.execute_horizon = 1 if self._single_step else self.chunk_policy.execute_horizon
+        self.max_queries = -(-max_steps // self.execute_horizon)
         if self.return_same_td:
             # Multi-process runners share the first batch's memory and then only signal: every
             # batch is written in place into it (fixed shapes, see max_queries).
             write_batches_in_place(self)
-        if not hasattr(self.chunk_policy, "execute_horizon"):
-            raise TypeError(
-                f"GroupedCollector needs an ActionChunkPolicy, got {type(self.chunk_policy).__name__}."
-            )
         self._iteration = 0
         self._shared_batch = None  # under multi-process runners: the batch every rollout writes into
         # The env's "done" (it also lists "terminated" / "truncated"; "done" is their union).
@@ -400,7 +442,9 @@ class GroupedCollector(Collector):
     def rollout(self) -> TensorDictBase:
         """One batch of G groups (see the class docstring); errors are reported as described there."""
         try:
-            return self._collect_groups()
+            # As TorchRL's collectors: a TorchRL policy samples under the collector's exploration type.
+            with set_exploration_type(self.exploration_type):
+                return self._collect_groups()
         except Exception as error:
             # Inside a TorchRL worker process the parent only sees the worker die: send it the error.
             self._send_error_to_runner(error)
@@ -450,7 +494,7 @@ class GroupedCollector(Collector):
 
     def _collect_groups(self) -> TensorDictBase:
         policy = self.chunk_policy
-        slots, horizon = self.num_groups * self.group_size, policy.execute_horizon
+        slots, horizon = self.num_groups * self.group_size, self.execute_horizon
         td = self._shared_reset()
         active = torch.ones(slots, dtype=torch.bool)
         env_steps = torch.zeros(slots, dtype=torch.long)
@@ -460,6 +504,8 @@ class GroupedCollector(Collector):
             td = policy(td)
             queries.append((td.get(policy.transitions_key).clone(), active.clone()))
             chunk = td.get(policy.action_key)
+            if self._single_step:  # one action [N, A]: a chunk of one
+                chunk = chunk.unsqueeze(1)
             if chunk.shape[1] < horizon:
                 raise ValueError(
                     f"the policy wrote a chunk of {chunk.shape[1]} actions at {policy.action_key!r} (shape "
@@ -536,7 +582,10 @@ class GroupedCollector(Collector):
         transitions = torch.stack([record for record, _ in queries], 1)  # [N, T, n]
         num_queries = valid.sum(-1)
         steps_per_query = transitions.batch_size[-1]
-        weight = (valid.float() / num_queries.clamp_min(1).unsqueeze(-1)).unsqueeze(-1).expand(*valid.shape, steps_per_query)
+        weight = valid.float()
+        if self.trajectory_score == "length_normalized":
+            weight = weight / num_queries.clamp_min(1).unsqueeze(-1)
+        weight = weight.unsqueeze(-1).expand(*valid.shape, steps_per_query)
         # Own memory: with T = 1 query the reshape below stays an expanded view, which the
         # multi-process runners' in-place batch writes (update_) refuse to write into.
         weight = weight.contiguous()

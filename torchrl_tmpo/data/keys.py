@@ -26,6 +26,7 @@ from tensordict import NestedKey, TensorDictBase
 
 __all__ = [
     "LOG_PROB_REDUCTION_CODES",
+    "TORCHRL_SAMPLE_LOG_PROB_KEYS",
     "CollectorKeys",
     "DemonstrationKeys",
     "TrajectoryGroupKeys",
@@ -39,6 +40,16 @@ LOG_PROB_REDUCTION_CODES = {"sum": 0, "mean": 1}
 ``TransitionKeys.log_prob_reduction`` (= ``TrajectoryGroupKeys.sample_log_prob_reduction``; an
 int8 tensor shaped like the recorded log-density): producers write it so that a loss scoring
 with another reduction refuses the batch instead of forming meaningless ratios."""
+
+TORCHRL_SAMPLE_LOG_PROB_KEYS = ("action_log_prob", "sample_log_prob")
+"""Where TorchRL records a sampling-time log-density inside a transition: ``"action_log_prob"``
+(what a ``ProbabilisticActor`` with ``return_log_prob=True`` writes for its ``"action"``) and
+``"sample_log_prob"`` (TorchRL's older name). A loss whose configured
+``TrajectoryGroupKeys.sample_log_prob`` is absent from a batch reads the first of these that is
+present, so TorchRL data needs no ``set_keys``. TorchRL's value is the joint log-density (the
+``"sum"`` reduction; a plain ``Normal`` over a multi-dim action leaves it per dimension, which
+the loss refuses: use ``IndependentNormal`` or record through
+:class:`~torchrl_tmpo.modules.DistributionActor`)."""
 
 
 @dataclass
@@ -79,7 +90,9 @@ class TrajectoryGroupKeys:
     Attributes:
         transitions: sub-TensorDict of the unique stochastic transitions, batch ``[G, U]``.
         sample_log_prob: key *inside* ``transitions`` of the log-density recorded at
-            sampling time, ``[G, U]`` (the producer's ``TransitionKeys.log_prob``).
+            sampling time, ``[G, U]`` (the producer's ``TransitionKeys.log_prob``). When it is
+            absent, the losses read TorchRL's names instead (:data:`TORCHRL_SAMPLE_LOG_PROB_KEYS`:
+            ``"action_log_prob"``, then ``"sample_log_prob"``), taken as ``"sum"``-reduced.
         sample_log_prob_reduction: key *inside* ``transitions`` of the int8 code
             (:data:`LOG_PROB_REDUCTION_CODES`) of the reduction the recorded
             log-density used, ``[G, U]`` (optional: checked when present; the producer's

@@ -1,8 +1,9 @@
-"""Stochastic flow/diffusion policies: transition kernels, sampler, velocity networks."""
+"""Stochastic flow/diffusion policies: transition kernels, sampler, velocity networks; TorchRL policies as actors."""
 
 from torchrl_tmpo.modules.action_chunk_policy import ActionChunkPolicy
 from torchrl_tmpo.modules.class_conditioning import ClassPromptEmbedding
 from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity, latent_image_ids, pack_latents, unpack_latents
+from torchrl_tmpo.modules.distribution_actor import DistributionActor
 from torchrl_tmpo.modules.flow_sampler import FlowSampler, MomentGuard, time_grid
 from torchrl_tmpo.modules.lora import (
     DEFAULT_LORA_TARGET_MODULES,
@@ -31,6 +32,7 @@ __all__ = [
     "ClassPromptEmbedding",
     "DEFAULT_LORA_TARGET_MODULES",
     "DiffusersVelocity",
+    "DistributionActor",
     "DDIM",
     "EulerODE",
     "FlowNoise",

@@ -14,6 +14,7 @@ from tensordict import NestedKey, TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
 
+from torchrl_tmpo.data.keys import TORCHRL_SAMPLE_LOG_PROB_KEYS
 from torchrl_tmpo.data.trajectory_groups import (
     LOG_PROB_REDUCTION_CODES,
     DeferredCheck,
@@ -100,6 +101,16 @@ def _indices_of(mask: torch.Tensor, count: int) -> torch.Tensor:
         return mask.nonzero().squeeze(-1)
 
 
+def _wrap_hint(actor: nn.Module) -> str:
+    """For a bare TorchRL stochastic policy (it has ``get_dist``): how to make it a full actor."""
+    if not callable(getattr(actor, "get_dist", None)):
+        return ""
+    return (
+        f" {type(actor).__name__} is a TorchRL stochastic policy: wrap it in torchrl_tmpo.modules.DistributionActor "
+        "(log_prob with both reductions, any distribution's action dims reduced, and a reference KL)."
+    )
+
+
 def _validated_micro_batch(micro_batch: object) -> int | None:
     """Both losses' ``micro_batch`` rule: None or a positive integer, never a bool."""
     if micro_batch is None:
@@ -118,8 +129,16 @@ class TrajectoryGroupLoss(LossModule):
     Subclasses implement :meth:`forward`. The actor is any ``nn.Module`` with
     ``log_prob(transitions[, reduction=...]) -> Tensor`` returning one
     log-density per transition, of shape ``transitions.batch_size``. A reference
-    KL additionally needs ``transition_moments(transitions) -> (mean, std)`` on
-    both the actor and the reference actor (Gaussian kernels).
+    KL additionally needs either ``kl_to(reference_actor, transitions, *, reduction)
+    -> Tensor[transitions.batch_size]`` on the actor (used when present: any
+    distribution, e.g. :class:`~torchrl_tmpo.modules.DistributionActor`'s closed form
+    or Monte Carlo KL) or ``transition_moments(transitions) -> (mean, std)`` on both
+    the actor and the reference actor (Gaussian kernels; the KL is then computed here,
+    in float32 or wider). A TorchRL stochastic policy (``ProbabilisticActor``) becomes
+    such an actor through :class:`~torchrl_tmpo.modules.DistributionActor` (the loss
+    cannot wrap it itself: objectives do not import modules); a bare one whose
+    ``log_prob`` sums over the action dims also works for ``score_reduction="sum"``
+    without a reference KL.
 
     Every batch is validated once, at the boundary (:meth:`_read_groups`, with one
     host sync for all value checks, and :meth:`_check_scores` once the scores are
@@ -168,8 +187,11 @@ class TrajectoryGroupLoss(LossModule):
         Attributes:
             transitions: sub-TensorDict of unique transitions, batch ``[G, U]``.
             sample_log_prob: key *inside* ``transitions`` of the sampling-time
-                log-density ``[G, U]`` (TorchRL's ``ProbabilisticActor`` writes
-                ``"action_log_prob"``: ``set_keys(sample_log_prob="action_log_prob")``).
+                log-density ``[G, U]``. When absent, TorchRL's names are read instead
+                (:data:`~torchrl_tmpo.data.keys.TORCHRL_SAMPLE_LOG_PROB_KEYS`: the
+                ``"action_log_prob"`` a ``ProbabilisticActor`` writes, then
+                ``"sample_log_prob"``), without ``set_keys``; TorchRL records the joint
+                log-density, so a loss with ``score_reduction="mean"`` refuses them.
             sample_log_prob_reduction: key *inside* ``transitions`` of the int8 code
                 (:data:`~torchrl_tmpo.data.LOG_PROB_REDUCTION_CODES`) of the reduction
                 the recorded log-density used (optional). When present, a loss that
@@ -217,7 +239,7 @@ class TrajectoryGroupLoss(LossModule):
         if score_reduction != "sum" and not takes_reduction:
             raise ValueError(
                 f"score_reduction={score_reduction!r} needs actor.log_prob to accept reduction=; "
-                f"{type(actor).__name__}.log_prob does not."
+                f"{type(actor).__name__}.log_prob does not.{_wrap_hint(actor)}"
             )
         _check_eps(reward_eps, "reward_eps")
         self.reward_eps = reward_eps
@@ -257,12 +279,14 @@ class TrajectoryGroupLoss(LossModule):
         if kl_to_ref_coeff is None:  # a reference used only by a subclass (e.g. an anchored target)
             self.kl_to_ref_coeff = None
             return
-        for module in (actor, reference_actor):
-            if not callable(getattr(module, "transition_moments", None)):
-                raise TypeError(
-                    "The reference KL needs transition_moments(transitions) -> (mean, std) on "
-                    f"both actors; {type(module).__name__} has none."
-                )
+        if not callable(getattr(actor, "kl_to", None)):
+            for module in (actor, reference_actor):
+                if not callable(getattr(module, "transition_moments", None)):
+                    raise TypeError(
+                        "The reference KL needs kl_to(reference_actor, transitions, reduction=) on the actor, or "
+                        f"transition_moments(transitions) -> (mean, std) on both actors; {type(module).__name__} "
+                        f"has neither.{_wrap_hint(module)}"
+                    )
         self.register_coeff_buffer("kl_to_ref_coeff", kl_to_ref_coeff)
 
     @property
@@ -341,25 +365,57 @@ class TrajectoryGroupLoss(LossModule):
         )
 
     def _recorded_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
+        """The recorded log-density ``[*groups, U]``: at ``sample_log_prob``, else at TorchRL's names."""
         keys = self.tensor_keys
-        sample_log_prob = transitions.get(keys.sample_log_prob, None)
+        key = keys.sample_log_prob
+        sample_log_prob = transitions.get(key, None)
         if sample_log_prob is None:
-            present = ", ".join(sorted(map(str, transitions.keys(True, True))))
-            raise MissingEntryError(
-                f"{type(self).__name__} needs the sampling-time log-density at {keys.sample_log_prob!r} inside "
-                f"{keys.transitions!r}, whose entries are: {present}. Point to it with "
-                "loss.set_keys(sample_log_prob=...); TorchRL's ProbabilisticActor writes it as "
-                "'action_log_prob' (set_keys(sample_log_prob='action_log_prob'))."
-            )
+            key, sample_log_prob = self._torchrl_recorded_log_prob(transitions)
         # Like the rewards, a trailing singleton ([*groups, U, 1]) is accepted.
         if sample_log_prob.ndim == transitions.batch_dims + 1 and sample_log_prob.shape[-1] == 1:
             sample_log_prob = sample_log_prob.squeeze(-1)
         if sample_log_prob.shape != transitions.batch_size:
+            per_dimension = (
+                " TorchRL records a plain Normal's log-density per action dimension: use IndependentNormal (or "
+                "TanhNormal), or record the transitions through torchrl_tmpo.modules.DistributionActor, which "
+                "sums them."
+                if key != keys.sample_log_prob and sample_log_prob.shape[: transitions.batch_dims] == transitions.batch_size
+                else ""
+            )
             raise ValueError(
-                f"{keys.sample_log_prob!r} inside {keys.transitions!r} has shape {tuple(sample_log_prob.shape)}, "
-                f"expected one log-density per transition, {tuple(transitions.batch_size)}."
+                f"{key!r} inside {keys.transitions!r} has shape {tuple(sample_log_prob.shape)}, "
+                f"expected one log-density per transition, {tuple(transitions.batch_size)}.{per_dimension}"
             )
         return sample_log_prob.detach()
+
+    def _torchrl_recorded_log_prob(self, transitions: TensorDictBase) -> tuple[NestedKey, torch.Tensor]:
+        """The first of TorchRL's recorded log-densities (``TORCHRL_SAMPLE_LOG_PROB_KEYS``) present.
+
+        Raises:
+            MissingEntryError: when none is present (naming the keys looked for and those present).
+            ValueError: when one is present but ``score_reduction`` is not ``"sum"`` (TorchRL
+                records the joint log-density).
+        """
+        keys = self.tensor_keys
+        for key in TORCHRL_SAMPLE_LOG_PROB_KEYS:
+            value = transitions.get(key, None)
+            if value is None:
+                continue
+            if self.score_reduction != "sum":
+                raise ValueError(
+                    f"{type(self).__name__} has score_reduction={self.score_reduction!r}, but the recorded "
+                    f"log-density is TorchRL's {key!r} inside {keys.transitions!r} (no {keys.sample_log_prob!r}), "
+                    "which is the joint log-density (reduction 'sum'): the ratios would compare different "
+                    "quantities. Record with torchrl_tmpo.modules.DistributionActor(actor, reduction="
+                    f"{self.score_reduction!r}), or use score_reduction='sum'."
+                )
+            return key, value
+        present = ", ".join(sorted(map(str, transitions.keys(True, True))))
+        raise MissingEntryError(
+            f"{type(self).__name__} needs the sampling-time log-density at {keys.sample_log_prob!r} inside "
+            f"{keys.transitions!r} (or TorchRL's {' / '.join(map(repr, TORCHRL_SAMPLE_LOG_PROB_KEYS))}), whose "
+            f"entries are: {present}. Point to it with loss.set_keys(sample_log_prob=...)."
+        )
 
     def _reduction_checks(self, transitions: TensorDictBase) -> list[DeferredCheck]:
         """The recorded reduction code (when present) must be the loss's ``score_reduction``."""
@@ -429,11 +485,12 @@ class TrajectoryGroupLoss(LossModule):
 
     def _transition_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
         log_prob = self.actor_network.log_prob(transitions, **self._log_prob_kwargs)
-        if log_prob.shape != transitions.batch_size:
+        if not isinstance(log_prob, torch.Tensor) or log_prob.shape != transitions.batch_size:
+            shape = tuple(log_prob.shape) if isinstance(log_prob, torch.Tensor) else type(log_prob).__name__
             raise ValueError(
-                f"{type(self.actor_network).__name__}.log_prob returned shape {tuple(log_prob.shape)} "
+                f"{type(self.actor_network).__name__}.log_prob returned shape {shape} "
                 f"for transitions of batch {tuple(transitions.batch_size)}; it must return one "
-                "log-density per transition."
+                f"log-density per transition.{_wrap_hint(self.actor_network)}"
             )
         return log_prob
 
@@ -564,7 +621,17 @@ class TrajectoryGroupLoss(LossModule):
     # ------------------------------------------------------------------ reference KL
 
     def _transition_reference_kl(self, transitions: TensorDictBase) -> torch.Tensor:
-        """KL(pi_theta || pi_ref) of each transition's Gaussian step, ``[*batch]``."""
+        """KL(pi_theta || pi_ref) of each transition, ``[*batch]``: the actor's ``kl_to`` when it
+        has one, else the closed form on both actors' Gaussian moments."""
+        kl_to = getattr(self.actor_network, "kl_to", None)
+        if callable(kl_to):
+            kl = kl_to(self.reference_actor, transitions, reduction=self.score_reduction)
+            if kl.shape != transitions.batch_size:
+                raise ValueError(
+                    f"{type(self.actor_network).__name__}.kl_to returned shape {tuple(kl.shape)} for transitions "
+                    f"of batch {tuple(transitions.batch_size)}; it must return one KL per transition."
+                )
+            return kl
         mean, std = self.actor_network.transition_moments(transitions)
         with torch.no_grad():
             ref_mean, ref_std = self.reference_actor.transition_moments(transitions)

@@ -43,7 +43,9 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
     included).
 
     Args:
-        actor: module with ``log_prob(transitions) -> Tensor[transitions.batch_size]``.
+        actor: module with ``log_prob(transitions) -> Tensor[transitions.batch_size]``; a
+            TorchRL ``ProbabilisticActor`` wrapped in :class:`~torchrl_tmpo.modules.DistributionActor`
+            (which the loss cannot do itself: objectives do not import modules).
 
     Keyword Args:
         clip_epsilon: PPO clip range (Flow-GRPO uses 1e-4 for images, pi_RL 0.2).

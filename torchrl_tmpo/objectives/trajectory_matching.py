@@ -47,7 +47,9 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
     :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`.
 
     Args:
-        actor: module with ``log_prob(transitions) -> Tensor[transitions.batch_size]``.
+        actor: module with ``log_prob(transitions) -> Tensor[transitions.batch_size]``; a
+            TorchRL ``ProbabilisticActor`` wrapped in :class:`~torchrl_tmpo.modules.DistributionActor`
+            (which the loss cannot do itself: objectives do not import modules).
 
     Keyword Args:
         beta: inverse temperature of the target, a schedulable buffer
@@ -59,7 +61,9 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             With ``target="anchored"`` the recorded ``sample_log_prob`` must use the same
             reduction (checked when its reduction code is recorded).
         reference_actor: frozen reference policy for a separate ``loss_kl_to_ref`` term.
-        kl_to_ref_coeff: its coefficient (mean per-transition Gaussian KL over used transitions).
+        kl_to_ref_coeff: its coefficient (mean per-transition KL over used transitions: the actor's
+            ``kl_to`` when it has one, e.g. ``DistributionActor``, else the Gaussian KL of
+            both actors' ``transition_moments``).
         target: ``"paper"`` (default): ``q = softmax(beta R~)``, ``p = softmax(s)``.
             ``"anchored"``: match ``pi_ref * exp(beta R~)`` through importance weights
             against the sampling policy, ``q ∝ exp(beta R~ + s_ref - s_old)`` and
