@@ -569,13 +569,21 @@ def re_shape(shape):
 def test_anchored_target_without_recorded_log_prob_suggests_set_keys():
     actor = _actor()
     td = _groups(actor)
-    td["transitions"].rename_key_("log_prob", "action_log_prob")
+    td["transitions"].rename_key_("log_prob", "recorded_log_prob")
     loss = _anchored(actor)
-    with pytest.raises(KeyError, match=r"sampling-time log-density at 'log_prob' inside 'transitions'.*"
-                                       r"set_keys\(sample_log_prob=\.\.\.\).*'action_log_prob'"):
+    with pytest.raises(KeyError, match=r"sampling-time log-density at 'log_prob' inside 'transitions' \(or TorchRL's "
+                                       r"'action_log_prob' / 'sample_log_prob'\).*set_keys\(sample_log_prob=\.\.\.\)"):
         loss(td)
-    loss.set_keys(sample_log_prob="action_log_prob")
+    loss.set_keys(sample_log_prob="recorded_log_prob")
     assert torch.isfinite(loss(td)["loss_tm"])
+
+
+def test_torchrl_action_log_prob_is_read_without_set_keys():
+    actor = _actor()
+    td = _groups(actor)
+    expected = _anchored(actor)(td.clone())["loss_tm"]
+    td["transitions"].rename_key_("log_prob", "action_log_prob")
+    torch.testing.assert_close(_anchored(actor)(td)["loss_tm"], expected)
 
 
 # ----------------------------------------------------------------------------- micro_batch
