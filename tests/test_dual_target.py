@@ -264,7 +264,6 @@ def _check_metrics(out: Path, methods: list[str]) -> dict:
     return metrics
 
 
-@pytest.mark.slow
 def test_fetch_quick_run_writes_valid_metrics_plots_and_logs(tmp_path):
     result = _run_example(tmp_path, "--sim", "fetch", "--quick")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -276,7 +275,6 @@ def test_fetch_quick_run_writes_valid_metrics_plots_and_logs(tmp_path):
 
 
 @needs_robosuite
-@pytest.mark.slow
 def test_robosuite_quick_run_writes_valid_metrics_and_plots(tmp_path):
     result = _run_example(tmp_path, "--sim", "robosuite", "--quick", "--methods", "reward_max", "tmpo")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -297,8 +295,9 @@ def test_fetch_killed_and_resumed_quick_run_ends_with_the_metrics_of_an_uninterr
               "--methods", "reward_max", "tmpo"]
     uninterrupted = _run_example(tmp_path / "uninterrupted", *config)
     assert uninterrupted.returncode == 0, uninterrupted.stderr[-3000:]
-    # Checkpoints: SFT cache, SFT finished, reward_max at 2, at 4, finished, tmpo at 2 (killed inside tmpo).
-    killed = _run_example(tmp_path / "resumed", *config, "--stop-after-checkpoints", "6")
+    # Progress checkpoints: reward_max at updates 2 and 4, then tmpo at 2: killed inside tmpo, with the
+    # cached SFT weights and a finished run to restore.
+    killed = _run_example(tmp_path / "resumed", *config, "--stop-after-checkpoints", "3")
     assert killed.returncode == KILLED_EXIT_CODE, killed.stderr[-3000:]
     assert not (tmp_path / "resumed" / "metrics.json").exists()
     resumed = _run_example(tmp_path / "resumed", *config, "--resume")
