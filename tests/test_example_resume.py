@@ -23,17 +23,19 @@ QUICK_CONFIGS = {
     "tree_toy.py": ["--iterations", "6", "--pretrain-updates", "10", "--eval-every", "2", "--eval-samples", "100",
                     "--checkpoint-every", "2"],
     "wall_detour.py": ["--quick", "--iterations", "4", "--checkpoint-every", "2"],
+    "t2i_digits.py": ["--quick", "--model", "mlp", "--checkpoint-every", "1"],
 }
 # Checkpoints to let through before the kill: inside a later run, so that finished runs,
 # cached pre-training and an interrupted run are all restored.
 STOP_AFTER = {"five_peaks.py": 3, "five_modes_flow.py": 4, "tree_toy.py": 4, "wall_detour.py": 3}
+STOP_AFTER["t2i_digits.py"] = 5  # inside tree_grpo, after flow_grpo and flow_grpo_kl finished
 
 
 def _without_run_specifics(value, key=None):
     """Drops wall-clock times and the output folder: they differ between any two runs."""
     if isinstance(value, dict):
         return {k: _without_run_specifics(v, k) for k, v in value.items()
-                if k != "out" and "seconds" not in k}
+                if k != "out" and "seconds" not in k and not k.startswith("time_per_iteration")}
     if isinstance(value, list):
         return [_without_run_specifics(v) for v in value]
     return value

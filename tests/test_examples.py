@@ -149,3 +149,94 @@ def test_frontier_quick_run_writes_one_record_per_setting_and_seed(tmp_path):
         beta = record["value"] if record["family"] == "matching_anchored" else 1.0 / record["value"]
         assert predicted["beta"] == pytest.approx(beta)
         assert all(m >= 0.0 for m in predicted["mode_mass"]) and sum(predicted["mode_mass"]) <= 1.0 + 1e-5
+
+
+def _t2i_rows():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import t2i_digits
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    return t2i_digits.ROWS, t2i_digits.COLUMNS
+
+
+def _check_t2i_outputs(out: Path, rows: list[str], seeds: int):
+    import math
+
+    _, columns = _t2i_rows()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics["rows"]) == rows
+    for name, row in metrics["rows"].items():
+        assert set(columns) <= set(row)
+        for column in columns:
+            assert len(row[column]["per_seed"]) == seeds, (name, column)
+        for column in ("task_reward", "other_reward", "correctness", "stroke", "near_duplicate_rate"):
+            assert all(0.0 <= value <= 1.0 for value in row[column]["per_seed"]), (name, column)
+        assert all(value >= 0.0 for value in row["latent_diversity"]["per_seed"] + row["feature_diversity"]["per_seed"])
+        trained = name != "base"
+        assert (row["time_per_iteration_s"]["mean"] is not None) == trained
+        if trained:
+            assert all(value > 0.0 for value in row["time_per_iteration_s"]["per_seed"])
+            assert row["time_per_iteration_s"]["std"] >= 0.0
+        # The matching losses report the entropy of the policy's distribution over a group (0 ... log K).
+        matching = trained and row["setting"]["loss"] != "flow_grpo"
+        assert (row["policy_entropy"]["mean"] is not None) == matching, name
+        if matching:
+            assert 0.0 <= row["policy_entropy"]["mean"] <= math.log(metrics["config"]["group_size"]) + 1e-6
+    table = (out / "table.md").read_text().splitlines()
+    assert [line.split("|")[1].strip() for line in table if line.startswith("| ") and "Method" not in line] == rows
+    assert (out / "samples.png").stat().st_size > 1000 and (out / "curves.png").stat().st_size > 1000
+    assert list(out.glob("**/scalars/**/*.csv"))  # TorchRL's CSV logger wrote the curves
+    return metrics
+
+
+def test_t2i_digits_quick_run_writes_every_row_and_valid_files(tmp_path):
+    rows, _ = _t2i_rows()
+    command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--out", str(tmp_path)]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "tmpo_recommended" in result.stdout
+    metrics = _check_t2i_outputs(tmp_path, list(rows), seeds=1)
+    assert metrics["config"]["model"] == "flux-tiny" and metrics["config"]["lora"] is None
+    assert set(metrics["time_per_iteration_vs_flow_grpo"]) == set(rows) - {"base"}
+    assert metrics["time_per_iteration_vs_flow_grpo"]["flow_grpo"] == 1.0
+
+
+@pytest.mark.slow
+def test_t2i_digits_runs_the_sd3_transformer_with_lora_and_the_reward_mix(tmp_path):
+    rows = ["base", "flow_grpo_kl", "tmpo_recommended", "tmpo"]
+    command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--out", str(tmp_path),
+               "--model", "sd3-tiny", "--lora", "2", "--reward", "mix", "--rows", *rows]
+    subprocess.run(command, capture_output=True, text=True, check=True)
+    metrics = _check_t2i_outputs(tmp_path, rows, seeds=1)
+    assert metrics["config"]["lora"] == 2 and metrics["config"]["reward"] == "mix"
+
+
+def test_torchrl_agent_quick_run_writes_valid_metrics_curves_and_logs(tmp_path):
+    command = [sys.executable, str(ROOT / "examples" / "torchrl_agent.py"), "--quick", "--seeds", "2",
+               "--out", str(tmp_path)]
+    result = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "return before" in result.stdout and "s / iteration" in result.stdout
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    config, losses = metrics["config"], metrics["losses"]
+    assert metrics["seeds"] == [0, 1]
+    assert list(losses) == ["matching", "flow_grpo", "ppo"]
+    batch_steps = config["groups"] * config["group_size"] * config["max_steps"]
+    for summary in losses.values():
+        for mode in ("stochastic", "deterministic"):
+            for when in ("before", "after", "gain"):
+                entry = summary[mode][when]
+                assert len(entry["per_seed"]) == 2 and entry["std"] >= 0.0
+            # Every loss starts from the same pre-trained checkpoint of each seed.
+            assert summary[mode]["before"] == losses["ppo"][mode]["before"]
+        assert summary["env_steps"] == [config["iterations"] * batch_steps] * 2  # the same env steps for every loss
+        assert [len(curve) for curve in summary["curves"]] == [config["iterations"]] * 2
+        assert len(summary["seconds_per_iteration"]["per_seed"]) == 2
+        assert all(seconds > 0 for seconds in summary["seconds_per_iteration"]["per_seed"])
+    assert (tmp_path / "return_curves.png").stat().st_size > 1000
+    scalars = tmp_path / "torchrl_agent" / "scalars"
+    logged = sorted(path.relative_to(scalars).as_posix() for path in scalars.glob("**/*.csv"))
+    assert logged == sorted([f"pretrain/seed{seed}/return.csv" for seed in (0, 1)]
+                            + [f"{name}/seed{seed}/{key}.csv" for name in losses for seed in (0, 1)
+                               for key in ("return", "loss")])
+    rows = (scalars / "ppo" / "seed1" / "return.csv").read_text().splitlines()
+    assert len(rows) == config["iterations"]

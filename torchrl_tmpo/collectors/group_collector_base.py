@@ -3,7 +3,8 @@
 :class:`~torchrl_tmpo.collectors.TreeCollector` and
 :class:`~torchrl_tmpo.collectors.IndependentGroupCollector` subclass
 :class:`GroupCollectorBase`, which owns the noise generator, the ``iteration`` counter, the
-context draw, the reward call and the checkpoint state. A subclass implements
+context draw, the reward call (with the group's context for a reward module that reads it,
+:func:`call_reward`) and the checkpoint state. A subclass implements
 :meth:`GroupCollectorBase._collect` (one batch) and may add entries to the state.
 """
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 
 import torch
-from tensordict import NestedKey, TensorDict
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
@@ -22,21 +23,73 @@ from torchrl_tmpo.modules.flow_sampler import checked_integer, condition_batch_s
 __all__ = ["GroupCollectorBase", "RewardFn", "call_reward"]
 
 RewardFn = Callable[[Tensor], Tensor] | TensorDictModuleBase
-"""Final samples ``[G, K, *event]`` -> rewards ``[G, K]``, or a TensorDictModule reading its first
-in_key and writing its first out_key."""
+"""Final samples ``[G, K, *event]`` -> rewards ``[G, K]``, or a TensorDictModule reading the samples at
+its first in_key (and, when another in_key is the collector's ``CollectorKeys.reward_context``, the
+group's context expanded to ``[G, K, ...]``) and writing the rewards at its first out_key."""
 
 
-def call_reward(reward_fn: RewardFn, samples: Tensor) -> Tensor:
+def call_reward(reward_fn: RewardFn, samples: Tensor, context=None, *,
+                context_key: NestedKey = CollectorKeys.reward_context) -> Tensor:
     """Rewards ``[G, K]`` of final samples ``[G, K, *event]`` (a callable or a TensorDictModule).
+
+    A plain callable gets the samples alone. A TensorDictModule gets a TensorDict of batch
+    ``[G, K]`` holding the samples at its first in_key and, when ``context_key`` is among its
+    other in_keys, the groups' contexts ``[G, ...]`` expanded to ``[G, K, ...]`` at ``context_key``
+    (the prompt-dependent rewards of text-to-image post-training read the prompt there); the
+    rewards are read back from its first out_key.
+
+    Args:
+        reward_fn: see :data:`RewardFn`.
+        samples: ``[G, K, *event]`` final samples.
+        context: the groups' contexts, a ``[G, ...]`` tensor or a TensorDict of batch ``[G]``, or
+            None (unconditional); passed only to a module that reads ``context_key``.
+        context_key: where a module reads the context (the collectors pass their
+            ``keys.reward_context``, default ``"context"``).
+
+    Raises:
+        ValueError: if the module reads ``context_key`` but there is no context, the context's
+            leading size is not G, or ``context_key`` is the module's first in_key (where the
+            samples go).
 
     Examples:
         >>> call_reward(lambda x: x.sum(-1), torch.ones(2, 3, 4)).shape
         torch.Size([2, 3])
+        >>> from tensordict.nn import TensorDictModule
+        >>> prompted = TensorDictModule(lambda x, c: x.sum(-1) * c, in_keys=["sample", "context"], out_keys=["reward"])
+        >>> call_reward(prompted, torch.ones(2, 3, 4), torch.tensor([1.0, -1.0])).tolist()
+        [[4.0, 4.0, 4.0], [-4.0, -4.0, -4.0]]
     """
     if isinstance(reward_fn, TensorDictModuleBase):
-        td = TensorDict({reward_fn.in_keys[0]: samples}, batch_size=samples.shape[:2])
-        return reward_fn(td).get(reward_fn.out_keys[0]).reshape(samples.shape[:2])
+        batch_size = samples.shape[:2]
+        td = TensorDict({reward_fn.in_keys[0]: samples}, batch_size=batch_size)
+        if context_key in reward_fn.in_keys[1:]:
+            td.set(context_key, _expanded_context(context, context_key, batch_size, type(reward_fn).__name__))
+        elif reward_fn.in_keys[0] == context_key:
+            raise ValueError(
+                f"{type(reward_fn).__name__} reads the samples at its first in_key {context_key!r}, which is also "
+                "the reward-context key: rename one (collector.set_keys(reward_context=...)) so both can be passed."
+            )
+        return reward_fn(td).get(reward_fn.out_keys[0]).reshape(batch_size)
     return reward_fn(samples)
+
+
+def _expanded_context(context, context_key: NestedKey, batch_size: torch.Size, owner: str):
+    """The ``[G, ...]`` contexts repeated along a new dim 1: ``[G, K, ...]`` (a view, no copy)."""
+    if context is None:
+        raise ValueError(
+            f"{owner} reads the prompt / context at {context_key!r} (one of its in_keys), but the collector has "
+            "no contexts: pass contexts=..., or drop that in_key."
+        )
+    num_groups, group_size = batch_size
+    leading = context.batch_size[0] if isinstance(context, TensorDictBase) else context.shape[0]
+    if context.ndim == 0 or leading != num_groups:
+        raise ValueError(
+            f"the context passed to {owner} at {context_key!r} must have leading size G={num_groups} (one per group "
+            f"of samples {tuple(batch_size)}); got shape {tuple(context.shape)}."
+        )
+    if isinstance(context, TensorDictBase):
+        return context.unsqueeze(1).expand(num_groups, group_size)
+    return context.unsqueeze(1).expand(num_groups, group_size, *context.shape[1:])
 
 
 def _module_device(module) -> torch.device:

@@ -45,7 +45,10 @@ class IndependentGroupCollector(GroupCollectorBase):
     Args:
         policy: see the protocol above.
         reward_fn: final samples ``[G, K, *event]`` -> ``[G, K]``, or a TensorDictModule reading
-            its first in_key and writing its first out_key.
+            the samples at its first in_key and writing its first out_key; a module that also
+            lists ``keys.reward_context`` (default ``"context"``) among its in_keys reads there
+            the group's context expanded to ``[G, K, ...]`` (a prompt-dependent reward; see
+            :func:`~torchrl_tmpo.collectors.group_collector_base.call_reward`).
         num_groups: G per iteration (default: all contexts; required without contexts).
         group_size: K, an integer >= 2 (required).
 
@@ -124,7 +127,7 @@ class IndependentGroupCollector(GroupCollectorBase):
         final = final.reshape(num_groups, group_size, *final.shape[1:])
         transitions = transitions.reshape(num_groups, group_size, -1)
         keys = self.keys
-        td = independent_groups(transitions, call_reward(self.reward_fn, final), keys=keys)
+        td = independent_groups(transitions, call_reward(self.reward_fn, final, cond, context_key=keys.reward_context), keys=keys)
         td.set(keys.sample, final)
         if cond is not None:
             td.set(keys.context, cond)

@@ -95,7 +95,10 @@ class TreeCollector(GroupCollectorBase):
 
     Keyword Args:
         reward_fn: leaves ``[G, K, *event]`` -> ``[G, K]``, or a TensorDictModule reading
-            its first in_key and writing its first out_key.
+            the leaves at its first in_key and writing its first out_key; a module that also
+            lists ``keys.reward_context`` (default ``"context"``) among its in_keys reads there
+            the tree's context expanded to ``[G, K, ...]`` (a prompt-dependent reward; see
+            :func:`~torchrl_tmpo.collectors.group_collector_base.call_reward`).
         branch_factor: b, an integer >= 2.
         scheduler: picks the branch levels each iteration (gets ``progress`` and ``iteration``);
             every answer must be distinct integers in ``[0, num_steps)``.
@@ -301,7 +304,7 @@ class TreeCollector(GroupCollectorBase):
         keys = self.keys
         td = TensorDict(batch_size=[num_groups], device=leaves.device)
         td.set(keys.transitions, transitions)
-        td.set(keys.episode_reward, call_reward(self.reward_fn, leaves))
+        td.set(keys.episode_reward, call_reward(self.reward_fn, leaves, cond, context_key=keys.reward_context))
         td.set(keys.path_index, path_index.clone())
         td.set(keys.path_weight, torch.ones(num_groups, group_size, depth, dtype=leaves.dtype, device=leaves.device))
         td.set(keys.sample, leaves)

@@ -145,6 +145,11 @@ class CollectorKeys:
     Both sampling collectors (``TreeCollector``, ``IndependentGroupCollector``):
         sample: ``("trajectories", "sample")`` final samples ``[G, K, *event]``.
         context: ``"context"`` the group's context ``[G, ...]`` (only with contexts).
+        reward_context: ``"context"`` where a TensorDictModule reward that lists it among its
+            in_keys reads the group's context, expanded to ``[G, K, ...]`` (the prompt of a
+            prompt-dependent reward; see
+            :func:`~torchrl_tmpo.collectors.group_collector_base.call_reward`). Not written to
+            the batch.
 
     ``TreeCollector``:
         root_noise: ``"root_noise"`` the tree's root noise ``[G, *event]``.
@@ -178,6 +183,7 @@ class CollectorKeys:
     path_weight: NestedKey = TrajectoryGroupKeys.path_weight
     sample: NestedKey = ("trajectories", "sample")
     context: NestedKey = "context"
+    reward_context: NestedKey = "context"
     root_noise: NestedKey = "root_noise"
     branch_levels: NestedKey = "branch_levels"
     nfe: NestedKey = "nfe"
