@@ -10,7 +10,7 @@ labels:
 
 * ``reward_max``: reward maximization (``FlowGRPOLoss``, Flow-SDE kernel);
 * ``reward_max_kl``: the same with a KL to the frozen SFT policy (``kl_to_ref_coeff`` =
-  ``REWARD_MAX_KL_COEFF``);
+  ``REWARD_MAX_KL_COEFF``, ``REWARD_MAX_KL_EPOCHS`` epochs per batch: WallDetour's frontier choice);
 * ``tmpo``: Uni-TMPO as in the paper (``TrajectoryMatchingLoss``, beta = 1, standardized rewards);
 * ``tmpo_recommended``: ``TrajectoryMatchingLoss.recommended(policy, reference)``.
 
@@ -55,11 +55,13 @@ from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, 
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
-# Placeholder: another engineer sets it from a sweep on tuning seeds.
-REWARD_MAX_KL_COEFF = 1.0
+# The setting examples/frontier.py chose for WallDetour on its tuning seeds (docs/findings.md, section 7):
+# Flow-GRPO's KL term at coefficient 10 with 4 optimizer epochs per batch. Not re-tuned for this task.
+REWARD_MAX_KL_COEFF = 10.0
+REWARD_MAX_KL_EPOCHS = 4
 METHODS = {
     "reward_max": {"loss": "reward_max"},
-    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": REWARD_MAX_KL_COEFF},
+    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": REWARD_MAX_KL_COEFF, "num_epochs": REWARD_MAX_KL_EPOCHS},
     "tmpo": {"loss": "tmpo", "beta": 1.0, "standardize": True},
     "tmpo_recommended": {"loss": "tmpo_recommended"},
 }

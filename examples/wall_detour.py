@@ -62,8 +62,10 @@ from torchrl_tmpo.modules import (  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
-# Chosen by examples/frontier.py on the tuning seeds 100-102 (docs/findings.md, section 7).
-REWARD_MAX_KL_COEFF = 1.0
+# Chosen by examples/frontier.py on the tuning seeds 100-102 (docs/findings.md, section 7): Flow-GRPO's
+# KL term at coefficient 10 with 4 optimizer epochs per batch (TrajectoryMatchingLoss.recommended: 1 epoch).
+REWARD_MAX_KL_COEFF = 10.0
+REWARD_MAX_KL_EPOCHS = 4
 METHODS = {
     "tmpo": {"loss": "tmpo", "kernel": "flow_sde", "beta": 1.0, "standardize": True},
     "tmpo_raw": {"loss": "tmpo", "kernel": "flow_sde", "beta": 10.0, "standardize": False},
@@ -71,7 +73,8 @@ METHODS = {
     "tmpo_anchored_raw": {"loss": "tmpo", "kernel": "flow_sde", "beta": 10.0, "standardize": False,
                           "target": "anchored"},
     "tmpo_recommended": {"loss": "tmpo_recommended", "kernel": "flow_sde"},
-    "reward_max_kl": {"loss": "reward_max", "kernel": "flow_sde", "kl_to_ref_coeff": REWARD_MAX_KL_COEFF},
+    "reward_max_kl": {"loss": "reward_max", "kernel": "flow_sde", "kl_to_ref_coeff": REWARD_MAX_KL_COEFF,
+                      "num_epochs": REWARD_MAX_KL_EPOCHS},
     "reward_max_flow_sde": {"loss": "reward_max", "kernel": "flow_sde"},
     "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
 }

@@ -28,7 +28,7 @@ _TARGETS = ("paper", "anchored")
 
 #: Inverse temperature of :meth:`TrajectoryMatchingLoss.recommended` (raw rewards), chosen by
 #: ``examples/frontier.py`` on the tuning seeds (100-102) of WallDetour.
-RECOMMENDED_BETA = 3.0
+RECOMMENDED_BETA = 1.0
 
 
 class TrajectoryMatchingLoss(TrajectoryGroupLoss):
@@ -156,7 +156,9 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         ``examples/frontier.py`` chose on its tuning seeds for WallDetour; it is an inverse
         temperature on the reward's own scale, so rescale it with your reward (a success
         bonus of 1 against efficiency differences of ~0.02 here). Train with one optimizer
-        step per collected batch (``num_epochs=1``), the setting the frontier chose.
+        step per collected batch (``num_epochs=1``), the setting the frontier chose: the
+        matching loss has no trust region, and with 4 epochs per batch it collapsed onto one
+        route or diverged on most seeds at every beta.
 
         Args:
             actor: the policy being trained.
