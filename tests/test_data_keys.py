@@ -91,14 +91,27 @@ def test_renamed_keys_flow_from_the_collector_to_both_losses(kind):
 
 
 def test_a_renamed_recorded_log_prob_alone_needs_only_set_keys_sample_log_prob():
-    sampler = _sampler().set_keys(log_prob="sample_log_prob")
+    sampler = _sampler().set_keys(log_prob="recorded_log_prob")
     td = next(iter(_collector("independent", sampler)))
-    assert "sample_log_prob" in td["transitions"].keys() and "log_prob" not in td["transitions"].keys()
+    assert "recorded_log_prob" in td["transitions"].keys() and "log_prob" not in td["transitions"].keys()
     for loss in _losses(sampler):
         with pytest.raises(KeyError, match="log_prob"):
             loss(td)
-        loss.set_keys(sample_log_prob="sample_log_prob")
+        loss.set_keys(sample_log_prob="recorded_log_prob")
         assert torch.isfinite(_value(loss(td)))
+
+
+def test_torchrl_names_of_the_recorded_log_prob_need_no_set_keys():
+    # TorchRL's actors write action_log_prob (older versions sample_log_prob): read as a fallback.
+    reference = None
+    for name in ("log_prob", "sample_log_prob", "action_log_prob"):
+        sampler = _sampler().set_keys(log_prob=name)
+        td = next(iter(_collector("independent", sampler)))
+        values = [_value(loss(td)) for loss in _losses(sampler)]
+        if reference is None:
+            reference = values
+        for value, expected in zip(values, reference):
+            torch.testing.assert_close(value, expected)
 
 
 def test_default_keys_are_unchanged():
