@@ -29,6 +29,8 @@ QUICK_CONFIGS = {
 # cached pre-training and an interrupted run are all restored.
 STOP_AFTER = {"five_peaks.py": 3, "five_modes_flow.py": 4, "tree_toy.py": 4, "wall_detour.py": 3}
 STOP_AFTER["t2i_digits.py"] = 5  # inside tree_grpo, after flow_grpo and flow_grpo_kl finished
+QUICK_CONFIGS["torchrl_agent.py"] = ["--quick", "--iterations", "4", "--checkpoint-every", "2"]
+STOP_AFTER["torchrl_agent.py"] = 5  # inside ppo (its first checkpoint), after matching and flow_grpo finished
 
 
 def _without_run_specifics(value, key=None):
