@@ -27,7 +27,7 @@ trains peft adapters only, with the adapter-disabled model as the reference.
     python examples/t2i_digits.py --quick --out runs/t2i_digits_quick       # < 2 min
     python examples/t2i_digits.py --model sd3-tiny --lora 4 --reward mix --out runs/t2i_sd3_lora
 
-Writes ``metrics.json`` (per row: time per iteration, task and other reward, latent and feature
+Writes ``metrics.json`` (per row: wall-clock and CPU time per iteration, task and other reward, latent and feature
 diversity, near-duplicate rate, policy entropy; mean, spread and per-seed values), ``table.md``,
 ``samples.png`` (3 prompts x rows x 3 samples), ``curves.png``, TorchRL CSV logs and
 ``checkpoint.pt`` (``--resume`` continues a killed run).
@@ -102,8 +102,8 @@ ROWS = {
     "matching_fixed_levels": {"collector": "fixed", "loss": "tmpo"},
     "tmpo_score_mean": {"collector": "coarse_to_fine", "loss": "tmpo", "score_reduction": "mean"},
 }
-COLUMNS = ("time_per_iteration_s", "task_reward", "other_reward", "latent_diversity", "feature_diversity",
-           "near_duplicate_rate", "correctness", "stroke", "policy_entropy", "policy_max_prob")
+COLUMNS = ("time_per_iteration_s", "time_per_iteration_cpu_s", "task_reward", "other_reward", "latent_diversity",
+           "feature_diversity", "near_duplicate_rate", "correctness", "stroke", "policy_entropy", "policy_max_prob")
 
 
 def parse_args() -> argparse.Namespace:
@@ -276,10 +276,11 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
         mix.set_iteration(data.iteration)  # the reward schedule follows the collector's iteration
     progress = tqdm(data, total=args.iterations, initial=start, desc=f"{name} seed {seed}", leave=False,
                     disable=None)
-    tick = time.perf_counter()
+    tick = (time.perf_counter(), time.process_time())
     for iteration, batch in enumerate(progress, start):
         out = train_step(loss_module, optimizer, batch)
-        times.append(time.perf_counter() - tick)  # collection + update (checkpointing excluded)
+        # collection + update (checkpointing excluded): wall-clock and CPU seconds of this process
+        times.append([time.perf_counter() - tick[0], time.process_time() - tick[1]])
         row = {"reward": batch["trajectories", "episode_reward"].mean().item(), "loss": out["loss"].item()}
         for key in ("policy_entropy", "policy_max_prob", "kl_to_ref"):
             if key in out.keys():
@@ -293,9 +294,12 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
                                                       "optimizer": optimizer.state_dict(),
                                                       "collector": data.state_dict(), "curve": curve,
                                                       "times": times})
-        tick = time.perf_counter()
+        tick = (time.perf_counter(), time.process_time())
     result = evaluate(args, policy, rewards, seed)
-    result["time_per_iteration_s"] = sorted(times)[len(times) // 2]  # median: robust to warm-up and load
+    # Medians over iterations (robust to the first iteration's warm-up); on a shared machine the CPU
+    # time is the measure to compare (the wall-clock time includes waiting for a core).
+    result["time_per_iteration_s"] = sorted(wall for wall, _ in times)[len(times) // 2]
+    result["time_per_iteration_cpu_s"] = sorted(cpu for _, cpu in times)[len(times) // 2]
     for key in ("policy_entropy", "policy_max_prob"):
         values = [row[key] for row in curve if key in row]
         result[key] = sum(values) / len(values) if values else None
@@ -311,6 +315,13 @@ def stats(values: list) -> dict:
     return {"mean": tensor.mean().item(), "std": tensor.std(unbiased=False).item(), "per_seed": values}
 
 
+def relative_times(rows: dict, column: str) -> dict:
+    """Each trained row's mean time per iteration over Flow-GRPO's (the paper: tree rows 0.57x)."""
+    reference = rows.get("flow_grpo", {}).get(column, {}).get("mean")
+    return {name: row[column]["mean"] / reference for name, row in rows.items()
+            if reference and row[column]["mean"] is not None}
+
+
 def write_table(args, rows: dict, relative: dict) -> None:
     def cell(summary, digits=3):
         if summary["mean"] is None:
@@ -319,12 +330,13 @@ def write_table(args, rows: dict, relative: dict) -> None:
 
     lines = [f"T2I digits ({args.model}{f', LoRA r={args.lora}' if args.lora else ''}), reward `{args.reward}`, "
              f"{args.seeds} seed(s), {args.iterations} iterations, K={args.group_size}, {args.steps} steps", "",
-             "| Method | Time / iter (s) | vs Flow-GRPO | Task reward ↑ | Other reward ↑ | Latent div. ↑ | "
+             "| Method | CPU time / iter (s) | vs Flow-GRPO | Task reward ↑ | Other reward ↑ | Latent div. ↑ | "
              "Feature div. ↑ | Near-dup. ↓ | Policy entropy |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, row in rows.items():
         ratio = relative.get(name)
-        lines.append(f"| {name} | {cell(row['time_per_iteration_s'], 2)} | {'-' if ratio is None else f'{ratio:.2f}x'} "
+        lines.append(f"| {name} | {cell(row['time_per_iteration_cpu_s'], 2)} "
+                     f"| {'-' if ratio is None else f'{ratio:.2f}x'} "
                      f"| {cell(row['task_reward'])} | {cell(row['other_reward'])} | {cell(row['latent_diversity'])} "
                      f"| {cell(row['feature_diversity'])} | {cell(row['near_duplicate_rate'])} "
                      f"| {cell(row['policy_entropy'], 2)} |")
@@ -375,7 +387,8 @@ def main() -> None:
                 if ROWS[name] is None:  # base: the pre-trained model
                     policy, _, _ = make_policy(args, velocity, seed)
                     run = {**evaluate(args, policy, make_rewards(args, classifier, 1), seed), "curve": [],
-                           "time_per_iteration_s": None, "policy_entropy": None, "policy_max_prob": None}
+                           "time_per_iteration_s": None, "time_per_iteration_cpu_s": None, "policy_entropy": None,
+                           "policy_max_prob": None}
                 else:
                     run = train(args, name, ROWS[name], velocity, classifier, seed, logger, checkpoint)
                 checkpoint.finish(f"{name}/seed{seed}", run)
@@ -383,26 +396,27 @@ def main() -> None:
     rows = {name: {"setting": result["setting"], **{column: stats([run[column] for run in result["runs"]])
                                                     for column in COLUMNS}}
             for name, result in results.items()}
-    reference = rows.get("flow_grpo", {}).get("time_per_iteration_s", {}).get("mean")
-    relative = {name: row["time_per_iteration_s"]["mean"] / reference for name, row in rows.items()
-                if reference and row["time_per_iteration_s"]["mean"] is not None}
+    relative = relative_times(rows, "time_per_iteration_s")
+    relative_cpu = relative_times(rows, "time_per_iteration_cpu_s")
     plot(args, results)
-    write_table(args, rows, relative)
+    write_table(args, rows, relative_cpu)
     metrics = {"config": script_config(args), "seconds": time.perf_counter() - started,
                "classifier_heldout_accuracy": classifier.heldout_accuracy,
                "duplicate_threshold": DUPLICATE_THRESHOLD, "rows": rows,
-               "time_per_iteration_vs_flow_grpo": relative}
+               "time_per_iteration_vs_flow_grpo": relative, "time_per_iteration_cpu_vs_flow_grpo": relative_cpu}
     write_json(args.out / "metrics.json", metrics, indent=2)
     print(f"T2I digits ({args.model}), reward {args.reward}, {args.seeds} seed(s), {args.iterations} iterations, "
           f"{metrics['seconds']:.0f} s")
-    print(f"{'row':24s} {'s/iter':>7s} {'vs GRPO':>7s} {'task':>6s} {'other':>6s} {'latent':>7s} {'feature':>7s} "
+    print(f"{'row':24s} {'cpu s/it':>8s} {'vs GRPO':>7s} {'wall s/it':>9s} {'task':>6s} {'other':>6s} {'latent':>7s} "
+          f"{'feature':>7s} "
           f"{'dup':>5s} {'p-ent':>6s}")
     for name, row in rows.items():
         def value(column, digits=3):
             mean = row[column]["mean"]
             return "-" if mean is None else f"{mean:.{digits}f}"
-        ratio = relative.get(name)
-        print(f"{name:24s} {value('time_per_iteration_s', 2):>7s} {'-' if ratio is None else f'{ratio:.2f}x':>7s} "
+        ratio = relative_cpu.get(name)
+        print(f"{name:24s} {value('time_per_iteration_cpu_s', 2):>8s} {'-' if ratio is None else f'{ratio:.2f}x':>7s} "
+              f"{value('time_per_iteration_s', 2):>9s} "
               f"{value('task_reward'):>6s} {value('other_reward'):>6s} {value('latent_diversity'):>7s} "
               f"{value('feature_diversity'):>7s} {value('near_duplicate_rate'):>5s} "
               f"{value('policy_entropy', 2):>6s}")

@@ -174,10 +174,10 @@ def _check_t2i_outputs(out: Path, rows: list[str], seeds: int):
             assert all(0.0 <= value <= 1.0 for value in row[column]["per_seed"]), (name, column)
         assert all(value >= 0.0 for value in row["latent_diversity"]["per_seed"] + row["feature_diversity"]["per_seed"])
         trained = name != "base"
-        assert (row["time_per_iteration_s"]["mean"] is not None) == trained
-        if trained:
-            assert all(value > 0.0 for value in row["time_per_iteration_s"]["per_seed"])
-            assert row["time_per_iteration_s"]["std"] >= 0.0
+        for column in ("time_per_iteration_s", "time_per_iteration_cpu_s"):
+            assert (row[column]["mean"] is not None) == trained
+            if trained:
+                assert all(value > 0.0 for value in row[column]["per_seed"]) and row[column]["std"] >= 0.0
         # The matching losses report the entropy of the policy's distribution over a group (0 ... log K).
         matching = trained and row["setting"]["loss"] != "flow_grpo"
         assert (row["policy_entropy"]["mean"] is not None) == matching, name
@@ -199,6 +199,7 @@ def test_t2i_digits_quick_run_writes_every_row_and_valid_files(tmp_path):
     assert metrics["config"]["model"] == "flux-tiny" and metrics["config"]["lora"] is None
     assert set(metrics["time_per_iteration_vs_flow_grpo"]) == set(rows) - {"base"}
     assert metrics["time_per_iteration_vs_flow_grpo"]["flow_grpo"] == 1.0
+    assert set(metrics["time_per_iteration_cpu_vs_flow_grpo"]) == set(rows) - {"base"}
 
 
 @pytest.mark.slow
