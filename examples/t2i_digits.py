@@ -23,7 +23,7 @@ probability of the prompted digit, GenEval's role), ``preference`` (``StrokeRewa
 thickness, PickScore's role) and ``mix`` (``ScheduledRewardMix``, 3:1 -> 1:3). ``--lora RANK``
 trains peft adapters only, with the adapter-disabled model as the reference.
 
-    python examples/t2i_digits.py --out runs/t2i_digits                     # ~20 min on 2 cores
+    python examples/t2i_digits.py --out runs/t2i_digits                     # 3 seeds, ~12 min (one thread)
     python examples/t2i_digits.py --quick --out runs/t2i_digits_quick       # < 2 min
     python examples/t2i_digits.py --model sd3-tiny --lora 4 --reward mix --out runs/t2i_sd3_lora
 
