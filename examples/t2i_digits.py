@@ -20,7 +20,9 @@ ten digits every iteration), seeds, group size K, denoising steps and images per
 
 Reward protocols (``--reward``): ``correctness`` (``DigitCorrectnessReward``: a classifier's
 probability of the prompted digit, GenEval's role), ``preference`` (``StrokeReward``: stroke
-thickness, PickScore's role) and ``mix`` (``ScheduledRewardMix``, 3:1 -> 1:3). ``--lora RANK``
+thickness, PickScore's role) and ``mix`` (``ScheduledRewardMix``, 3:1 -> 1:3). ``task_reward`` is
+the trained reward (for ``mix``, the mix at its final 1:3 weights), ``other_reward`` the other one
+(stroke for ``correctness``; correctness for ``preference`` and ``mix``). ``--lora RANK``
 trains peft adapters only, with the adapter-disabled model as the reference.
 
     python examples/t2i_digits.py --out runs/t2i_digits                     # 3 seeds, ~12 min (one thread)
