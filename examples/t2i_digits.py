@@ -8,7 +8,8 @@ ten digits every iteration), seeds, group size K, denoising steps and images per
 
 * ``base``: the pre-trained model, no RL;
 * ``flow_grpo``: K independent samples per prompt (``IndependentGroupCollector``), ``FlowGRPOLoss``;
-* ``flow_grpo_kl``: the same plus ``kl_to_ref_coeff = KL_COEFF`` to the pre-trained model;
+* ``flow_grpo_kl``: the same plus ``kl_to_ref_coeff = KL_COEFF`` to the pre-trained model, ``KL_EPOCHS``
+  optimizer epochs per batch (the frontier's WallDetour choice);
 * ``tree_grpo``: a random-window tree (``TreeCollector`` + ``RandomWindowScheduler``), ``FlowGRPOLoss``;
 * ``tmpo``: Uni-TMPO as in the paper: coarse-to-fine tree, ``TrajectoryMatchingLoss`` (paper
   target, beta 1, standardized rewards);
@@ -87,8 +88,10 @@ from torchrl_tmpo.trainers import (  # noqa: E402
     write_json,
 )
 
-# Flow-GRPO + KL's coefficient: a placeholder until the frontier sweep on this task sets it.
-KL_COEFF = 1.0
+# Flow-GRPO + KL: the setting examples/frontier.py chose on WallDetour's tuning seeds (KL coefficient 10,
+# 4 optimizer epochs per batch; docs/findings.md, section 7). Not re-tuned for images.
+KL_COEFF = 10.0
+KL_EPOCHS = 4
 # Two samples closer than this (L2 over the 64 pixels in [-1, 1]) are near-duplicates: about half
 # the mean distance between two real digits of the same class (3.9).
 DUPLICATE_THRESHOLD = 2.0
@@ -96,7 +99,8 @@ SAMPLE_PROMPTS = (2, 5, 8)  # the prompts shown in samples.png
 ROWS = {
     "base": None,
     "flow_grpo": {"collector": "independent", "loss": "flow_grpo"},
-    "flow_grpo_kl": {"collector": "independent", "loss": "flow_grpo", "kl_to_ref_coeff": KL_COEFF},
+    "flow_grpo_kl": {"collector": "independent", "loss": "flow_grpo", "kl_to_ref_coeff": KL_COEFF,
+                     "num_epochs": KL_EPOCHS},
     "tree_grpo": {"collector": "random_window", "loss": "flow_grpo"},
     "tmpo": {"collector": "coarse_to_fine", "loss": "tmpo"},
     "tmpo_recommended": {"collector": "coarse_to_fine", "loss": "tmpo_recommended"},
@@ -280,7 +284,7 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
                     disable=None)
     tick = (time.perf_counter(), time.process_time())
     for iteration, batch in enumerate(progress, start):
-        out = train_step(loss_module, optimizer, batch)
+        out = train_step(loss_module, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
         # collection + update (checkpointing excluded): wall-clock and CPU seconds of this process
         times.append([time.perf_counter() - tick[0], time.process_time() - tick[1]])
         row = {"reward": batch["trajectories", "episode_reward"].mean().item(), "loss": out["loss"].item()}
