@@ -54,15 +54,19 @@ from torchrl_tmpo.objectives.functional import boltzmann_log_target  # noqa: E40
 from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
 MODE_RADIUS = 0.35
-# Chosen by examples/frontier.py on the tuning seeds 100-102 of this toy (docs/findings.md, section 7).
-TOY_RECOMMENDED_BETA = 10.0
+# Chosen by examples/frontier.py on the tuning seeds 100-102 of this toy (docs/findings.md, section 7), both with
+# 4 optimizer epochs per batch. On this toy no setting of either family kept the modes at reward-max's reward,
+# so the rule picked collapsed settings (anchored beta 20; the KL family's highest reward, coefficient 0.1).
+TOY_RECOMMENDED_BETA = 20.0
 TOY_REWARD_MAX_KL_COEFF = 0.1
+TOY_EPOCHS = 4
 METHODS = {
     "tmpo": {"loss": "tmpo"},
     "tmpo_anchored": {"loss": "tmpo", "target": "anchored"},
-    "tmpo_recommended": {"loss": "tmpo_recommended", "loss_kwargs": {"beta": TOY_RECOMMENDED_BETA}},
+    "tmpo_recommended": {"loss": "tmpo_recommended", "loss_kwargs": {"beta": TOY_RECOMMENDED_BETA},
+                         "num_epochs": TOY_EPOCHS},
     "reward_max": {"loss": "reward_max"},
-    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": TOY_REWARD_MAX_KL_COEFF},
+    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": TOY_REWARD_MAX_KL_COEFF, "num_epochs": TOY_EPOCHS},
 }
 
 
