@@ -72,13 +72,13 @@ from torchrl_tmpo.envs import (  # noqa: E402
 from torchrl_tmpo.metrics import diversity_summary  # noqa: E402
 from torchrl_tmpo.modules import (  # noqa: E402
     AdapterDisabledReference,
+    ClassConditionalMLPVelocity,
     ClassPromptEmbedding,
     DiffusersVelocity,
     FlowSampler,
     FlowSDE,
     add_lora_adapters,
 )
-from torchrl_tmpo.modules.class_mlp_velocity import ClassConditionalMLPVelocity  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.trainers import (  # noqa: E402
     ExperimentCheckpoint,

@@ -2,6 +2,7 @@
 
 from torchrl_tmpo.modules.action_chunk_policy import ActionChunkPolicy
 from torchrl_tmpo.modules.class_conditioning import ClassPromptEmbedding
+from torchrl_tmpo.modules.class_mlp_velocity import ClassConditionalMLPVelocity
 from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity, latent_image_ids, pack_latents, unpack_latents
 from torchrl_tmpo.modules.distribution_actor import DistributionActor
 from torchrl_tmpo.modules.flow_sampler import FlowSampler, MomentGuard, time_grid
@@ -29,6 +30,7 @@ __all__ = [
     "ActionChunkPolicy",
     "AdapterDisabledReference",
     "ChunkVelocity",
+    "ClassConditionalMLPVelocity",
     "ClassPromptEmbedding",
     "DEFAULT_LORA_TARGET_MODULES",
     "DiffusersVelocity",
