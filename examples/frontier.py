@@ -213,30 +213,38 @@ def choose(task: str, tuning: dict[str, dict], settings: dict[str, dict]) -> dic
 
 def plot_frontier(task: str, report: dict[str, dict], settings: dict[str, dict], start: dict, chosen: dict,
                   path: Path) -> None:
-    fig, axis = plt.subplots(figsize=(6.4, 4.8))
+    """Two panels: every setting, and a zoom on the settings that kept at least half the start's diversity."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
     colors = dict(zip(TASKS[task]["families"], ["k", "tab:gray", "tab:blue", "tab:red", "tab:orange"]))
-    for family in TASKS[task]["families"]:
-        for epochs, style in zip(EPOCHS, ("-", "--")):
-            names = [n for n, e in settings.items() if e["family"] == family and e["num_epochs"] == epochs]
-            x = [report[n]["reward"]["mean"] for n in names]
-            y = [report[n]["diversity"]["mean"] for n in names]
-            axis.errorbar(x, y, xerr=[report[n]["reward"]["std"] for n in names],
-                          yerr=[report[n]["diversity"]["std"] for n in names], ls=style, marker="o", ms=4,
-                          color=colors[family], capsize=2, lw=1, label=f"{family}, {epochs} epoch(s)")
-            for name in names:
-                entry = settings[name]
-                if entry["parameter"]:
-                    axis.annotate(f"{entry['value']:g}", (report[name]["reward"]["mean"],
-                                                          report[name]["diversity"]["mean"]), fontsize=6)
-    for name in chosen.values():
-        axis.scatter(report[name]["reward"]["mean"], report[name]["diversity"]["mean"], s=160, facecolors="none",
-                     edgecolors="green", lw=1.5)
-    axis.scatter([start["reward"]], [start["diversity"]], marker="*", s=180, c="green", label="start (SFT / base)")
-    axis.set(xlabel=f"{TASKS[task]['reward']} (seeds {REPORT_SEEDS[0]}-{REPORT_SEEDS[-1]})",
-             ylabel=TASKS[task]["diversity"],
-             title=f"{task}: mean ± std over the reported seeds; circled: chosen on seeds 100-102")
-    axis.title.set_fontsize(8)
-    axis.legend(fontsize=6, loc="best")
+    for axis in axes:
+        for family in TASKS[task]["families"]:
+            for epochs, style in zip(EPOCHS, ("-", "--")):
+                names = [n for n, e in settings.items() if e["family"] == family and e["num_epochs"] == epochs]
+                x = [report[n]["reward"]["mean"] for n in names]
+                y = [report[n]["diversity"]["mean"] for n in names]
+                axis.errorbar(x, y, xerr=[report[n]["reward"]["std"] for n in names],
+                              yerr=[report[n]["diversity"]["std"] for n in names], ls=style, marker="o", ms=4,
+                              color=colors[family], capsize=2, lw=1, label=f"{family}, {epochs} epoch(s)")
+                for name in names:
+                    if settings[name]["parameter"]:
+                        axis.annotate(f"{settings[name]['value']:g}", (report[name]["reward"]["mean"],
+                                                                       report[name]["diversity"]["mean"]), fontsize=6)
+        for name in chosen.values():
+            axis.scatter(report[name]["reward"]["mean"], report[name]["diversity"]["mean"], s=160,
+                         facecolors="none", edgecolors="green", lw=1.5)
+        axis.scatter([start["reward"]], [start["diversity"]], marker="*", s=180, c="green", label="start (SFT / base)")
+        axis.set(xlabel=f"{TASKS[task]['reward']} (seeds {REPORT_SEEDS[0]}-{REPORT_SEEDS[-1]})",
+                 ylabel=TASKS[task]["diversity"])
+    diverse = [n for n in settings if report[n]["diversity"]["mean"] >= 0.5 * start["diversity"]]
+    if diverse:
+        rewards = [report[n]["reward"]["mean"] for n in diverse] + [start["reward"]]
+        margin = 0.1 * (max(rewards) - min(rewards)) + 1e-3
+        axes[1].set(xlim=(min(rewards) - margin, max(rewards) + margin), ylim=(0.45 * start["diversity"], 1.02))
+    axes[0].set_title(f"{task}: every setting, mean ± std over the reported seeds; circled: chosen on seeds "
+                      f"{TUNING_SEEDS[0]}-{TUNING_SEEDS[-1]}", fontsize=8)
+    axes[1].set_title("zoom: settings that kept at least half the start's diversity (labels: swept value)",
+                      fontsize=8)
+    axes[0].legend(fontsize=6, loc="best")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
