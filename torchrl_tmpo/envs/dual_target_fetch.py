@@ -184,11 +184,16 @@ def _make_fetch_core(block_left: bool = False, start_range: float = 0.02, action
     return DualTargetFetchWrapper(DualTargetFetchCore(), action_repeat=action_repeat, max_episode_steps=episode_steps)
 
 
-def target_at(block_position: np.ndarray, rest_height: float, threshold: float = 0.05) -> int:
-    """The goal a block at ``block_position`` ``[3]`` rests on (:data:`TARGET_NONE` if none)."""
+def target_at(block_position: np.ndarray, rest_height: float, threshold: float = 0.05,
+              goals: dict[int, np.ndarray] | None = None) -> int:
+    """The goal a block at ``block_position`` ``[3]`` rests on (:data:`TARGET_NONE` if none).
+
+    ``goals`` maps each target to its ``(x, y)`` centre (default: this Fetch scene's
+    :func:`goal_positions`; the robosuite task passes its own).
+    """
     if block_position[2] > rest_height + _REST_TOLERANCE:
         return TARGET_NONE
-    for target, goal in goal_positions().items():
+    for target, goal in (goal_positions() if goals is None else goals).items():
         if np.linalg.norm(block_position[:2] - goal) < threshold:
             return target
     return TARGET_NONE

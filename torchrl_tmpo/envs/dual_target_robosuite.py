@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_tmpo.envs.dual_target_fetch import TARGET_LEFT, TARGET_NONE, TARGET_RIGHT
+from torchrl_tmpo.envs.dual_target_fetch import TARGET_LEFT, TARGET_NONE, TARGET_RIGHT, target_at
 from torchrl_tmpo.envs.robosuite_env import robosuite_env
 from torchrl_tmpo.envs.shared_reset import grouped_env
 
@@ -56,7 +56,6 @@ ROBOSUITE_OBSERVATION_KEYS = ["cube_pos", "robot0_eef_pos", "robot0_gripper_qpos
 ROBOSUITE_ACTION_DIM = 7
 _OBSTACLE_HALF_SIZE = (0.05, 0.05, 0.03)
 _TABLE_TOP_Z = 0.8
-_REST_TOLERANCE = 0.01
 CUBE_POSITION, EEF_POSITION, FINGERS = slice(0, 3), slice(3, 6), slice(6, 8)
 _registered: dict[str, type] = {}
 
@@ -68,12 +67,7 @@ def robosuite_goal_positions() -> dict[int, np.ndarray]:
 
 def robosuite_target_at(cube_position: np.ndarray, rest_height: float, threshold: float = 0.05) -> int:
     """The region a cube at ``cube_position`` ``[3]`` rests on (:data:`TARGET_NONE` if none)."""
-    if cube_position[2] > rest_height + _REST_TOLERANCE:
-        return TARGET_NONE
-    for target, goal in robosuite_goal_positions().items():
-        if np.linalg.norm(cube_position[:2] - goal) < threshold:
-            return target
-    return TARGET_NONE
+    return target_at(cube_position, rest_height, threshold, goals=robosuite_goal_positions())
 
 
 def register_dual_target_lift() -> type:
