@@ -1,9 +1,8 @@
 """DistributionActor against torch.distributions: log-densities, Gaussian moments, KLs, records, errors."""
 
-import copy
-
 import pytest
 import torch
+from conftest import perturbed_copy
 from tensordict import TensorDict
 from tensordict.nn import (
     NormalParamExtractor,
@@ -28,15 +27,6 @@ def _actor(distribution_class=TanhNormal, seed=0):
                               NormalParamExtractor())
     return ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]), in_keys=["loc", "scale"],
                               distribution_class=distribution_class, return_log_prob=True)
-
-
-def _perturbed(actor, scale=0.3, seed=5):
-    reference = copy.deepcopy(actor)
-    generator = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in reference.parameters():
-            p.add_(scale * torch.randn(p.shape, generator=generator))
-    return reference
 
 
 def _transitions(actor, batch=(3, 5), seed=1):
@@ -126,7 +116,7 @@ def test_transition_moments_are_the_base_gaussians(name):
 @pytest.mark.parametrize("name", sorted(DISTRIBUTIONS))
 def test_kl_to_equals_torch_kl_divergence(name, reduction):
     actor = _actor(DISTRIBUTIONS[name])
-    reference = _perturbed(actor)
+    reference = perturbed_copy(actor)
     transitions = _transitions(actor)
     kl = DistributionActor(actor).kl_to(DistributionActor(reference), transitions, reduction=reduction)
     own = D.kl_divergence(actor.get_dist(transitions.clone()), reference.get_dist(transitions.clone()))
@@ -157,7 +147,7 @@ def _quadrature_kl(p, q, low=-60.0, high=60.0, points=200_001):
 
 def test_kl_to_without_a_closed_form_is_a_monte_carlo_estimate():
     actor = _student_t_actor()
-    reference = _perturbed(actor, scale=0.2)
+    reference = perturbed_copy(actor, scale=0.2)
     transitions = _transitions(actor, batch=(2,))
     with pytest.raises(NotImplementedError):  # torch has no StudentT rule: the Monte Carlo path is taken
         D.kl_divergence(actor.get_dist(transitions.clone()), reference.get_dist(transitions.clone()))
@@ -181,7 +171,7 @@ def test_a_categorical_policy_uses_the_closed_form_and_has_no_gaussian_moments()
     logits = TensorDictModule(torch.nn.Linear(OBSERVATION_DIM, 4), ["observation"], ["logits"])
     module = ProbabilisticTensorDictModule(in_keys=["logits"], out_keys=["action"], distribution_class=D.Categorical)
     actor = ProbabilisticTensorDictSequential(logits, module)
-    reference = _perturbed(actor)
+    reference = perturbed_copy(actor)
     transitions = _transitions(actor)
     policy = DistributionActor(actor)
     torch.testing.assert_close(policy.log_prob(transitions), actor.get_dist(transitions.clone()).log_prob(
@@ -256,7 +246,7 @@ def test_a_bare_plain_normal_actor_is_refused_with_the_adapter_named():
 @pytest.mark.parametrize("reduction", ["sum", "mean"])
 def test_the_losses_reference_kl_is_the_mean_kl_divergence(reduction):
     actor = _actor(IndependentNormal)
-    reference = _perturbed(actor)
+    reference = perturbed_copy(actor)
     td = _groups(actor)
     if reduction == "mean":
         td["transitions"]["log_prob"] = DistributionActor(actor).log_prob(td["transitions"], reduction="mean").detach()
@@ -275,7 +265,7 @@ def test_the_losses_reference_kl_is_the_mean_kl_divergence(reduction):
 @pytest.mark.parametrize("make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss], ids=["tm", "grpo"])
 def test_micro_batch_gives_the_one_pass_gradient_with_the_adapter(make_loss):
     actor = _actor(TanhNormal)
-    reference = DistributionActor(_perturbed(actor))
+    reference = DistributionActor(perturbed_copy(actor))
     td = _groups(actor)
     grads = []
     for micro_batch in (None, 5):
