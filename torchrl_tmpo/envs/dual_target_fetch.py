@@ -409,23 +409,45 @@ def dual_target_fetch_demonstrations(
         >>> data["x"].shape[1:], data["cond", "observation"].shape[1:], sorted(set(data["target"].tolist()))
         (torch.Size([4, 4]), torch.Size([25]), [1, 2])
     """
-    rng = np.random.default_rng(seed)
     env = make_dual_target_fetch(False, max_episode_steps, action_repeat=action_repeat)
+    try:
+        return chunked_scripted_demonstrations(
+            env, scripted_fetch_episode, episodes_per_target, horizon=horizon, action_dim=4, seed=seed,
+            action_noise=action_noise, goal_jitter=goal_jitter,
+        )
+    finally:
+        env.close()
+
+
+def chunked_scripted_demonstrations(
+    env, scripted_episode, episodes_per_target: int, *, horizon: int, action_dim: int, seed: int,
+    action_noise: float, goal_jitter: float,
+) -> TensorDict:
+    """Runs ``scripted_episode`` to each target (LEFT first, then RIGHT) and cuts the successful
+    episodes into action chunks: the layout of :func:`dual_target_fetch_demonstrations`, for
+    either simulator (``scripted_episode(env, target, seed=, rng=, action_noise=, goal_jitter=)``
+    returns ``actions``, ``observations``, ``target`` and ``success``).
+    """
+    rng = np.random.default_rng(seed)
     chunks, observations, targets, episodes = [], [], [], []
     for episode in range(2 * episodes_per_target):
         target = TARGET_LEFT if episode < episodes_per_target else TARGET_RIGHT
-        demo = scripted_fetch_episode(env, target, seed=seed * 100_003 + episode, rng=rng, action_noise=action_noise,
-                                      goal_jitter=goal_jitter)
+        demo = scripted_episode(env, target, seed=seed * 100_003 + episode, rng=rng, action_noise=action_noise,
+                                goal_jitter=goal_jitter)
         if not demo["success"]:
             continue
-        actions = np.concatenate([demo["actions"], np.zeros((horizon, 4))])
+        actions = np.concatenate([demo["actions"], np.zeros((horizon, action_dim))])
         for t in range(len(demo["actions"])):
             chunks.append(actions[t : t + horizon])
             observations.append(demo["observations"][t])
             targets.append(demo["target"])
             episodes.append(episode)
-    env.close()
     count = len(chunks)
+    if not count:
+        raise RuntimeError(
+            f"no scripted demonstration succeeded ({scripted_episode.__name__}, {2 * episodes_per_target} "
+            "episodes); check the controller and the step budget."
+        )
     return TensorDict(
         {
             "x": torch.tensor(np.stack(chunks), dtype=torch.float32),

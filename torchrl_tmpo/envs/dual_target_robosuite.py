@@ -32,7 +32,13 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_tmpo.envs.dual_target_fetch import TARGET_LEFT, TARGET_NONE, TARGET_RIGHT, target_at
+from torchrl_tmpo.envs.dual_target_fetch import (
+    TARGET_LEFT,
+    TARGET_NONE,
+    TARGET_RIGHT,
+    chunked_scripted_demonstrations,
+    target_at,
+)
 from torchrl_tmpo.envs.robosuite_env import robosuite_env
 from torchrl_tmpo.envs.shared_reset import grouped_env
 
@@ -247,31 +253,11 @@ def dual_target_robosuite_demonstrations(
     action_noise: float = 0.1, goal_jitter: float = 0.02,
 ) -> TensorDict:
     """Chunked BC data from scripted LEFT and RIGHT robosuite episodes (the Fetch layout, A = 7)."""
-    rng = np.random.default_rng(seed)
     env = make_dual_target_robosuite(False, max_episode_steps)
-    chunks, observations, targets, episodes = [], [], [], []
-    for episode in range(2 * episodes_per_target):
-        target = TARGET_LEFT if episode < episodes_per_target else TARGET_RIGHT
-        demo = scripted_robosuite_episode(env, target, seed=seed * 100_003 + episode, rng=rng,
-                                          action_noise=action_noise, goal_jitter=goal_jitter)
-        if not demo["success"]:
-            continue
-        actions = np.concatenate([demo["actions"], np.zeros((horizon, ROBOSUITE_ACTION_DIM))])
-        for t in range(len(demo["actions"])):
-            chunks.append(actions[t : t + horizon])
-            observations.append(demo["observations"][t])
-            targets.append(demo["target"])
-            episodes.append(episode)
-    env.close()
-    count = len(chunks)
-    if not count:
-        raise RuntimeError("no scripted robosuite demonstration succeeded; check the controller and the step budget.")
-    return TensorDict(
-        {
-            "x": torch.tensor(np.stack(chunks), dtype=torch.float32),
-            "cond": TensorDict({"observation": torch.tensor(np.stack(observations), dtype=torch.float32)}, [count]),
-            "target": torch.tensor(targets),
-            "episode": torch.tensor(episodes),
-        },
-        batch_size=[count],
-    )
+    try:
+        return chunked_scripted_demonstrations(
+            env, scripted_robosuite_episode, episodes_per_target, horizon=horizon, action_dim=ROBOSUITE_ACTION_DIM,
+            seed=seed, action_noise=action_noise, goal_jitter=goal_jitter,
+        )
+    finally:
+        env.close()
