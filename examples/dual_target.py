@@ -53,7 +53,7 @@ from torchrl_tmpo.envs import dual_target_task  # noqa: E402
 from torchrl_tmpo.metrics import route_coverage  # noqa: E402
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
+from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, seed_statistics, train_step, write_json  # noqa: E402
 
 # The setting examples/frontier.py chose for WallDetour on its tuning seeds (docs/findings.md, section 7):
 # Flow-GRPO's KL term at coefficient 10 with 4 optimizer epochs per batch. Not re-tuned for this task.
@@ -234,10 +234,7 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
 
 def summarize(runs: list[dict]) -> dict:
     """Mean and spread (std over seeds) of each scalar metric."""
-    def stats(values):
-        values = torch.tensor(values, dtype=torch.float64)
-        return {"mean": values.mean().item(), "std": values.std(unbiased=False).item(), "per_seed": values.tolist()}
-
+    stats = seed_statistics
     return {
         "id_success": stats([r["id"]["success"] for r in runs]),
         "left_share": stats([r["id"]["target_share"][0] for r in runs]),

@@ -48,7 +48,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo.trainers import script_config, write_json  # noqa: E402
+from torchrl_tmpo.trainers import script_config, seed_statistics, write_json  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent
 TUNING_SEEDS, REPORT_SEEDS = (100, 101, 102), (0, 1, 2)
@@ -181,8 +181,7 @@ def summarize(records: list[dict]) -> dict:
     for key in ("reward", "diversity", "block_left_success", "left_mass", "modes_kept", "seconds"):
         values = [r[key] for r in records if key in r]
         if values:
-            tensor = torch.tensor(values, dtype=torch.float64)
-            out[key] = {"mean": tensor.mean().item(), "std": tensor.std(unbiased=False).item(), "per_seed": values}
+            out[key] = seed_statistics(values)
     if "mode_mass" in records[0]:
         out["mode_mass"] = torch.tensor([r["mode_mass"] for r in records]).mean(0).tolist()
     predicted = [r["predicted_fixed_point"] for r in records if r.get("predicted_fixed_point")]

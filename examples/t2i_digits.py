@@ -84,6 +84,7 @@ from torchrl_tmpo.trainers import (  # noqa: E402
     ExperimentCheckpoint,
     atomic_file,
     script_config,
+    seed_statistics,
     train_step,
     write_json,
 )
@@ -313,12 +314,7 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
     return result
 
 
-def stats(values: list) -> dict:
-    """Mean and spread (std over seeds) plus the per-seed values; None where a row has no such value."""
-    if any(value is None for value in values):
-        return {"mean": None, "std": None, "per_seed": values}
-    tensor = torch.tensor(values, dtype=torch.float64)
-    return {"mean": tensor.mean().item(), "std": tensor.std(unbiased=False).item(), "per_seed": values}
+stats = seed_statistics  # None where a row has no such value
 
 
 def relative_times(rows: dict, column: str) -> dict:

@@ -71,7 +71,7 @@ from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
 from torchrl_tmpo.envs import GymnasiumGroupEnv  # noqa: E402
 from torchrl_tmpo.modules import DistributionActor  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, total_loss, write_json  # noqa: E402
+from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, seed_statistics, total_loss, write_json  # noqa: E402
 
 LOSSES = ("matching", "flow_grpo", "ppo")
 GROUPED = ("matching", "flow_grpo")  # the losses that read trajectory groups
@@ -285,9 +285,7 @@ def train(args, name: str, pretrained: dict, seed: int, logger: CSVLogger, check
 # ----------------------------------------------------------------------------- summary
 
 
-def stats(values) -> dict:
-    values = torch.tensor(values, dtype=torch.float64)
-    return {"mean": values.mean().item(), "std": values.std(unbiased=False).item(), "per_seed": values.tolist()}
+stats = seed_statistics
 
 
 def plot(args, results: dict, pretraining: list[list[float]]) -> None:

@@ -60,7 +60,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     NoiseHead,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
+from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, seed_statistics, train_step, write_json  # noqa: E402
 
 # Chosen by examples/frontier.py on the tuning seeds 100-102 (docs/findings.md, section 7): Flow-GRPO's
 # KL term at coefficient 10 with 4 optimizer epochs per batch (TrajectoryMatchingLoss.recommended: 1 epoch).
@@ -233,10 +233,7 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
 
 def summarize(runs: list[dict]) -> dict:
     """Mean and spread (std over seeds) of each scalar metric."""
-    def stats(values):
-        values = torch.tensor(values, dtype=torch.float64)
-        return {"mean": values.mean().item(), "std": values.std(unbiased=False).item(), "per_seed": values.tolist()}
-
+    stats = seed_statistics
     return {
         "id_success": stats([r["id"]["success"] for r in runs]),
         "left_mass": stats([r["id"]["route_mass"][0] for r in runs]),

@@ -11,7 +11,7 @@ from torchrl_tmpo.trainers.checkpoint import (
     set_random_state,
 )
 from torchrl_tmpo.trainers.loop import total_loss, train_step
-from torchrl_tmpo.trainers.script import script_config, write_json
+from torchrl_tmpo.trainers.script import script_config, seed_statistics, write_json
 
 __all__ = [
     "CHECKPOINT_ARGUMENTS",
@@ -22,6 +22,7 @@ __all__ = [
     "random_state",
     "save_checkpoint",
     "script_config",
+    "seed_statistics",
     "set_random_state",
     "total_loss",
     "train_step",

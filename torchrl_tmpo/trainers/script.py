@@ -6,11 +6,14 @@ import argparse
 import json
 import os
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
+
+import torch
 
 from torchrl_tmpo.trainers.checkpoint import CHECKPOINT_ARGUMENTS, atomic_file
 
-__all__ = ["script_config", "write_json"]
+__all__ = ["script_config", "seed_statistics", "write_json"]
 
 
 def script_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -39,3 +42,28 @@ def write_json(path: str | os.PathLike, data: Any, *, indent: int = 1) -> Path:
     with atomic_file(path, "w") as file:
         file.write(json.dumps(data, indent=indent))
     return Path(path)
+
+
+def seed_statistics(values: Sequence[float | None]) -> dict[str, Any]:
+    """Mean and spread over seeds, as the examples report them in ``metrics.json``.
+
+    The spread is the population standard deviation (``unbiased=False``: a single seed has
+    spread 0, not NaN). ``per_seed`` holds the values as floats. Where any value is None (a
+    row without that metric) mean and spread are None too.
+
+    Args:
+        values: one value per seed.
+
+    Returns:
+        ``{"mean": ..., "std": ..., "per_seed": [...]}``.
+
+    Examples:
+        >>> seed_statistics([0.5, 1.0, 1.5])
+        {'mean': 1.0, 'std': 0.408248290463863, 'per_seed': [0.5, 1.0, 1.5]}
+        >>> seed_statistics([2])["std"], seed_statistics([None, 1.0])["mean"]
+        (0.0, None)
+    """
+    if any(value is None for value in values):
+        return {"mean": None, "std": None, "per_seed": list(values)}
+    tensor = torch.tensor(values, dtype=torch.float64)
+    return {"mean": tensor.mean().item(), "std": tensor.std(unbiased=False).item(), "per_seed": tensor.tolist()}
