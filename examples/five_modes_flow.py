@@ -51,6 +51,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.objectives.functional import boltzmann_log_target  # noqa: E402
+from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA  # noqa: E402
 from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
 
 MODE_RADIUS = 0.35
@@ -252,26 +253,31 @@ def sweep_settings() -> list[dict]:
 
 
 @torch.no_grad()
-def predicted_fixed_point(setting: dict, net: MLPVelocity, reward: FivePeakReward, args) -> dict | None:
+def predicted_fixed_point(setting: dict, reference_samples: dict, net: MLPVelocity, reward: FivePeakReward,
+                          args) -> dict | None:
     """The population fixed point ``pi_ref exp(beta R)`` of an anchored raw-reward setting.
 
     Estimated by self-normalized importance weights ``softmax(beta R)`` over 20000 samples of the
     starting (reference) policy: the K -> infinity limit of the group-normalized target. For the
     KL-in-reward form the optimum is the same with ``beta = 1 / coefficient``. None for other settings.
+    ``reference_samples`` caches the samples (and their rewards and modes) per kernel: every setting
+    of a sweep is scored against the same draw.
     """
     if setting.get("kl_in_reward_coeff"):
         beta = 1.0 / setting["kl_in_reward_coeff"]
     elif setting.get("target") == "anchored" and not setting.get("standardize", True):
         beta = setting["beta"]
     elif setting["loss"] == "tmpo_recommended":
-        beta = setting.get("loss_kwargs", {}).get("beta", TrajectoryMatchingLoss.recommended.__kwdefaults__["beta"])
+        beta = setting.get("loss_kwargs", {}).get("beta", RECOMMENDED_BETA)
     else:
         return None
-    sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, "sum")
-    samples, _ = sampler.sample(batch_size=20_000, generator=torch.Generator().manual_seed(args.seed + 4))
-    rewards = reward(samples)
+    kernel = setting.get("kernel", "flow_sde")
+    if kernel not in reference_samples:
+        sampler = make_sampler(net, kernel, args, "sum")
+        samples, _ = sampler.sample(batch_size=20_000, generator=torch.Generator().manual_seed(args.seed + 4))
+        reference_samples[kernel] = (reward(samples), reward.mode_of(samples, MODE_RADIUS))
+    rewards, modes = reference_samples[kernel]
     weights = boltzmann_log_target(rewards, beta, standardize=False).exp()
-    modes = reward.mode_of(samples, MODE_RADIUS)
     mass = torch.stack([weights[modes == m].sum() for m in range(reward.num_modes)])
     return {"beta": beta, "mode_mass": mass.tolist(), "reward": (weights * rewards).sum().item(),
             "modes_kept": modes_kept(mass), "mode_entropy": normalized_entropy(mass).item()}
@@ -292,11 +298,11 @@ def main() -> None:
     config = script_config(args)
     if args.sweep or args.settings:
         settings = json.loads(args.settings) if args.settings else sweep_settings()
-        rows = []
+        rows, reference_samples = [], {}
         for index, setting in enumerate(settings):
             result = run_once(checkpoint, f"sweep {index}", setting, net, reward, args)
             result.pop("snapshots")
-            result["predicted_fixed_point"] = predicted_fixed_point(setting, net, reward, args)
+            result["predicted_fixed_point"] = predicted_fixed_point(setting, reference_samples, net, reward, args)
             rows.append(result)
             print(f"{setting['loss']:<10} {describe(setting):<90} kept {result['modes_kept']}  "
                   f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}", flush=True)
