@@ -133,6 +133,9 @@ def sft_velocity(args, seed: int, checkpoint: ExperimentCheckpoint) -> ChunkVelo
         data = task.demonstrations(args.demos, horizon=args.horizon, seed=seed,
                                    max_steps=max(args.max_steps, task.max_steps))
         net = ChunkVelocity(args.horizon, task.action_dim, observation_dim=task.observation_dim, hidden=128)
+        # World-frame positions that vary by centimetres: standardized, the SFT policy's ID success
+        # on Fetch goes from 0.30 to 0.80 (tuning seed 100, same data and updates).
+        net.set_observation_normalization(data["cond", "observation"])
         generator = torch.Generator().manual_seed(seed)
 
         def batch(size: int):

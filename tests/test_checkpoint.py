@@ -164,3 +164,50 @@ def test_stop_after_saves_exits_like_a_kill_after_the_checkpoint_is_on_disk(tmp_
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 17 and "not reached" not in result.stdout
     assert ExperimentCheckpoint(tmp_path, resume=True).progress("run")["iteration"] == 4
+
+
+def test_merge_adds_the_other_experiments_finished_runs_and_caches_and_keeps_its_own(tmp_path):
+    first, second = ExperimentCheckpoint(tmp_path / "seed0"), ExperimentCheckpoint(tmp_path / "seed1")
+    first.cache("sft/seed0", lambda: torch.zeros(2))
+    first.finish("tmpo/seed0", {"success": 0.5})
+    second.cache("sft/seed1", lambda: torch.ones(2))
+    second.cache("shared", lambda: torch.full((2,), 7.0))
+    first.cache("shared", lambda: torch.full((2,), 3.0))
+    second.finish("tmpo/seed1", {"success": 0.7, "curve": [1.0, 2.0]})
+    second.finish("tmpo/seed0", {"success": 0.5})  # the same result in both: not a conflict
+    second.save_progress("reward_max/seed1", 10, {"weight": torch.ones(1)})  # unfinished: not merged
+
+    merged = ExperimentCheckpoint(tmp_path / "merged")
+    assert merged.merge(tmp_path / "seed0") == ["tmpo/seed0"]
+    assert merged.merge(tmp_path / "seed1") == ["tmpo/seed1"]
+    reloaded = ExperimentCheckpoint(tmp_path / "merged", resume=True)  # the merge was saved
+    assert reloaded.finished("tmpo/seed1") == {"success": 0.7, "curve": [1.0, 2.0]}
+    assert reloaded.finished("tmpo/seed0") == {"success": 0.5}
+    assert reloaded.progress("reward_max/seed1") is None
+    calls = []
+    assert torch.equal(reloaded.cache("sft/seed1", lambda: calls.append(1)), torch.ones(2)) and not calls
+    assert torch.equal(reloaded.cache("shared", lambda: calls.append(1)), torch.full((2,), 3.0))  # the first kept
+
+
+def test_merge_refuses_a_run_finished_differently_in_both_and_a_folder_without_checkpoint(tmp_path):
+    ExperimentCheckpoint(tmp_path / "a").finish("tmpo/seed0", {"success": 0.5, "weights": torch.zeros(2)})
+    ExperimentCheckpoint(tmp_path / "b").finish("tmpo/seed0", {"success": 0.5, "weights": torch.ones(2)})
+    merged = ExperimentCheckpoint(tmp_path / "a", resume=True)
+    with pytest.raises(ValueError, match="run 'tmpo/seed0' is finished both here"):
+        merged.merge(tmp_path / "b")
+    assert torch.equal(ExperimentCheckpoint(tmp_path / "a", resume=True).finished("tmpo/seed0")["weights"],
+                       torch.zeros(2))  # nothing was lost
+    with pytest.raises(FileNotFoundError, match="holds no checkpoint.pt"):
+        merged.merge(tmp_path / "nowhere")
+
+
+def test_merge_from_argument_merges_each_folder_into_the_scripts_checkpoint(tmp_path):
+    import argparse
+
+    ExperimentCheckpoint(tmp_path / "seed0").finish("run/seed0", 1.0)
+    ExperimentCheckpoint(tmp_path / "seed1").finish("run/seed1", 2.0)
+    parser = argparse.ArgumentParser()
+    ExperimentCheckpoint.add_arguments(parser)
+    args = parser.parse_args(["--merge-from", str(tmp_path / "seed0"), str(tmp_path / "seed1")])
+    checkpoint = ExperimentCheckpoint.from_args(args, tmp_path / "all")
+    assert (checkpoint.finished("run/seed0"), checkpoint.finished("run/seed1")) == (1.0, 2.0)

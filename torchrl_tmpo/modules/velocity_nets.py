@@ -113,12 +113,22 @@ class ChunkVelocity(nn.Module):
         hidden: width; num_blocks: residual blocks; time_dim: time embedding size.
         observation_key, instruction_key: keys inside the condition TensorDict.
 
+    The observation is standardized by the buffers ``observation_loc`` and
+    ``observation_scale`` (identity until :meth:`set_observation_normalization` sets them from
+    the demonstrations). They live in the network, as Diffusion Policy keeps its normalizer in
+    the policy, so a checkpoint, a frozen reference copy and every rollout use the same ones.
+    Robot observations need it: Fetch's positions are metres in world frame (about 1.3, 0.75,
+    0.42) that vary by centimetres, and an MLP fed them raw cannot tell one grasp from another.
+
     Examples:
         >>> from tensordict import TensorDict
         >>> net = ChunkVelocity(horizon=4, action_dim=2, observation_dim=6, instruction_dim=3)
         >>> cond = TensorDict({"observation": torch.zeros(5, 6), "instruction": torch.zeros(5, 3)}, [5])
         >>> net(torch.zeros(5, 4, 2), torch.rand(5), cond).shape
         torch.Size([5, 4, 2])
+        >>> net.set_observation_normalization(torch.tensor([[1.0, 0, 0, 0, 0, 0], [5.0, 0, 0, 0, 0, 0]]))
+        >>> net.observation_loc[0].item(), round(net.observation_scale[0].item(), 3), round(net.observation_scale[1].item(), 3)
+        (3.0, 2.828, 0.01)
     """
 
     def __init__(
@@ -145,6 +155,37 @@ class ChunkVelocity(nn.Module):
             for _ in range(num_blocks)
         )
         self.output = nn.Linear(hidden, horizon * action_dim)
+        self.register_buffer("observation_loc", torch.zeros(observation_dim))
+        self.register_buffer("observation_scale", torch.ones(observation_dim))
+
+    @torch.no_grad()
+    def set_observation_normalization(self, observations: Tensor, *, min_scale: float = 1e-2) -> None:
+        """Standardizes the observation input by the mean and std of ``observations``.
+
+        Args:
+            observations: ``[N, observation_dim]``, e.g. the BC demonstrations' observations.
+            min_scale: the smallest std used; a feature that is constant in the demonstrations
+                (a block's rotation, say) is divided by it instead of by zero.
+        """
+        if observations.ndim != 2 or observations.shape[-1] != self.observation_loc.numel():
+            raise ValueError(
+                f"set_observation_normalization expects observations [N, {self.observation_loc.numel()}], "
+                f"got {tuple(observations.shape)}."
+            )
+        if observations.shape[0] < 2:
+            raise ValueError(f"set_observation_normalization needs at least 2 observations, got {observations.shape[0]}.")
+        if not min_scale > 0:
+            raise ValueError(f"min_scale must be positive, got {min_scale!r}.")
+        observations = observations.to(self.observation_loc)
+        self.observation_loc.copy_(observations.mean(0))
+        self.observation_scale.copy_(observations.std(0).clamp_min(min_scale))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        # A checkpoint from before the normalization buffers existed (torchrl_tmpo < 0.7) was
+        # trained on raw observations: load it with the identity.
+        for name, fill in (("observation_loc", torch.zeros_like), ("observation_scale", torch.ones_like)):
+            state_dict.setdefault(prefix + name, fill(getattr(self, name)))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, x: Tensor, t: Tensor, cond: TensorDictBase) -> Tensor:
         if x.shape[-2:] != (self.horizon, self.action_dim):
@@ -152,7 +193,7 @@ class ChunkVelocity(nn.Module):
                 f"ChunkVelocity expects chunks [N, {self.horizon}, {self.action_dim}], got {tuple(x.shape)}."
             )
         features = [x.flatten(-2), sinusoidal_time_embedding(t, self.time_dim).to(x.dtype),
-                    cond.get(self.observation_key)]
+                    (cond.get(self.observation_key) - self.observation_loc) / self.observation_scale]
         if self.instruction_dim:
             features.append(cond.get(self.instruction_key))
         hidden = self.input(torch.cat(features, -1))

@@ -38,7 +38,7 @@ __all__ = [
     "set_random_state",
 ]
 
-CHECKPOINT_ARGUMENTS = ("resume", "checkpoint_every", "stop_after_checkpoints")
+CHECKPOINT_ARGUMENTS = ("resume", "checkpoint_every", "stop_after_checkpoints", "merge_from")
 """The command-line arguments :meth:`ExperimentCheckpoint.add_arguments` adds: they change
 how a run is executed, not what it computes, so scripts leave them out of their recorded config."""
 
@@ -221,12 +221,18 @@ class ExperimentCheckpoint:
                             help=f"iterations between checkpoints (default {every})")
         parser.add_argument("--stop-after-checkpoints", type=int, default=None,
                             help="exit as if killed right after this many checkpoints (to test --resume)")
+        parser.add_argument("--merge-from", type=Path, nargs="+", default=[], metavar="DIR",
+                            help="first add the finished runs of these --out folders (e.g. one seed each, "
+                                 "run in parallel): only the missing runs are then run")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, directory: str | os.PathLike, logger=None) -> ExperimentCheckpoint:
         """The checkpoint of a script whose parser went through :meth:`add_arguments`."""
-        return cls(directory, resume=args.resume, every=args.checkpoint_every, logger=logger,
-                   stop_after_saves=args.stop_after_checkpoints)
+        checkpoint = cls(directory, resume=args.resume, every=args.checkpoint_every, logger=logger,
+                         stop_after_saves=args.stop_after_checkpoints)
+        for other in getattr(args, "merge_from", []):
+            checkpoint.merge(other)
+        return checkpoint
 
     def __init__(
         self,
@@ -301,7 +307,65 @@ class ExperimentCheckpoint:
             self._save()
         return self.state["cache"][name]
 
+    def merge(self, directory: str | os.PathLike) -> list[str]:
+        """Adds the finished runs and the cached values of the experiment saved in ``directory``.
+
+        How seeds run in parallel: each process writes its own ``--out``, and one more call
+        with ``--merge-from`` those folders finds every run finished and only aggregates.
+        A cached value this experiment already holds is kept (caches are keyed by what
+        determines them, e.g. ``"sft/seed0"``). The other experiment's unfinished run and its
+        CSV logs stay where they are.
+
+        Returns:
+            The names of the runs added.
+
+        Raises:
+            FileNotFoundError: ``directory`` holds no checkpoint (the path is named).
+            ValueError: a run is finished in both with different results (the run is named).
+
+        Examples:
+            >>> import tempfile
+            >>> first, second = Path(tempfile.mkdtemp()), Path(tempfile.mkdtemp())
+            >>> ExperimentCheckpoint(first).finish("tmpo/seed0", {"success": 0.5})
+            >>> ExperimentCheckpoint(second).finish("tmpo/seed1", {"success": 0.7})
+            >>> merged = ExperimentCheckpoint(first, resume=True)
+            >>> merged.merge(second)
+            ['tmpo/seed1']
+            >>> merged.finished("tmpo/seed1"), ExperimentCheckpoint(first, resume=True).finished("tmpo/seed1")
+            ({'success': 0.7}, {'success': 0.7})
+        """
+        path = Path(directory) / self.filename
+        if not path.is_file():
+            raise FileNotFoundError(f"cannot merge {str(directory)!r}: it holds no {self.filename} ({path} is missing).")
+        other = load_checkpoint(path)
+        added = []
+        for run, result in other["finished"].items():
+            if run in self.state["finished"]:
+                if not _same(self.state["finished"][run], result):
+                    raise ValueError(
+                        f"run {run!r} is finished both here ({self.path}) and in {path} with different results; "
+                        "merge experiments that split their runs (e.g. one seed each)."
+                    )
+                continue
+            self.state["finished"][run] = result
+            added.append(run)
+        for name, value in other["cache"].items():
+            self.state["cache"].setdefault(name, value)
+        self._save()
+        return added
+
     def _save(self) -> None:
         if self.logger is not None:
             self.state["logger"] = self.logger.state_dict()
         save_checkpoint(self.state, self.path)
+
+
+def _same(first: Any, second: Any) -> bool:
+    """Equality of two checkpoint values (nested plain data and tensors)."""
+    if isinstance(first, torch.Tensor) or isinstance(second, torch.Tensor):
+        return isinstance(first, torch.Tensor) and isinstance(second, torch.Tensor) and torch.equal(first, second)
+    if isinstance(first, Mapping) and isinstance(second, Mapping):
+        return first.keys() == second.keys() and all(_same(first[key], second[key]) for key in first)
+    if isinstance(first, (list, tuple)) and isinstance(second, (list, tuple)):
+        return len(first) == len(second) and all(_same(a, b) for a, b in zip(first, second))
+    return first == second
