@@ -45,15 +45,21 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
 from torchrl_tmpo.envs import dual_target_task  # noqa: E402
 from torchrl_tmpo.metrics import route_coverage  # noqa: E402
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, seed_statistics, train_step, write_json  # noqa: E402
+from torchrl_tmpo.trainers import (  # noqa: E402
+    ExperimentCheckpoint,
+    method_loss,
+    run_method_grid,
+    script_config,
+    seed_statistics,
+    train_with_checkpoints,
+    write_json,
+)
 
 # The setting examples/frontier.py chose for WallDetour on its tuning seeds (docs/findings.md, section 7):
 # Flow-GRPO's KL term at coefficient 10 with 4 optimizer epochs per batch. Not re-tuned for this task.
@@ -66,6 +72,8 @@ METHODS = {
     "tmpo_recommended": {"loss": "tmpo_recommended"},
 }
 DEFAULT_METHODS = list(METHODS)
+# The setting keys this script reads itself; method_loss reads (and checks) the others.
+SCRIPT_SETTING_KEYS = ("num_epochs",)
 # Per simulator: (iterations, groups, group size) of the default run.
 DEFAULT_BUDGET = {"fetch": (100, 8, 8), "robosuite": (40, 4, 8)}
 
@@ -77,7 +85,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
                         help=f"methods to run (known: {', '.join(METHODS)}, plus any given by --settings)")
     parser.add_argument("--settings", type=str, default=None,
-                        help='extra methods as JSON, e.g. \'{"tmpo_b3": {"loss": "tmpo", "beta": 3, "standardize": true}}\'')
+                        help='extra methods as JSON (keys: those of torchrl_tmpo.trainers.method_loss, plus '
+                             'num_epochs), e.g. \'{"tmpo_b3": {"loss": "tmpo", "beta": 3, "standardize": true}}\'')
     parser.add_argument("--seeds", type=int, default=1, help="how many seeds (--first-seed, ...); 3 for the paper's")
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=None, help="RL updates (default per --sim)")
@@ -158,21 +167,6 @@ def make_policy(args, net: ChunkVelocity, seed: int) -> ActionChunkPolicy:
                              generator=torch.Generator().manual_seed(seed))
 
 
-def make_loss(setting: dict, policy: ActionChunkPolicy):
-    reference = copy.deepcopy(policy)  # the SFT policy, frozen (used where the setting anchors to it)
-    kl_to_ref_coeff = setting.get("kl_to_ref_coeff")
-    if setting["loss"] == "tmpo_recommended":
-        return TrajectoryMatchingLoss.recommended(policy, reference, **setting.get("loss_kwargs", {}))
-    if setting["loss"] == "reward_max":
-        return FlowGRPOLoss(policy, clip_epsilon=0.2, reference_actor=reference if kl_to_ref_coeff is not None else None,
-                            kl_to_ref_coeff=kl_to_ref_coeff)
-    target = setting.get("target", "paper")
-    anchored = target == "anchored" or kl_to_ref_coeff is not None
-    return TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"],
-                                  target=target, reference_actor=reference if anchored else None,
-                                  kl_to_ref_coeff=kl_to_ref_coeff)
-
-
 def collector(args, policy, env, seed: int, batches: int) -> GroupedCollector:
     task = dual_target_task(args.sim)
     return GroupedCollector(
@@ -198,39 +192,35 @@ def evaluate(args, policy, seed: int, block_left: bool) -> dict:
             "path_target": labelled[0][0][:24].tolist()}
 
 
+def evaluate_splits(args, policy, seed: int) -> dict:
+    """In distribution, then with the LEFT goal blocked, on the seed's evaluation episodes."""
+    return {"id": evaluate(args, policy, 10_000 + seed, False),
+            "block_left": evaluate(args, policy, 10_000 + seed, True)}
+
+
 def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger: CSVLogger,
           checkpoint: ExperimentCheckpoint) -> tuple:
     task = dual_target_task(args.sim)
     run = f"{name}/seed{seed}"
     torch.manual_seed(seed)
     policy = make_policy(args, net, seed)
-    loss_module = make_loss(setting, policy)
+    loss_module = method_loss(setting, policy, script_keys=SCRIPT_SETTING_KEYS)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
     env = make_env(args, args.groups * args.group_size)
     data = collector(args, policy, env, 1000 * seed + 17, args.iterations)
-    curve, start = [], 0
-    if (saved := checkpoint.progress(run)) is not None:
-        state, start = saved["state"], saved["iteration"]
-        loss_module.load_state_dict(state["loss"]), optimizer.load_state_dict(state["optimizer"])
-        data.load_state_dict(state["collector"])
-        curve = state["curve"]
-        checkpoint.restore_random_state(run)
-    progress = tqdm(data, total=args.iterations, initial=start, desc=f"{name} seed {seed}", leave=False,
-                    disable=None)
-    for iteration, batch in enumerate(progress, start):
-        update_started = time.perf_counter()
-        losses = train_step(loss_module, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
+
+    def batch_metrics(batch, losses) -> dict:
         coverage = route_coverage(*task.targets_and_success(batch))
-        row = {"reward": batch["trajectories", "episode_reward"].float().mean().item(), "success": coverage["success"],
-               "left_share": coverage["route_mass"][0], "loss": losses["loss"].item()}
-        curve.append(row)
-        for key, value in row.items():
-            logger.log_scalar(f"{name}/seed{seed}/{key}", value, step=iteration)
-        progress.set_postfix(success=f"{row['success']:.2f}", left=f"{row['left_share']:.2f}",
-                             update_s=f"{time.perf_counter() - update_started:.2f}")
-        checkpoint.save_progress(run, iteration + 1, {"loss": loss_module.state_dict(),
-                                                      "optimizer": optimizer.state_dict(),
-                                                      "collector": data.state_dict(), "curve": curve})
+        return {"reward": batch["trajectories", "episode_reward"].float().mean().item(),
+                "success": coverage["success"], "left_share": coverage["route_mass"][0], "loss": losses["loss"].item()}
+
+    def postfix(row: dict, seconds: float) -> dict:
+        return {"success": f"{row['success']:.2f}", "left": f"{row['left_share']:.2f}", "update_s": f"{seconds:.2f}"}
+
+    curve = train_with_checkpoints(run, loss_module, optimizer, data, iterations=args.iterations,
+                                   checkpoint=checkpoint, batch_metrics=batch_metrics,
+                                   num_epochs=setting.get("num_epochs", 1), logger=logger,
+                                   description=f"{name} seed {seed}", progress_postfix=postfix)
     env.close(raise_if_closed=False)  # the collector may have closed it
     return policy, curve
 
@@ -300,26 +290,21 @@ def main(argv: list[str] | None = None) -> dict:
     logger = CSVLogger(exp_name="dual_target", log_dir=str(args.out))
     checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     started = time.perf_counter()
-    results = {name: {"setting": args.method_settings.get(name), "runs": []} for name in ["sft", *args.methods]}
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
-        net = sft_velocity(args, seed, checkpoint)
-        if (run := checkpoint.finished(f"sft/seed{seed}")) is None:
-            sft_policy = make_policy(args, net, seed)
-            run = {"id": evaluate(args, sft_policy, 10_000 + seed, False),
-                   "block_left": evaluate(args, sft_policy, 10_000 + seed, True), "curve": []}
-            checkpoint.finish(f"sft/seed{seed}", run)
-        results["sft"]["runs"].append(run)
-        for name in args.methods:
-            if (run := checkpoint.finished(f"{name}/seed{seed}")) is None:
-                run_started = time.perf_counter()
-                policy, curve = train(args, name, args.method_settings[name], net, seed, logger, checkpoint)
-                trained = time.perf_counter()
-                run = {"id": evaluate(args, policy, 10_000 + seed, False),
-                       "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve,
-                       "seconds": time.perf_counter() - run_started,
-                       "seconds_per_update": (trained - run_started) / args.iterations}
-                checkpoint.finish(f"{name}/seed{seed}", run)
-            results[name]["runs"].append(run)
+
+    def sft_results(seed: int, net: ChunkVelocity) -> dict:
+        return {**evaluate_splits(args, make_policy(args, net, seed), seed), "curve": []}
+
+    def method_results(name: str, seed: int, net: ChunkVelocity) -> dict:
+        train_started = time.perf_counter()
+        policy, curve = train(args, name, args.method_settings[name], net, seed, logger, checkpoint)
+        seconds_per_update = (time.perf_counter() - train_started) / args.iterations
+        return {**evaluate_splits(args, policy, seed), "curve": curve, "seconds_per_update": seconds_per_update}
+
+    runs = run_method_grid(checkpoint, range(args.first_seed, args.first_seed + args.seeds), args.methods,
+                           prepare_seed=lambda seed: sft_velocity(args, seed, checkpoint),
+                           evaluate_start=sft_results, train_and_evaluate=method_results)
+    results = {name: {"setting": args.method_settings.get(name), "runs": seed_runs}
+               for name, seed_runs in runs.items()}
     results["sft"]["setting"] = {"loss": "flow-matching BC only"}
     for result in results.values():
         result["summary"] = summarize(result["runs"])

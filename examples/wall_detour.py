@@ -45,9 +45,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
 from torchrl_tmpo.envs import wall_detour_task  # noqa: E402
 from torchrl_tmpo.metrics import route_coverage  # noqa: E402
@@ -60,7 +58,15 @@ from torchrl_tmpo.modules import (  # noqa: E402
     NoiseHead,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, seed_statistics, train_step, write_json  # noqa: E402
+from torchrl_tmpo.trainers import (  # noqa: E402
+    ExperimentCheckpoint,
+    method_loss,
+    run_method_grid,
+    script_config,
+    seed_statistics,
+    train_with_checkpoints,
+    write_json,
+)
 
 # Chosen by examples/frontier.py on the tuning seeds 100-102 (docs/findings.md, section 7): Flow-GRPO's
 # KL term at coefficient 10 with 4 optimizer epochs per batch (TrajectoryMatchingLoss.recommended: 1 epoch).
@@ -79,6 +85,8 @@ METHODS = {
     "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
 }
 DEFAULT_METHODS = ["tmpo", "tmpo_recommended", "reward_max_kl", "reward_max_flow_sde", "reward_max_flow_noise"]
+# The setting keys this script reads itself; method_loss reads (and checks) the others.
+SCRIPT_SETTING_KEYS = ("kernel", "num_epochs", "group_size")
 
 
 def parse_args() -> argparse.Namespace:
@@ -88,7 +96,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
                         help=f"methods to run (known: {', '.join(METHODS)}, plus any given by --settings)")
     parser.add_argument("--settings", type=str, default=None,
-                        help='extra methods as JSON, e.g. \'{"anchored_b3": {"loss": "tmpo", "kernel": "flow_sde", '
+                        help='extra methods as JSON (keys: those of torchrl_tmpo.trainers.method_loss, plus kernel, '
+                             'num_epochs, group_size), e.g. \'{"anchored_b3": {"loss": "tmpo", "kernel": "flow_sde", '
                              '"beta": 3, "standardize": false, "target": "anchored"}}\'')
     parser.add_argument("--seeds", type=int, default=3, help="how many seeds (--first-seed, --first-seed + 1, ...)")
     parser.add_argument("--first-seed", type=int, default=0)
@@ -157,22 +166,6 @@ def make_policy(args, net: ChunkVelocity, kernel: str, seed: int) -> ActionChunk
                              generator=torch.Generator().manual_seed(seed))
 
 
-def make_loss(setting: dict, policy: ActionChunkPolicy):
-    reference = copy.deepcopy(policy)  # the SFT policy, frozen (used where the setting anchors to it)
-    kl_to_ref_coeff, kl_in_reward_coeff = setting.get("kl_to_ref_coeff"), setting.get("kl_in_reward_coeff")
-    if setting["loss"] == "tmpo_recommended":
-        return TrajectoryMatchingLoss.recommended(policy, reference, **setting.get("loss_kwargs", {}))
-    if setting["loss"] == "reward_max":
-        anchored = kl_to_ref_coeff is not None or kl_in_reward_coeff is not None
-        return FlowGRPOLoss(policy, clip_epsilon=0.2, reference_actor=reference if anchored else None,
-                            kl_to_ref_coeff=kl_to_ref_coeff, kl_in_reward_coeff=kl_in_reward_coeff)
-    target = setting.get("target", "paper")
-    anchored = target == "anchored" or kl_to_ref_coeff is not None
-    return TrajectoryMatchingLoss(policy, beta=setting["beta"], standardize_rewards=setting["standardize"],
-                                  target=target, reference_actor=reference if anchored else None,
-                                  kl_to_ref_coeff=kl_to_ref_coeff)
-
-
 def collector(args, policy, env, seed: int, batches: int, group_size: int | None = None) -> GroupedCollector:
     """G x K = groups x group-size episodes per batch; another ``group_size`` keeps G x K (fewer, larger groups)."""
     task = wall_detour_task(args.env)
@@ -198,35 +191,32 @@ def evaluate(args, policy, seed: int, block_left: bool) -> dict:
     return out
 
 
+def evaluate_splits(args, policy, seed: int) -> dict:
+    """In distribution, then with LEFT blocked, on the seed's evaluation episodes."""
+    return {"id": evaluate(args, policy, 10_000 + seed, False),
+            "block_left": evaluate(args, policy, 10_000 + seed, True)}
+
+
 def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger: CSVLogger,
           checkpoint: ExperimentCheckpoint) -> tuple:
     run = f"{name}/seed{seed}"
     torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
     policy = make_policy(args, net, setting["kernel"], seed)
-    loss_module = make_loss(setting, policy)
+    loss_module = method_loss(setting, policy, script_keys=SCRIPT_SETTING_KEYS)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
     env = make_env(args, args.groups * args.group_size)
     data = collector(args, policy, env, 1000 * seed + 17, args.iterations, setting.get("group_size"))
-    curve, start = [], 0
-    if (saved := checkpoint.progress(run)) is not None:
-        state, start = saved["state"], saved["iteration"]
-        loss_module.load_state_dict(state["loss"]), optimizer.load_state_dict(state["optimizer"])
-        data.load_state_dict(state["collector"])
-        curve = state["curve"]
-        checkpoint.restore_random_state(run)
-    progress = tqdm(data, total=args.iterations, initial=start, desc=f"{name} seed {seed}", leave=False,
-                    disable=None)
-    for iteration, batch in enumerate(progress, start):
-        losses = train_step(loss_module, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
-        coverage = route_coverage(*wall_detour_task(args.env).routes_and_success(batch))
-        row = {"reward": batch["trajectories", "episode_reward"].float().mean().item(), "success": coverage["success"],
-               "left_mass": coverage["route_mass"][0], "loss": losses["loss"].item()}
-        curve.append(row)
-        for key, value in row.items():
-            logger.log_scalar(f"{name}/seed{seed}/{key}", value, step=iteration)
-        checkpoint.save_progress(run, iteration + 1, {"loss": loss_module.state_dict(),
-                                                      "optimizer": optimizer.state_dict(),
-                                                      "collector": data.state_dict(), "curve": curve})
+    task = wall_detour_task(args.env)
+
+    def batch_metrics(batch, losses) -> dict:
+        coverage = route_coverage(*task.routes_and_success(batch))
+        return {"reward": batch["trajectories", "episode_reward"].float().mean().item(),
+                "success": coverage["success"], "left_mass": coverage["route_mass"][0], "loss": losses["loss"].item()}
+
+    curve = train_with_checkpoints(run, loss_module, optimizer, data, iterations=args.iterations,
+                                   checkpoint=checkpoint, batch_metrics=batch_metrics,
+                                   num_epochs=setting.get("num_epochs", 1), logger=logger,
+                                   description=f"{name} seed {seed}")
     env.close()
     return policy, curve
 
@@ -293,24 +283,19 @@ def main() -> None:
     logger = CSVLogger(exp_name="wall_detour", log_dir=str(args.out))
     checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
-    results = {name: {"setting": args.method_settings.get(name), "runs": []} for name in ["sft", *args.methods]}
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
-        net = sft_velocity(args, seed, checkpoint)
-        if (run := checkpoint.finished(f"sft/seed{seed}")) is None:
-            sft_policy = make_policy(args, net, "flow_sde", seed)
-            run = {"id": evaluate(args, sft_policy, 10_000 + seed, False),
-                   "block_left": evaluate(args, sft_policy, 10_000 + seed, True), "curve": []}
-            checkpoint.finish(f"sft/seed{seed}", run)
-        results["sft"]["runs"].append(run)
-        for name in args.methods:
-            if (run := checkpoint.finished(f"{name}/seed{seed}")) is None:
-                run_started = time.perf_counter()
-                policy, curve = train(args, name, args.method_settings[name], net, seed, logger, checkpoint)
-                run = {"id": evaluate(args, policy, 10_000 + seed, False),
-                       "block_left": evaluate(args, policy, 10_000 + seed, True), "curve": curve,
-                       "seconds": time.perf_counter() - run_started}
-                checkpoint.finish(f"{name}/seed{seed}", run)
-            results[name]["runs"].append(run)
+
+    def sft_results(seed: int, net: ChunkVelocity) -> dict:
+        return {**evaluate_splits(args, make_policy(args, net, "flow_sde", seed), seed), "curve": []}
+
+    def method_results(name: str, seed: int, net: ChunkVelocity) -> dict:
+        policy, curve = train(args, name, args.method_settings[name], net, seed, logger, checkpoint)
+        return {**evaluate_splits(args, policy, seed), "curve": curve}
+
+    runs = run_method_grid(checkpoint, range(args.first_seed, args.first_seed + args.seeds), args.methods,
+                           prepare_seed=lambda seed: sft_velocity(args, seed, checkpoint),
+                           evaluate_start=sft_results, train_and_evaluate=method_results)
+    results = {name: {"setting": args.method_settings.get(name), "runs": seed_runs}
+               for name, seed_runs in runs.items()}
     results["sft"]["setting"] = {"loss": "flow-matching BC only", "kernel": "flow_sde"}
     for result in results.values():
         result["summary"] = summarize(result["runs"])
