@@ -85,9 +85,10 @@ def test_targets_judge_the_median_and_say_whether_the_iqr_is_clear():
     ("bench_loss.py", ("chunk_small", "ratios", "anchored_over_log_prob_plus_reference")),
     ("bench_tree.py", ("mlp", "ratios", "speedup_tree_over_independent")),
     ("bench_grouped.py", ("worker_scaling", "ratios", "collector_scaling_over_raw_gym_scaling")),
+    ("bench_dual_target_workers.py", ("ratios", "end_to_end_update_speedup")),
 ])
 def test_benchmark_prints_one_json_document_with_its_ratios(script, ratio_path, tmp_path):
-    if script == "bench_grouped.py":
+    if script in ("bench_grouped.py", "bench_dual_target_workers.py"):
         pytest.importorskip("gymnasium_robotics")
     out = tmp_path / "report.json"
     result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--smoke", "--rounds", "2",
