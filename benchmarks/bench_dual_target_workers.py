@@ -8,15 +8,16 @@ the same rounds (benchmarks/timing.py):
 
 * ``collect_one_process``: one in-process ``GroupedCollector`` over G x K dual-target Fetch
   envs (what the example runs), one batch per call;
-* ``collect_2_workers``: ``MultiSyncCollector`` over 2 ``GroupedCollector`` workers of G/2
-  groups x K slots each (the same episodes per batch), one batch per call followed by
-  ``update_policy_weights_()``, so that the weight sync of real training is paid;
+* ``collect_2_workers``: ``MultiSyncGroupedCollector`` (TorchRL's ``MultiSyncCollector``) over
+  2 ``GroupedCollector`` workers of G/2 groups x K slots each (the same episodes per batch;
+  what ``examples/dual_target.py --workers 2`` runs), one batch per call, the weight sync to
+  the workers before each batch included;
 * ``update_only``: one ``train_step(loss, optimizer, batch, num_epochs=1)`` on a batch
   collected once beforehand: the part of an update that workers cannot speed up.
 
 The three share one policy, as training does: the loss trains the weights that the
 in-process collector reads and that the workers read from shared memory
-(``SharedMemWeightSyncScheme(atomic=False)``). The policy is randomly initialized with a fixed
+(the collector's ``SharedMemWeightSyncScheme(atomic=False)``). The policy is randomly initialized with a fixed
 seed (no SFT): its episodes rarely succeed, so nearly all run the full L steps, the worst
 case for collection (an SFT policy's episodes end at success, after 15-20 steps). Env steps
 per batch are counted from each batch (``("trajectories", "env_steps")``) to check that both
@@ -48,11 +49,9 @@ from collections.abc import Callable, Iterator
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import MultiSyncCollector
-from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_tmpo import TrajectoryMatchingLoss
-from torchrl_tmpo.collectors import GroupedCollector
+from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
 from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, dual_target_task
 from torchrl_tmpo.envs.dual_target_fetch import dual_target_fetch_env
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
@@ -73,7 +72,7 @@ SPEEDUP_TARGET, IQR_FLOOR = 1.1, 1.0
 def make_policy(settings: dict) -> ActionChunkPolicy:
     """The example's chunk policy, randomly initialized (fixed seed), drawing noise from torch's global RNG.
 
-    ``generator=None``: a ``torch.Generator`` does not pickle to the workers (bench_grouped.py does the same).
+    ``generator=None``: every process draws from its own global RNG (a generator would cost the same).
     """
     task = dual_target_task(TASK)
     torch.manual_seed(POLICY_SEED)
@@ -113,10 +112,9 @@ def one_process_call(batches: Iterator[TensorDictBase], record: dict) -> None:
     _count(next(batches), record)
 
 
-def workers_call(collector: MultiSyncCollector, batches: Iterator[TensorDictBase], record: dict) -> None:
-    """One batch of the multi-process collector, then the weight sync that training does after each update."""
+def workers_call(batches: Iterator[TensorDictBase], record: dict) -> None:
+    """One batch of the multi-process collector (its weight sync to the workers included)."""
     _count(next(batches), record)
-    collector.update_policy_weights_()
 
 
 def shares_parameters(policy: torch.nn.Module, parameters: list[torch.nn.Parameter]) -> bool:
@@ -159,21 +157,13 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
         cleanup.callback(single.shutdown)
         single_batches = iter(single)
 
-        # 2. Two workers of G/2 groups each. The weight sync scheme is held here to be shut down
-        # explicitly: left to its __del__ at interpreter exit, it starts a queue thread during
-        # finalization and the process never exits (torchrl 0.15; see bench_grouped.py).
-        # atomic=False: the current default, without its FutureWarning.
-        scheme = SharedMemWeightSyncScheme(atomic=False)
-        cleanup.callback(scheme.shutdown)
-        workers = MultiSyncCollector(
-            [env_factory((groups // WORKERS) * slots, settings["max_steps"])] * WORKERS, policy,
-            collector_class=functools.partial(GroupedCollector, **collector_options(settings, groups // WORKERS)),
-            # Frames are trajectory groups: a batch holds WORKERS x G/2 = G groups, concatenated on dim 0.
-            frames_per_batch=groups, total_frames=-1, cat_results=0, use_buffers=True,
-            weight_sync_schemes={"policy": scheme},
-            # Pinned: by default it sets this process to (threads - workers) and, at shutdown, raises
-            # it to (threads + workers), which would unpin every later measurement.
-            num_threads=args.threads, num_sub_threads=args.threads,
+        # 2. Two workers of G/2 groups each: what `dual_target.py --workers 2` runs. The collector
+        # syncs the policy's weights to the workers before every batch (update_at_each_batch) and
+        # shuts its weight-sync scheme down with itself.
+        options = collector_options(settings, groups)
+        workers = MultiSyncGroupedCollector(
+            env_factory((groups // WORKERS) * slots, settings["max_steps"]), policy, num_workers=WORKERS,
+            num_threads=args.threads, **options,
         )
         cleanup.callback(workers.shutdown)
         worker_batches = iter(workers)
@@ -185,7 +175,7 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
 
         candidates: dict[str, Callable[[], object]] = {
             "collect_one_process": functools.partial(one_process_call, single_batches, records["collect_one_process"]),
-            "collect_2_workers": functools.partial(workers_call, workers, worker_batches, records["collect_2_workers"]),
+            "collect_2_workers": functools.partial(workers_call, worker_batches, records["collect_2_workers"]),
             "update_only": functools.partial(train_step, loss, optimizer, batch, num_epochs=1),
         }
         result = measure(candidates, args.rounds, warmup=args.warmup, ratios={
@@ -219,8 +209,8 @@ def main() -> None:
                            "policy": f"randomly initialized (torch.manual_seed({POLICY_SEED})), no SFT: its episodes "
                                      "rarely succeed, so nearly all run the full max_steps (the worst case for "
                                      "collection)",
-                           "weight_sync": "SharedMemWeightSyncScheme(atomic=False); update_policy_weights_() after "
-                                          "every 2-worker batch",
+                           "weight_sync": "MultiSyncGroupedCollector: SharedMemWeightSyncScheme(atomic=False), "
+                                          "synced before every 2-worker batch (update_at_each_batch)",
                            "end_to_end": "per round: (collect_one_process + update_only) / (collect_2_workers + "
                                          "update_only), collection and update run one after the other"}}
     measured = run(args, settings)

@@ -259,7 +259,7 @@ def bench_scaling(env_id: str, observation_key: str, args, max_steps: int) -> di
     the calibration processes idle until asked, so only the timed candidate runs.
     """
     policy = make_policy(*env_dims(env_id, observation_key))
-    policy.generator = None  # a torch.Generator does not pickle to the workers
+    policy.generator = None  # noise from each worker's global RNG, as in the calibration processes
     collectors, schemes, pools, candidates, records = [], [], [], {}, {}
     try:
         for workers in SCALING_WORKERS:

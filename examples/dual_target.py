@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import time
 from pathlib import Path
@@ -46,7 +47,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 
-from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
+from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector  # noqa: E402
 from torchrl_tmpo.envs import dual_target_task  # noqa: E402
 from torchrl_tmpo.metrics import route_coverage  # noqa: E402
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE  # noqa: E402
@@ -101,6 +102,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--demos", type=int, default=None, help="scripted episodes per target (100 fetch, 30 robosuite)")
     parser.add_argument("--sft-updates", type=int, default=1500)
     parser.add_argument("--eval-batches", type=int, default=2, help="evaluation batches of G x K episodes")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="MultiSyncCollector worker processes that collect the training batches (each G / "
+                             "workers groups); 1 collects in this process (see benchmarks/bench_dual_target_workers.py)")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates, small batches")
     ExperimentCheckpoint.add_arguments(parser, every=10)
     args = parser.parse_args(argv)
@@ -119,6 +123,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.group_size = args.group_size or group_size
     args.demos = args.demos or (100 if args.sim == "fetch" else 30)
     args.out = args.out or Path(f"runs/dual_target_{args.sim}")
+    if args.workers < 1 or args.groups % args.workers:
+        parser.error(f"--workers ({args.workers}) must divide --groups ({args.groups}): each worker collects whole groups")
     if args.quick:  # robosuite: 2 slots and short episodes (an env takes ~1 s to build, a step ~8 ms)
         args.seeds, args.sft_updates, args.eval_batches = 1, 30, 1
         args.groups, args.group_size, args.demos = (2, 4, 2) if args.sim == "fetch" else (1, 2, 1)
@@ -176,6 +182,20 @@ def collector(args, policy, env, seed: int, batches: int) -> GroupedCollector:
     )
 
 
+def training_collector(args, policy, seed: int):
+    """The training batches: in this process, or from ``--workers`` MultiSyncCollector workers."""
+    if args.workers == 1:
+        return collector(args, policy, make_env(args, args.groups * args.group_size), seed, args.iterations)
+    task = dual_target_task(args.sim)
+    worker_env = functools.partial(task.make_env, args.groups // args.workers * args.group_size,
+                                   max_steps=args.max_steps, group_size=args.group_size)
+    return MultiSyncGroupedCollector(
+        worker_env, policy, num_workers=args.workers, num_groups=args.groups, group_size=args.group_size,
+        max_steps=args.max_steps, total_groups=args.iterations * args.groups, seed=seed,
+        record_keys=list(task.record_keys), episode_reward=task.episode_reward(),
+    )
+
+
 @torch.no_grad()
 def evaluate(args, policy, seed: int, block_left: bool) -> dict:
     task = dual_target_task(args.sim)
@@ -206,8 +226,7 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
     policy = make_policy(args, net, seed)
     loss_module = method_loss(setting, policy, script_keys=SCRIPT_SETTING_KEYS)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
-    env = make_env(args, args.groups * args.group_size)
-    data = collector(args, policy, env, 1000 * seed + 17, args.iterations)
+    data = training_collector(args, policy, 1000 * seed + 17)
 
     def batch_metrics(batch, losses) -> dict:
         coverage = route_coverage(*task.targets_and_success(batch))
@@ -221,7 +240,7 @@ def train(args, name: str, setting: dict, net: ChunkVelocity, seed: int, logger:
                                    checkpoint=checkpoint, batch_metrics=batch_metrics,
                                    num_epochs=setting.get("num_epochs", 1), logger=logger,
                                    description=f"{name} seed {seed}", progress_postfix=postfix)
-    env.close(raise_if_closed=False)  # the collector may have closed it
+    data.shutdown()
     return policy, curve
 
 

@@ -10,9 +10,8 @@ def make_chunk_policy(observation_dim: int = 3, action_dim: int = 1, *, horizon:
                       generator: bool = True, **policy_kwargs) -> ActionChunkPolicy:
     """A seeded ``ActionChunkPolicy`` over a one-block ``ChunkVelocity`` and a Flow-SDE sampler.
 
-    ``generator=False`` draws the action noise from torch's global generator (a
-    ``torch.Generator`` does not pickle into worker processes). ``policy_kwargs`` go to
-    ``ActionChunkPolicy`` (e.g. ``observation_key``).
+    ``generator=False`` draws the action noise from torch's global generator. ``policy_kwargs``
+    go to ``ActionChunkPolicy`` (e.g. ``observation_key``).
     """
     torch.manual_seed(seed)
     net = ChunkVelocity(horizon, action_dim, observation_dim, instruction_dim, hidden=hidden, num_blocks=1)

@@ -209,7 +209,7 @@ def test_works_as_the_collector_class_of_multi_sync_collector():
     from torchrl.collectors import MultiSyncCollector
 
     policy = _policy(3)
-    policy.generator = None  # torch.Generator does not pickle to the worker processes
+    policy.generator = None  # the global-RNG noise path (a policy with a generator is tested below)
     collector = MultiSyncCollector(
         [_pendulum_groups, _pendulum_groups], policy,
         collector_class=functools.partial(GroupedCollector, num_groups=2, group_size=2, max_steps=4),
@@ -261,3 +261,57 @@ def test_works_with_ray_collector():
         assert torch.equal(first[:, 0], first[:, 1])
         starts |= {tuple(row.tolist()) for row in first[:, 0]}
     assert len(starts) == 2 * len(batches)  # every batch brings new groups
+
+
+def test_a_policy_with_a_noise_generator_pickles_and_draws_the_same_noise():
+    import pickle
+
+    policy = _policy(3)
+    policy.generator.manual_seed(7)
+    copied = pickle.loads(pickle.dumps(policy))
+    assert torch.equal(copied.generator.get_state(), policy.generator.get_state())
+    assert torch.equal(torch.randn(4, generator=copied.generator), torch.randn(4, generator=policy.generator))
+
+
+def test_workers_reseed_their_copy_of_the_noise_generator_from_their_reset_seed():
+    import copy
+
+    from torchrl_tmpo.collectors.grouped_collector import WORKER_SEED_STRIDE
+
+    policy = _policy(3)
+    policy.generator.manual_seed(7)
+    original = policy.generator.get_state()
+    states = []
+    for worker in (0, 1, 2):
+        collector = GroupedCollector(_pendulum_groups(), copy.deepcopy(policy), num_groups=2, group_size=2,
+                                     max_steps=4, seed=5, worker_idx=worker)
+        states.append(collector.chunk_policy.generator.get_state())
+        assert collector.seed == 5 + worker * WORKER_SEED_STRIDE
+        if worker:
+            expected = torch.Generator().manual_seed(5 + worker * WORKER_SEED_STRIDE).get_state()
+            assert torch.equal(states[-1], expected)
+        collector.shutdown()
+    assert torch.equal(states[0], original)  # worker 0 keeps the policy's own stream
+    assert not torch.equal(states[1], states[2]) and not torch.equal(states[0], states[1])
+
+
+def test_multi_sync_collector_takes_a_policy_with_a_noise_generator():
+    import functools
+
+    from torchrl.collectors import MultiSyncCollector
+
+    from torchrl_tmpo.collectors.grouped_collector import GROUPED_STATE_KEY
+
+    collector = MultiSyncCollector(
+        [_pendulum_groups, _pendulum_groups], _policy(3),
+        collector_class=functools.partial(GroupedCollector, num_groups=2, group_size=2, max_steps=4),
+        frames_per_batch=4, total_frames=8, cat_results=0, use_buffers=True,
+    )
+    try:
+        batches = [batch.clone() for batch in collector]
+        state = collector.state_dict()
+    finally:
+        collector.shutdown()
+    assert len(batches) == 2 and all(batch.batch_size == (4,) for batch in batches)
+    generators = [state[f"worker{w}"][GROUPED_STATE_KEY]["policy_generator_state"] for w in (0, 1)]
+    assert not torch.equal(torch.as_tensor(generators[0]), torch.as_tensor(generators[1]))

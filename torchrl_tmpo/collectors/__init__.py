@@ -6,6 +6,7 @@ from torchrl_tmpo.collectors.episode_rewards import SuccessEfficiencyReward
 from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase
 from torchrl_tmpo.collectors.grouped_collector import GroupedCollector
 from torchrl_tmpo.collectors.independent_group_collector import IndependentGroupCollector
+from torchrl_tmpo.collectors.multi_sync_grouped_collector import MultiSyncGroupedCollector
 from torchrl_tmpo.collectors.schedulers import (
     BranchScheduler,
     CoarseToFineScheduler,
@@ -24,6 +25,7 @@ __all__ = [
     "GroupCollectorBase",
     "GroupedCollector",
     "IndependentGroupCollector",
+    "MultiSyncGroupedCollector",
     "RandomWindowScheduler",
     "SlidingWindowScheduler",
     "SuccessEfficiencyReward",

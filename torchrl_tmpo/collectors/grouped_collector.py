@@ -237,7 +237,9 @@ class GroupedCollector(Collector):
         seed: base seed of the shared resets: group g of iteration i uses ``seed + i * G + g``,
             plus ``worker_idx * WORKER_SEED_STRIDE`` when a multi-process runner (TorchRL's
             ``MultiSyncCollector`` or ``RayCollector``) passes its ``worker_idx``, so that
-            workers never collect the same groups. ``set_seed`` changes it.
+            workers never collect the same groups. ``set_seed`` changes it. A worker
+            ``w > 0`` also reseeds its copy of the policy's noise generator (if it has one)
+            with its first reset seed, so that workers never draw the same action noise.
         frames_per_batch: only for TorchRL's runners, which pass it: must equal ``num_groups``.
         total_frames: only ``-1`` (what TorchRL's runners pass); bound the run with ``total_groups``.
         **kwargs: passed to TorchRL's ``Collector``.
@@ -341,6 +343,11 @@ class GroupedCollector(Collector):
         self.trajectory_score = trajectory_score
         # MultiCollector workers may get the policy through policy_factory: use the built one.
         self.chunk_policy = _group_policy(policy if policy is not None else self.policy)
+        if self.worker_idx and getattr(self.chunk_policy, "generator", None) is not None:
+            # Every worker of a multi-process runner holds a pickled copy of the policy, noise
+            # generator state included: worker w > 0 reseeds its copy from its own reset seed, so
+            # no two workers replay the same action noise (worker 0 keeps the policy's stream).
+            self.chunk_policy.generator.manual_seed(self.seed)
         # A DistributionActor acts one step per query (H = H' = 1).
         self._single_step = isinstance(self.chunk_policy, DistributionActor)
         self.execute_horizon = 1 if self._single_step else self.chunk_policy.execute_horizon

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -13,6 +15,13 @@ from torchrl_tmpo.modules.flow_sampler import FlowSampler
 __all__ = ["ActionChunkPolicy", "GENERATOR_STATE_KEY"]
 
 GENERATOR_STATE_KEY = "generator_state"  # the entry of ActionChunkPolicy.generator_state_dict()
+
+
+class _PickledGenerator(NamedTuple):
+    """A noise generator as it travels through pickle (see ``ActionChunkPolicy.__getstate__``)."""
+
+    device: str
+    state: bytes
 
 
 class ActionChunkPolicy(TensorDictModuleBase):
@@ -81,6 +90,24 @@ class ActionChunkPolicy(TensorDictModuleBase):
         self.generator = generator
         self.in_keys = [observation_key] + ([instruction_key] if instruction_key is not None else [])
         self.out_keys = [action_key, chunk_key, transitions_key]
+
+    def __getstate__(self) -> dict:
+        # A torch.Generator's own pickling sends its state as a tensor, which torch's
+        # multiprocessing pickler moves to shared memory, and TorchRL's worker processes then
+        # fail to start ("unable to resize file"): send the generator as plain bytes instead.
+        state = dict(super().__getstate__())
+        generator = state.get("generator")
+        if generator is not None:
+            state["generator"] = _PickledGenerator(str(generator.device), bytes(generator.get_state().numpy()))
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        generator = state.get("generator")
+        if isinstance(generator, _PickledGenerator):
+            rebuilt = torch.Generator(device=generator.device)
+            rebuilt.set_state(torch.frombuffer(bytearray(generator.state), dtype=torch.uint8))
+            state = {**state, "generator": rebuilt}
+        super().__setstate__(state)
 
     def generator_state_dict(self) -> dict[str, Tensor]:
         """The noise generator's state: ``{GENERATOR_STATE_KEY: uint8 tensor}``, ``{}`` without one.

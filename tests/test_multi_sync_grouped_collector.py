@@ -1,0 +1,108 @@
+"""MultiSyncGroupedCollector: group counts across workers, on-policy batches, exact resume, bad input."""
+
+import functools
+
+import pytest
+import torch
+from torchrl.envs import GymEnv
+
+from torchrl_tmpo import FlowGRPOLoss
+from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
+from torchrl_tmpo.envs import grouped_env
+from conftest import make_chunk_policy  # noqa: E402
+
+GROUPS_PER_WORKER, SLOTS, MAX_STEPS = 1, 2, 4
+# One worker's env: GROUPS_PER_WORKER x SLOTS Pendulum slots (picklable: importable callables only).
+WORKER_ENV = functools.partial(grouped_env, functools.partial(GymEnv, "Pendulum-v1"),
+                               num_groups=GROUPS_PER_WORKER, group_size=SLOTS)
+
+
+def _collector(policy, total_groups=6, **kwargs):
+    return MultiSyncGroupedCollector(WORKER_ENV, policy, num_workers=2, num_groups=2 * GROUPS_PER_WORKER,
+                                     group_size=SLOTS, max_steps=MAX_STEPS, total_groups=total_groups, seed=3,
+                                     **kwargs)
+
+
+def test_yields_total_groups_over_num_groups_batches_of_whole_groups():
+    collector = _collector(make_chunk_policy(3), total_groups=6)
+    try:
+        batches = [batch.clone() for batch in collector]
+    finally:
+        collector.shutdown()
+    assert len(batches) == 3 and all(batch.batch_size == (2,) for batch in batches)
+    for batch in batches:
+        first = batch["transitions", "cond", "observation"].reshape(2, SLOTS, -1, 3)[:, :, 0]
+        assert torch.equal(first[:, 0], first[:, 1])  # both slots of a group share their reset
+    starts = torch.cat([b["transitions", "cond", "observation"].reshape(2, SLOTS, -1, 3)[:, 0, 0] for b in batches])
+    assert len({tuple(row.tolist()) for row in starts}) == 6  # no group collected twice
+
+
+def test_batches_are_collected_by_the_weights_of_the_latest_update():
+    policy = make_chunk_policy(3)
+    loss = FlowGRPOLoss(policy)
+    optimizer = torch.optim.SGD(loss.parameters(), lr=0.5)
+    collector = _collector(policy, total_groups=6)
+    try:
+        ratios = []
+        for batch in collector:
+            # Rescored by the main process's current weights: exactly 1 only if the workers
+            # sampled with these weights, i.e. they were synced after the previous update.
+            ratios.append(loss(batch)["ratio_mean"].item())
+            optimizer.zero_grad()
+            loss(batch)["loss_objective"].backward()
+            optimizer.step()
+    finally:
+        collector.shutdown()
+    assert len(ratios) == 3 and ratios == pytest.approx([1.0, 1.0, 1.0], abs=1e-5)
+
+
+def test_a_run_resumed_from_its_state_dict_continues_with_the_same_batches():
+    uninterrupted = _collector(make_chunk_policy(3), total_groups=6)
+    try:
+        expected = [batch["trajectories", "episode_reward"].clone() for batch in uninterrupted]
+    finally:
+        uninterrupted.shutdown()
+    first = _collector(make_chunk_policy(3), total_groups=6)
+    try:
+        iterator = iter(first)
+        next(iterator)
+        state = first.state_dict()
+    finally:
+        first.shutdown()
+    resumed = _collector(make_chunk_policy(3), total_groups=6)
+    try:
+        resumed.load_state_dict(state)
+        rest = [batch["trajectories", "episode_reward"].clone() for batch in resumed]
+    finally:
+        resumed.shutdown()
+    assert len(rest) == 2
+    for actual, wanted in zip(rest, expected[1:]):
+        torch.testing.assert_close(actual, wanted)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"num_workers": 0}, "num_workers must be an int >= 1, got 0"),
+    ({"num_workers": 2, "num_groups": 3}, r"num_groups \(3\) must be a positive multiple of num_workers \(2\)"),
+    ({"num_workers": 2, "num_groups": 2, "total_groups": 5}, "multiple of num_groups \\(2\\), got 5"),
+])
+def test_bad_counts_are_refused_by_name_before_any_worker_starts(kwargs, message):
+    arguments = {"num_groups": 2, "group_size": SLOTS, "max_steps": MAX_STEPS, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        MultiSyncGroupedCollector(WORKER_ENV, make_chunk_policy(3), **arguments)
+
+
+def test_one_worker_collects_what_an_in_process_grouped_collector_collects():
+    policy = make_chunk_policy(3)
+    single = GroupedCollector(WORKER_ENV(), make_chunk_policy(3), num_groups=GROUPS_PER_WORKER, group_size=SLOTS,
+                              max_steps=MAX_STEPS, total_groups=2, seed=3)
+    expected = [batch["trajectories", "episode_reward"].clone() for batch in single]
+    single.shutdown()
+    multi = MultiSyncGroupedCollector(WORKER_ENV, policy, num_workers=1, num_groups=GROUPS_PER_WORKER,
+                                      group_size=SLOTS, max_steps=MAX_STEPS, total_groups=2, seed=3)
+    try:
+        actual = [batch["trajectories", "episode_reward"].clone() for batch in multi]
+    finally:
+        multi.shutdown()
+    assert len(actual) == 2
+    for a, e in zip(actual, expected):
+        torch.testing.assert_close(a, e)
