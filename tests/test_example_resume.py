@@ -65,3 +65,27 @@ def test_killed_and_resumed_run_ends_with_the_metrics_of_an_uninterrupted_run(tm
     logs = {run: {path.relative_to(tmp_path / run).as_posix(): path.read_text()
                   for path in (tmp_path / run).glob("**/scalars/**/*.csv")} for run in ("uninterrupted", "resumed")}
     assert logs["resumed"] == logs["uninterrupted"]
+
+
+def test_seeds_run_as_separate_processes_and_merged_end_with_the_metrics_of_one_run(tmp_path):
+    config = ["--iterations", "3", "--sft-updates", "50", "--demos", "10", "--eval-batches", "1",
+              "--methods", "tmpo_recommended", "reward_max_flow_sde", "--checkpoint-every", "1"]
+
+    def run(out: str, *extra: str) -> subprocess.CompletedProcess:
+        command = [sys.executable, str(ROOT / "examples" / "wall_detour.py"), "--out", str(tmp_path / out),
+                   *config, *extra]
+        return subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+
+    for out, extra in (("together", ["--seeds", "2"]), ("seed0", ["--seeds", "1"]),
+                       ("seed1", ["--seeds", "1", "--first-seed", "1"])):
+        result = run(out, *extra)
+        assert result.returncode == 0, result.stderr[-3000:]
+    # With every run finished in the merged folders, nothing is trained: a single progress
+    # checkpoint would stop the process (exit code 17).
+    merged = run("merged", "--seeds", "2", "--merge-from", str(tmp_path / "seed0"), str(tmp_path / "seed1"),
+                 "--stop-after-checkpoints", "1")
+    assert merged.returncode == 0, merged.stderr[-3000:]
+    expected = json.loads((tmp_path / "together" / "metrics.json").read_text())
+    actual = json.loads((tmp_path / "merged" / "metrics.json").read_text())
+    assert len(actual["methods"]["tmpo_recommended"]["id_success"]["per_seed"]) == 2
+    assert _without_run_specifics(actual) == _without_run_specifics(expected)
