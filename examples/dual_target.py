@@ -20,9 +20,8 @@ for evaluation and the training curves only.
 
     python examples/dual_target.py --sim fetch --out runs/dual_target_fetch          # default config
     python examples/dual_target.py --sim fetch --seeds 3 --out runs/dual_target_fetch_3seeds
-    python examples/dual_target.py --sim fetch --workers 2 --out runs/dual_target_fetch_workers
-    # three seeds as three processes, then one call that only aggregates them:
-    for s in 0 1 2; do python examples/dual_target.py --first-seed $s --out runs/fetch_seed$s & done; wait
+    # three seeds as three processes (one collector process each), then one call that only aggregates them:
+    for s in 0 1 2; do python examples/dual_target.py --first-seed $s --workers 1 --out runs/fetch_seed$s & done; wait
     python examples/dual_target.py --seeds 3 --out runs/fetch_3seeds \
         --merge-from runs/fetch_seed0 runs/fetch_seed1 runs/fetch_seed2
     python examples/dual_target.py --sim robosuite --out runs/dual_target_robosuite
@@ -107,9 +106,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--demos", type=int, default=None, help="scripted episodes per target (100 fetch, 30 robosuite)")
     parser.add_argument("--sft-updates", type=int, default=1500)
     parser.add_argument("--eval-batches", type=int, default=2, help="evaluation batches of G x K episodes")
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--workers", type=int, default=None,
                         help="MultiSyncCollector worker processes that collect the training batches (each G / "
-                             "workers groups); 1 collects in this process (see benchmarks/bench_dual_target_workers.py)")
+                             "workers groups); 1 collects in this process. Default 2 for fetch (1.89x faster "
+                             "updates on 2 cores: benchmarks/bench_dual_target_workers.py), 1 for robosuite "
+                             "and --quick")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates, small batches")
     ExperimentCheckpoint.add_arguments(parser, every=10)
     args = parser.parse_args(argv)
@@ -128,6 +129,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.group_size = args.group_size or group_size
     args.demos = args.demos or (100 if args.sim == "fetch" else 30)
     args.out = args.out or Path(f"runs/dual_target_{args.sim}")
+    if args.workers is None:
+        args.workers = 2 if args.sim == "fetch" and not args.quick else 1
     if args.workers < 1 or args.groups % args.workers:
         parser.error(f"--workers ({args.workers}) must divide --groups ({args.groups}): each worker collects whole groups")
     if args.quick:  # robosuite: 2 slots and short episodes (an env takes ~1 s to build, a step ~8 ms)
