@@ -129,15 +129,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.group_size = args.group_size or group_size
     args.demos = args.demos or (100 if args.sim == "fetch" else 30)
     args.out = args.out or Path(f"runs/dual_target_{args.sim}")
-    if args.workers is None:
-        args.workers = 2 if args.sim == "fetch" and not args.quick else 1
-    if args.workers < 1 or args.groups % args.workers:
-        parser.error(f"--workers ({args.workers}) must divide --groups ({args.groups}): each worker collects whole groups")
     if args.quick:  # robosuite: 2 slots and short episodes (an env takes ~1 s to build, a step ~8 ms)
         args.seeds, args.sft_updates, args.eval_batches = 1, 30, 1
         args.groups, args.group_size, args.demos = (2, 4, 2) if args.sim == "fetch" else (1, 2, 1)
         if args.sim == "robosuite":
             args.max_steps = min(args.max_steps, 20)
+    if args.workers is None:
+        args.workers = 2 if args.sim == "fetch" and not args.quick else 1
+    if args.workers < 1 or args.groups % args.workers:
+        parser.error(f"--workers ({args.workers}) must divide --groups ({args.groups}): each worker collects whole groups")
     return args
 
 

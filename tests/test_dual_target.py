@@ -274,6 +274,21 @@ def test_fetch_quick_run_writes_valid_metrics_plots_and_logs(tmp_path):
         assert any(f"{method}/seed0/reward.csv" in path for path in logged), sorted(logged)
 
 
+def test_fetch_quick_run_with_two_collector_workers_trains_and_records_them(tmp_path):
+    # The default Fetch run collects with 2 MultiSyncGroupedCollector workers; --quick with 1 group
+    # per worker exercises that path end to end.
+    result = _run_example(tmp_path, "--sim", "fetch", "--quick", "--workers", "2", "--methods", "tmpo_recommended")
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = _check_metrics(tmp_path, ["tmpo_recommended"])
+    assert metrics["config"]["workers"] == 2
+    assert len(json.loads((tmp_path / "metrics.json").read_text())["seconds_per_update"]["tmpo_recommended"]) == 1
+
+
+def test_workers_that_do_not_divide_the_groups_are_refused_by_name(tmp_path):
+    result = _run_example(tmp_path, "--sim", "fetch", "--quick", "--workers", "3")
+    assert result.returncode == 2 and "--workers (3) must divide --groups (2)" in result.stderr
+
+
 @needs_robosuite
 def test_robosuite_quick_run_writes_valid_metrics_and_plots(tmp_path):
     result = _run_example(tmp_path, "--sim", "robosuite", "--quick", "--methods", "reward_max", "tmpo")
