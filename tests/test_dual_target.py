@@ -304,7 +304,6 @@ def _without_run_specifics(value, key=None):
     return value
 
 
-@pytest.mark.slow
 def test_fetch_killed_and_resumed_quick_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path):
     config = ["--sim", "fetch", "--quick", "--iterations", "4", "--checkpoint-every", "2",
               "--methods", "reward_max", "tmpo"]
