@@ -297,10 +297,10 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
             logger.log_scalar(f"{name}/seed{seed}/{key}", value, step=iteration)
         if mix is not None:
             mix.set_iteration(iteration + 1)
-        checkpoint.save_progress(run, iteration + 1, {"loss": loss_module.state_dict(),
-                                                      "optimizer": optimizer.state_dict(),
-                                                      "collector": data.state_dict(), "curve": curve,
-                                                      "times": times})
+        checkpoint.save_progress(run, iteration + 1, lambda: {"loss": loss_module.state_dict(),
+                                                              "optimizer": optimizer.state_dict(),
+                                                              "collector": data.state_dict(), "curve": curve,
+                                                              "times": times})
         tick = (time.perf_counter(), time.process_time())
     result = evaluate(args, policy, rewards, seed)
     # Medians over iterations (robust to the first iteration's warm-up); on a shared machine the CPU

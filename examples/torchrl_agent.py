@@ -260,6 +260,12 @@ def train(args, name: str, pretrained: dict, seed: int, logger: CSVLogger, check
         if name not in GROUPED:
             data.set_seed(seed_base + iteration * args.groups * args.group_size)
 
+    def progress_state() -> dict:  # built only on the iterations that save (see ExperimentCheckpoint.save_progress)
+        saved = {"loss": loss_fn.state_dict(), "optimizer": optimizer.state_dict(), "curve": curve}
+        if name in GROUPED:
+            saved["collector"] = data.state_dict()
+        return saved
+
     seed_next_batch(start)
     progress = tqdm(data, total=args.iterations, initial=start, desc=f"{name} seed {seed}", leave=False, disable=None)
     started = time.perf_counter()
@@ -273,10 +279,7 @@ def train(args, name: str, pretrained: dict, seed: int, logger: CSVLogger, check
         for key in ("return", "loss"):
             logger.log_scalar(f"{name}/seed{seed}/{key}", row[key], step=iteration)
         seed_next_batch(iteration + 1)
-        state = {"loss": loss_fn.state_dict(), "optimizer": optimizer.state_dict(), "curve": curve}
-        if name in GROUPED:
-            state["collector"] = data.state_dict()
-        checkpoint.save_progress(run, iteration + 1, state)
+        checkpoint.save_progress(run, iteration + 1, progress_state)
         started = time.perf_counter()
     data.shutdown()
     return actor, curve

@@ -211,3 +211,17 @@ def test_merge_from_argument_merges_each_folder_into_the_scripts_checkpoint(tmp_
     args = parser.parse_args(["--merge-from", str(tmp_path / "seed0"), str(tmp_path / "seed1")])
     checkpoint = ExperimentCheckpoint.from_args(args, tmp_path / "all")
     assert (checkpoint.finished("run/seed0"), checkpoint.finished("run/seed1")) == (1.0, 2.0)
+
+
+def test_save_progress_builds_a_state_given_as_a_function_only_when_it_saves(tmp_path):
+    checkpoint = ExperimentCheckpoint(tmp_path, every=3)
+    built = []
+
+    def state():
+        built.append(len(built))
+        return {"weight": torch.full((1,), float(len(built)))}
+
+    saved = [checkpoint.save_progress("run", i, state) for i in range(1, 8)]
+    assert saved == [False, False, True, False, False, True, False] and built == [0, 1]
+    resumed = ExperimentCheckpoint(tmp_path, resume=True).progress("run")
+    assert resumed["iteration"] == 6 and torch.equal(resumed["state"]["weight"], torch.full((1,), 2.0))

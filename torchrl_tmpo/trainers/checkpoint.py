@@ -284,14 +284,20 @@ class ExperimentCheckpoint:
         if progress is not None and progress["run"] == run:
             set_random_state(progress["random_state"])
 
-    def save_progress(self, run: str, iteration: int, state: Mapping[str, Any]) -> bool:
+    def save_progress(self, run: str, iteration: int,
+                      state: Mapping[str, Any] | Callable[[], Mapping[str, Any]]) -> bool:
         """Saves ``state`` (after ``iteration`` iterations) if ``iteration`` is a multiple of ``every``.
+
+        ``state`` may be a function that returns it: it is then called only when a checkpoint
+        is written, so the state dicts of a loop (a multi-process collector's asks every
+        worker) are not built on the iterations that do not save.
 
         Returns:
             Whether a checkpoint was written.
         """
         if iteration % self.every:
             return False
+        state = state() if callable(state) else state
         self.state["progress"] = {"run": run, "iteration": iteration, "state": dict(state),
                                   "random_state": random_state()}
         self._save()

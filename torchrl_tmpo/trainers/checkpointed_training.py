@@ -122,7 +122,7 @@ def train_with_checkpoints(
                 logger.log_scalar(f"{run}/{key}", value, step=iteration)
         if progress_postfix is not None:
             progress.set_postfix(dict(progress_postfix(row, time.perf_counter() - update_started)))
-        checkpoint.save_progress(run, iteration + 1, {"loss": loss_module.state_dict(),
-                                                      "optimizer": optimizer.state_dict(),
-                                                      "collector": collector.state_dict(), "curve": curve})
+        checkpoint.save_progress(run, iteration + 1, lambda: {"loss": loss_module.state_dict(),
+                                                              "optimizer": optimizer.state_dict(),
+                                                              "collector": collector.state_dict(), "curve": curve})
     return curve
