@@ -56,7 +56,7 @@ from torchrl_tmpo.envs import dual_target_task  # noqa: E402
 from torchrl_tmpo.metrics import route_coverage  # noqa: E402
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import (  # noqa: E402
+from torchrl_tmpo.experiments import (  # noqa: E402
     ExperimentCheckpoint,
     method_loss,
     run_method_grid,
@@ -90,7 +90,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
                         help=f"methods to run (known: {', '.join(METHODS)}, plus any given by --settings)")
     parser.add_argument("--settings", type=str, default=None,
-                        help='extra methods as JSON (keys: those of torchrl_tmpo.trainers.method_loss, plus '
+                        help='extra methods as JSON (keys: those of torchrl_tmpo.experiments.method_loss, plus '
                              'num_epochs), e.g. \'{"tmpo_b3": {"loss": "tmpo", "beta": 3, "standardize": true}}\'')
     parser.add_argument("--seeds", type=int, default=1, help="how many seeds (--first-seed, ...); 3 for the paper's")
     parser.add_argument("--first-seed", type=int, default=0)

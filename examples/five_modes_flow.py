@@ -52,7 +52,8 @@ from torchrl_tmpo.modules import (  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.objectives.functional import boltzmann_log_target  # noqa: E402
 from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, write_json  # noqa: E402
+from torchrl_tmpo.trainers import train_step  # noqa: E402
 
 MODE_RADIUS = 0.35
 # Chosen by examples/frontier.py on the tuning seeds 100-102 of this toy (docs/findings.md, section 7), both with

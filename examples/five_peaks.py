@@ -34,7 +34,8 @@ from torchrl_tmpo.metrics import normalized_entropy  # noqa: E402
 from torchrl_tmpo.objectives.functional import standardized_target_fixed_point  # noqa: E402
 from torchrl_tmpo.toys import HistogramPolicy  # noqa: E402
 from torchrl_tmpo.metrics import modes_kept  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, write_json  # noqa: E402
+from torchrl_tmpo.trainers import train_step  # noqa: E402
 
 METHODS = {"tmpo": TrajectoryMatchingLoss, "reward_max": FlowGRPOLoss}
 

@@ -48,7 +48,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo.trainers import script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent
 TUNING_SEEDS, REPORT_SEEDS = (100, 101, 102), (0, 1, 2)

@@ -80,14 +80,8 @@ from torchrl_tmpo.modules import (  # noqa: E402
     add_lora_adapters,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import (  # noqa: E402
-    ExperimentCheckpoint,
-    atomic_file,
-    script_config,
-    seed_statistics,
-    train_step,
-    write_json,
-)
+from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.trainers import atomic_file, train_step  # noqa: E402
 
 # Flow-GRPO + KL: the setting examples/frontier.py chose on WallDetour's tuning seeds (KL coefficient 10,
 # 4 optimizer epochs per batch; docs/findings.md, section 7). Not re-tuned for images.

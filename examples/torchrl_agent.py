@@ -71,7 +71,8 @@ from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
 from torchrl_tmpo.envs import GymnasiumGroupEnv  # noqa: E402
 from torchrl_tmpo.modules import DistributionActor  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, seed_statistics, total_loss, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.trainers import total_loss  # noqa: E402
 
 LOSSES = ("matching", "flow_grpo", "ppo")
 GROUPED = ("matching", "flow_grpo")  # the losses that read trajectory groups

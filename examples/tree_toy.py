@@ -33,7 +33,8 @@ from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
 from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.metrics import modes_kept  # noqa: E402
-from torchrl_tmpo.trainers import ExperimentCheckpoint, script_config, train_step, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, write_json  # noqa: E402
+from torchrl_tmpo.trainers import train_step  # noqa: E402
 
 MODE_RADIUS = 0.35
 

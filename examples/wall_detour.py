@@ -58,7 +58,7 @@ from torchrl_tmpo.modules import (  # noqa: E402
     NoiseHead,
 )
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.trainers import (  # noqa: E402
+from torchrl_tmpo.experiments import (  # noqa: E402
     ExperimentCheckpoint,
     method_loss,
     run_method_grid,
@@ -96,7 +96,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
                         help=f"methods to run (known: {', '.join(METHODS)}, plus any given by --settings)")
     parser.add_argument("--settings", type=str, default=None,
-                        help='extra methods as JSON (keys: those of torchrl_tmpo.trainers.method_loss, plus kernel, '
+                        help='extra methods as JSON (keys: those of torchrl_tmpo.experiments.method_loss, plus kernel, '
                              'num_epochs, group_size), e.g. \'{"anchored_b3": {"loss": "tmpo", "kernel": "flow_sde", '
                              '"beta": 3, "standardize": false, "target": "anchored"}}\'')
     parser.add_argument("--seeds", type=int, default=3, help="how many seeds (--first-seed, --first-seed + 1, ...)")

@@ -9,14 +9,8 @@ import pytest
 import torch
 from torchrl.record.loggers.csv import CSVLogger
 
-from torchrl_tmpo.trainers import (
-    CheckpointError,
-    ExperimentCheckpoint,
-    load_checkpoint,
-    random_state,
-    save_checkpoint,
-    set_random_state,
-)
+from torchrl_tmpo.experiments import ExperimentCheckpoint
+from torchrl_tmpo.trainers import CheckpointError, load_checkpoint, random_state, save_checkpoint, set_random_state
 from torchrl_tmpo.trainers import checkpoint as checkpoint_module
 
 UNPICKLED = []
@@ -96,9 +90,10 @@ def test_random_state_restores_torch_python_and_numpy_draws(tmp_path):
     assert np.array_equal(drawn[2], expected[2]) and np.array_equal(drawn[3], expected[3])
 
 
-@pytest.mark.parametrize("every", [0, -1, 1.5, True])
-def test_bad_checkpoint_interval_is_refused_by_name(tmp_path, every):
-    with pytest.raises(ValueError, match="every"):
+@pytest.mark.parametrize(("every", "error"), [(0, ValueError), (-1, ValueError), (1.5, TypeError), (True, TypeError)])
+def test_bad_checkpoint_interval_is_refused_by_name(tmp_path, every, error):
+    # The checks module's convention: a wrong type is a TypeError, a value out of range a ValueError.
+    with pytest.raises(error, match=f"every must be an integer.*got {every!r}"):
         ExperimentCheckpoint(tmp_path, every=every)
 
 
@@ -155,7 +150,7 @@ def test_csv_logger_position_is_cut_back_to_the_checkpoint(tmp_path):
 def test_stop_after_saves_exits_like_a_kill_after_the_checkpoint_is_on_disk(tmp_path):
     code = (
         "import torch, sys\n"
-        "from torchrl_tmpo.trainers import ExperimentCheckpoint\n"
+        "from torchrl_tmpo.experiments import ExperimentCheckpoint\n"
         f"checkpoint = ExperimentCheckpoint({str(tmp_path)!r}, every=2, stop_after_saves=2)\n"
         "for i in range(1, 10):\n"
         "    checkpoint.save_progress('run', i, {'i': i})\n"

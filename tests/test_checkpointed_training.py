@@ -11,11 +11,7 @@ from torchrl_tmpo.collectors import GroupedCollector
 from torchrl_tmpo.envs import WallDetourEnv
 from torchrl_tmpo.metrics import route_coverage
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
-from torchrl_tmpo.trainers import (
-    ExperimentCheckpoint,
-    method_loss,
-    train_with_checkpoints,
-)
+from torchrl_tmpo.experiments import ExperimentCheckpoint, method_loss, train_with_checkpoints
 
 ITERATIONS, GROUPS, GROUP_SIZE, MAX_STEPS = 5, 2, 2, 8
 RUN = "tmpo/seed0"

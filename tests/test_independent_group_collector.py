@@ -1,5 +1,7 @@
 """IndependentGroupCollector builds the groups that policies used to build themselves; the toys
-only sample and score; testing.random_groups, the one deprecated alias, returns its batch (issue 11)."""
+only sample and score (issue 11); the deprecated testing.random_groups is gone (0.8)."""
+
+import importlib
 
 import pytest
 import torch
@@ -89,9 +91,9 @@ def test_the_global_rng_seeds_an_unseeded_collector():
 @pytest.mark.parametrize("kwargs, error, pattern", [
     ({"num_groups": None}, ValueError, "without contexts, num_groups sets the number of groups"),
     ({"group_size": None}, TypeError, "needs group_size"),
-    ({"group_size": 1}, ValueError, r"group_size must be >= 2, got 1"),
+    ({"group_size": 1}, ValueError, r"group_size must be an integer >= 2, got 1"),
     ({"num_groups": 2.0}, TypeError, r"num_groups must be an integer, got 2.0"),
-    ({"total_iterations": 0}, ValueError, r"total_iterations must be >= 1, got 0"),
+    ({"total_iterations": 0}, ValueError, r"total_iterations must be an integer >= 1, got 0"),
     ({"seed": 1, "generator": torch.Generator()}, ValueError, "either generator= or seed="),
     ({"generator": 3}, TypeError, "generator must be a torch.Generator"),
 ])
@@ -154,18 +156,10 @@ def test_gaussian_step_actor_chains_steps_from_each_groups_start():
 # ----------------------------------------------------------------------------- groups left the policies
 
 
-def test_policies_no_longer_build_groups_and_random_groups_is_a_deprecated_alias():
-    from torchrl_tmpo.testing import random_groups
-
+def test_policies_no_longer_build_groups_and_the_testing_shim_is_gone():
     for policy in (FlowSampler, OutcomeDensityFlow, HistogramPolicy, GaussianStepActor):
         assert not hasattr(policy, "sample_groups"), policy
     assert not hasattr(torchrl_tmpo.modules, "sample_independent_groups")
-    actor = GaussianStepActor(event_dim=2, hidden=8)
-    with pytest.warns(DeprecationWarning, match="random_groups is deprecated"):
-        td = random_groups(actor, 2, 3, 4, generator=torch.Generator().manual_seed(0), reduction="mean")
-    generator = torch.Generator().manual_seed(0)
-    starts = torch.randn(2, 2, generator=generator)
-    expected = next(iter(IndependentGroupCollector(actor, lambda x: x[..., 0], 2, 3, contexts=starts,
-                                                   generator=generator,
-                                                   sample_kwargs={"num_steps": 4, "reduction": "mean"})))
-    _assert_bitwise_equal(td, expected)
+    # random_groups was deprecated in 0.5 for one release; 0.8 removed the torchrl_tmpo.testing shim.
+    with pytest.raises(ModuleNotFoundError, match="torchrl_tmpo.testing"):
+        importlib.import_module("torchrl_tmpo.testing")

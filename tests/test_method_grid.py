@@ -2,7 +2,7 @@
 
 import pytest
 
-from torchrl_tmpo.trainers import ExperimentCheckpoint, run_method_grid
+from torchrl_tmpo.experiments import ExperimentCheckpoint, run_method_grid
 
 
 class _Recorder:

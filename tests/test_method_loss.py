@@ -10,7 +10,7 @@ from conftest import make_chunk_policy
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
 from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA
-from torchrl_tmpo.trainers import method_loss
+from torchrl_tmpo.experiments import method_loss
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -96,7 +96,7 @@ def test_step_branches_children_with_their_own_noise():
 @pytest.mark.parametrize("kwargs, error, pattern", [
     ({"k": 6}, ValueError, r"k must lie in \[0, 6\), got 6"),
     ({"k": 1.0}, TypeError, r"k must be an integer, got 1.0"),
-    ({"k": 1, "num_children": 0}, ValueError, r"num_children must be >= 1, got 0"),
+    ({"k": 1, "num_children": 0}, ValueError, r"num_children must be an integer >= 1, got 0"),
     ({"k": 1, "stochastic": False, "num_children": 2}, ValueError, r"step 1 is deterministic: .* num_children=2"),
     ({"k": 1, "noise": torch.zeros(3, 2)}, ValueError, r"noise has shape \(3, 2\), expected \(2, 2\)"),
 ])

@@ -347,7 +347,7 @@ def test_bad_collector_state_and_seed_arguments_are_refused():
 @pytest.mark.parametrize("value, error, pattern", [
     (2.5, TypeError, r"branch_factor must be an integer, got 2.5 \(float\)"),
     (True, TypeError, r"branch_factor must be an integer, got True \(bool\)"),
-    (1, ValueError, r"branch_factor must be >= 2 \(K = b\^levels\), got 1"),
+    (1, ValueError, r"branch_factor must be an integer >= 2 \(K = b\^levels\), got 1"),
 ])
 def test_bad_branch_factor_is_refused_at_construction(value, error, pattern):
     with pytest.raises(error, match=pattern):
@@ -426,9 +426,9 @@ def test_coarse_to_fine_refuses_a_mean_outside_the_unit_interval():
 
 
 @pytest.mark.parametrize("kwargs, error, pattern", [
-    ({"every": 0}, ValueError, r"every must be >= 1, got 0"),
+    ({"every": 0}, ValueError, r"every must be an integer >= 1, got 0"),
     ({"every": 1.5}, TypeError, r"every must be an integer, got 1.5"),
-    ({"shift": -1}, ValueError, r"shift must be >= 0, got -1"),
+    ({"shift": -1}, ValueError, r"shift must be an integer >= 0, got -1"),
     ({"shift": 0.5}, TypeError, r"shift must be an integer, got 0.5"),
 ])
 def test_sliding_window_refuses_bad_every_and_shift(kwargs, error, pattern):
@@ -437,7 +437,7 @@ def test_sliding_window_refuses_bad_every_and_shift(kwargs, error, pattern):
 
 
 @pytest.mark.parametrize("kwargs, error, pattern", [
-    ({"num_steps": 0}, ValueError, r"num_steps must be >= 1, got 0"),
+    ({"num_steps": 0}, ValueError, r"num_steps must be an integer >= 1, got 0"),
     ({"num_steps": 2.5}, TypeError, r"num_steps must be an integer, got 2.5"),
     ({"num_steps": True}, TypeError, r"num_steps must be an integer, got True"),
     ({"num_steps": 6, "stochastic_steps": [1, 1]}, ValueError, r"stochastic_steps must be distinct, got \[1, 1\]"),

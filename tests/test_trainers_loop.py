@@ -12,7 +12,8 @@ from tensordict import TensorDict
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import IndependentGroupCollector
 from torchrl_tmpo.toys import GaussianStepActor
-from torchrl_tmpo.trainers import script_config, total_loss, train_step, write_json
+from torchrl_tmpo.experiments import script_config, write_json
+from torchrl_tmpo.trainers import total_loss, train_step
 
 
 def _loss_and_batch():

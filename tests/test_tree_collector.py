@@ -129,7 +129,7 @@ def test_contexts_and_tensordict_module_rewards():
 
 def test_bad_configuration_raises():
     sampler = _sampler()
-    with pytest.raises(ValueError, match="branch_factor must be >= 2"):
+    with pytest.raises(ValueError, match="branch_factor must be an integer >= 2"):
         _collector(sampler, [1], b=1)
     with pytest.raises(ValueError, match="plans 8 steps but the policy has 6"):
         TreeCollector(sampler, None, reward_fn=lambda x: x[..., 0], scheduler=FixedScheduler([1], 8),

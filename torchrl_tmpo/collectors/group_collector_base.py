@@ -18,7 +18,8 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
 from torchrl_tmpo.data.keys import CollectorKeys, replace_keys
-from torchrl_tmpo.modules.flow_sampler import checked_integer, condition_batch_size
+from torchrl_tmpo.checks import check_integer
+from torchrl_tmpo.modules.flow_sampler import condition_batch_size
 
 __all__ = ["GroupCollectorBase", "RewardFn", "call_reward"]
 
@@ -144,7 +145,7 @@ class GroupCollectorBase:
         generator_device: torch.device | str | None = None,
         keys: CollectorKeys | None = None,
     ) -> None:
-        total_iterations = checked_integer("total_iterations", total_iterations, minimum=1)
+        total_iterations = check_integer("total_iterations", total_iterations, minimum=1)
         if generator is not None and seed is not None:
             raise ValueError("give either generator= or seed=, not both (seed= seeds the collector's own generator).")
         if generator is not None and not isinstance(generator, torch.Generator):
@@ -182,7 +183,7 @@ class GroupCollectorBase:
         Raises:
             TypeError: if ``seed`` is not an integer.
         """
-        self.generator.manual_seed(checked_integer("seed", seed))
+        self.generator.manual_seed(check_integer("seed", seed))
 
     _EXTRA_STATE_KEYS: tuple[str, ...] = ()
     """The entries :meth:`_extra_state` adds to :meth:`state_dict` (required by :meth:`load_state_dict`)."""
@@ -218,7 +219,7 @@ class GroupCollectorBase:
         missing = [key for key in expected if key not in state]
         if missing:
             raise KeyError(f"{type(self).__name__} state is missing {missing}; it has {sorted(state)}.")
-        iteration = checked_integer('state["iteration"]', state["iteration"], minimum=0)
+        iteration = check_integer('state["iteration"]', state["iteration"], minimum=0)
         if iteration > self.total_iterations:
             raise ValueError(
                 f'state["iteration"]={iteration} exceeds total_iterations={self.total_iterations}.'

@@ -11,7 +11,8 @@ from tensordict import TensorDict
 from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase, RewardFn, _module_device, call_reward
 from torchrl_tmpo.data.keys import CollectorKeys
 from torchrl_tmpo.data.trajectory_groups import independent_groups
-from torchrl_tmpo.modules.flow_sampler import checked_integer, condition_batch_size
+from torchrl_tmpo.checks import check_integer
+from torchrl_tmpo.modules.flow_sampler import condition_batch_size
 
 __all__ = ["IndependentGroupCollector"]
 
@@ -100,14 +101,14 @@ class IndependentGroupCollector(GroupCollectorBase):
         if contexts is None and num_groups is None:
             raise ValueError("without contexts, num_groups sets the number of groups per iteration.")
         if num_groups is not None:
-            num_groups = checked_integer("num_groups", num_groups, minimum=1)
+            num_groups = check_integer("num_groups", num_groups, minimum=1)
             if contexts is not None and num_groups > condition_batch_size(contexts, None):
                 raise ValueError(
                     f"num_groups={num_groups} exceeds the {condition_batch_size(contexts, None)} contexts."
                 )
         if group_size is None:
             raise TypeError("IndependentGroupCollector needs group_size (K, the trajectories per group).")
-        self.group_size = checked_integer("group_size", group_size, minimum=2)
+        self.group_size = check_integer("group_size", group_size, minimum=2)
         super().__init__(policy, reward_fn, contexts=contexts, groups_per_batch=num_groups,
                          total_iterations=total_iterations, generator=generator, seed=seed,
                          generator_device=_module_device(policy), keys=keys)

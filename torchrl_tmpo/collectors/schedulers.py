@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import torch
 
-from torchrl_tmpo.modules.flow_sampler import checked_integer
+from torchrl_tmpo.checks import check_integer
 
 __all__ = [
     "BranchScheduler",
@@ -78,12 +78,12 @@ class BranchScheduler:
     """Base: holds ``num_steps``, ``num_levels`` and a seeded generator."""
 
     def __init__(self, num_steps: int, num_levels: int, seed: int = 0) -> None:
-        num_steps = checked_integer("num_steps", num_steps, minimum=1)
-        num_levels = checked_integer("num_levels", num_levels)
+        num_steps = check_integer("num_steps", num_steps, minimum=1)
+        num_levels = check_integer("num_levels", num_levels)
         if not 1 <= num_levels <= num_steps:
             raise ValueError(f"num_levels must lie in [1, num_steps={num_steps}], got {num_levels}.")
         self.num_steps, self.num_levels = num_steps, num_levels
-        self.generator = torch.Generator().manual_seed(checked_integer("seed", seed))
+        self.generator = torch.Generator().manual_seed(check_integer("seed", seed))
 
     def __call__(self, progress: float = 0.0, iteration: int = 0) -> list[int]:
         raise NotImplementedError
@@ -107,7 +107,7 @@ class FixedScheduler(BranchScheduler):
     """
 
     def __init__(self, levels: Sequence[int], num_steps: int) -> None:
-        num_steps = checked_integer("num_steps", num_steps, minimum=1)
+        num_steps = check_integer("num_steps", num_steps, minimum=1)
         levels = validated_branch_levels(levels, num_steps, name="FixedScheduler levels")
         super().__init__(num_steps, len(levels))
         self.levels = levels
@@ -227,8 +227,8 @@ class SlidingWindowScheduler(BranchScheduler):
         super().__init__(num_steps, num_levels, seed)
         # every = 0 would divide by zero at the first call; a negative shift is a backwards
         # window (use a modular start instead) and is refused to keep the contract simple.
-        self.shift = checked_integer("shift", shift, minimum=0)
-        self.every = checked_integer("every", every, minimum=1)
+        self.shift = check_integer("shift", shift, minimum=0)
+        self.every = check_integer("every", every, minimum=1)
 
     def __call__(self, progress: float = 0.0, iteration: int = 0) -> list[int]:
         start = (iteration // self.every * self.shift) % (self.num_steps - self.num_levels + 1)

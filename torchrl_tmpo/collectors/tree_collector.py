@@ -10,11 +10,11 @@ from torch import Tensor
 
 from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase, RewardFn, call_reward
 from torchrl_tmpo.collectors.schedulers import BranchScheduler, validated_branch_levels
+from torchrl_tmpo.checks import check_integer
 from torchrl_tmpo.data.keys import CollectorKeys
 from torchrl_tmpo.modules.flow_sampler import (
     FlowSampler,
     MomentGuard,
-    checked_integer,
     condition_batch_size,
     repeat_rows,
 )
@@ -23,9 +23,9 @@ __all__ = ["TreeCollector", "tree_nfe"]
 
 
 def _checked_branch_factor(branch_factor) -> int:
-    branch_factor = checked_integer("branch_factor", branch_factor)
+    branch_factor = check_integer("branch_factor", branch_factor)
     if branch_factor < 2:
-        raise ValueError(f"branch_factor must be >= 2 (K = b^levels), got {branch_factor}.")
+        raise ValueError(f"branch_factor must be an integer >= 2 (K = b^levels), got {branch_factor}.")
     return branch_factor
 
 
@@ -42,7 +42,7 @@ def tree_nfe(num_steps: int, branch_levels: Sequence[int], branch_factor: int) -
         >>> tree_nfe(10, [7, 8, 9], 3)  # 8 + 3 + 9
         20
     """
-    num_steps = checked_integer("num_steps", num_steps, minimum=1)
+    num_steps = check_integer("num_steps", num_steps, minimum=1)
     branch_factor = _checked_branch_factor(branch_factor)
     levels = validated_branch_levels(branch_levels, num_steps, name="branch_levels")
     return sum(branch_factor ** sum(level < k for level in levels) for k in range(num_steps))
@@ -158,10 +158,10 @@ class TreeCollector(GroupCollectorBase):
         if contexts is None and contexts_per_batch is None:
             raise ValueError("without contexts, contexts_per_batch sets the number of trees per iteration.")
         if contexts_per_batch is not None:
-            contexts_per_batch = checked_integer("contexts_per_batch", contexts_per_batch, minimum=1)
+            contexts_per_batch = check_integer("contexts_per_batch", contexts_per_batch, minimum=1)
         if max_batch is not None:
-            max_batch = checked_integer("max_batch", max_batch, minimum=1)
-        total_iterations = checked_integer("total_iterations", total_iterations, minimum=1)
+            max_batch = check_integer("max_batch", max_batch, minimum=1)
+        total_iterations = check_integer("total_iterations", total_iterations, minimum=1)
         super().__init__(policy, reward_fn, contexts=contexts, groups_per_batch=contexts_per_batch,
                          total_iterations=total_iterations, generator=generator, seed=seed, keys=keys)
         self.branch_factor, self.scheduler = branch_factor, scheduler
@@ -272,7 +272,7 @@ class TreeCollector(GroupCollectorBase):
         if cond is None and num_groups is None:
             num_groups = self.contexts_per_batch
         if num_groups is not None:
-            num_groups = checked_integer("num_groups", num_groups, minimum=1)
+            num_groups = check_integer("num_groups", num_groups, minimum=1)
         num_groups = condition_batch_size(cond, num_groups)
         event_shape = policy.event_shape
         root = self._randn((num_groups, *event_shape))

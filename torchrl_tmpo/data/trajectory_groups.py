@@ -17,11 +17,11 @@ and regrouped by :func:`group_by_id`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_tmpo.checks import DeferredCheck, non_finite_check, raise_first_failure
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, CollectorKeys, TrajectoryGroupKeys
 
 __all__ = [
@@ -41,71 +41,8 @@ class MissingEntryError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
-DeferredCheck = tuple[torch.Tensor, Callable[[], str]]
-"""A value check whose verdict is still on the device: ``(bad, message)``, where ``bad``
-is a boolean tensor (any true element fails the check) and ``message()`` builds the
-error text, called only on failure."""
-
-
-def _raise_first_failure(checks: Sequence[DeferredCheck], flags: Sequence[torch.Tensor] = ()) -> list[bool]:
-    """Runs deferred checks and reads extra boolean flags with a single host sync.
-
-    Every ``bool(tensor)`` on an accelerator waits for it; a batch validated entry by
-    entry would stall once per check. Here all verdicts are stacked and read at once;
-    the messages (which sync again) are built only on the error path.
-
-    Args:
-        checks: ``(bad, message)`` pairs; the first whose ``bad`` has a true element raises.
-        flags: scalar boolean tensors to read back along with the verdicts.
-
-    Returns:
-        The flags as Python bools.
-
-    Raises:
-        ValueError: with the message of the first failing check.
-
-    Examples:
-        >>> values = torch.tensor([1.0, -2.0])
-        >>> _raise_first_failure([(values < -5, lambda: "too small")], [values.gt(0).all()])
-        [False]
-        >>> _raise_first_failure([(values < 0, lambda: "negative value")])
-        Traceback (most recent call last):
-        ...
-        ValueError: negative value
-    """
-    verdicts = [bad.any() for bad, _ in checks] + [flag.reshape(()).bool() for flag in flags]
-    if not verdicts:
-        return []
-    device = verdicts[0].device
-    read = torch.stack([verdict.to(device) for verdict in verdicts]).tolist()
-    for failed, (_, message) in zip(read, checks):
-        if failed:
-            raise ValueError(message())
-    return read[len(checks):]
-
-
 def _first_index(mask: torch.Tensor) -> tuple[int, ...]:
     return tuple(int(i) for i in mask.nonzero()[0].tolist())
-
-
-def _non_finite_message(tensor: torch.Tensor, name: str, requirement: str) -> str:
-    bad = ~torch.isfinite(tensor)
-    first = _first_index(bad)
-    return (
-        f"{name} has {int(bad.sum())} non-finite value(s) out of {tensor.numel()} "
-        f"(first at index {first}: {tensor.detach()[first].item()}); {requirement}."
-    )
-
-
-def _non_finite_check(tensor: torch.Tensor, name: str, requirement: str) -> DeferredCheck:
-    """A deferred check that ``tensor`` holds no NaN or infinity (see :func:`_raise_first_failure`).
-
-    Examples:
-        >>> bad, message = _non_finite_check(torch.tensor([0.0, float("nan")]), "'reward'", "rewards must be finite")
-        >>> bool(bad.any()), message()
-        (True, "'reward' has 1 non-finite value(s) out of 2 (first at index (1,): nan); rewards must be finite.")
-    """
-    return ~torch.isfinite(tensor), lambda: _non_finite_message(tensor, name, requirement)
 
 
 def independent_groups(
@@ -259,7 +196,7 @@ def check_layout(
         ValueError: ('trajectories', 'path_weight') has 1 negative value(s) (first at index (1, 2, 0): -0.5); ...
     """
     *entries, checks = _read_layout(td, keys or TrajectoryGroupKeys())
-    _raise_first_failure(checks)
+    raise_first_failure(checks)
     return tuple(entries)
 
 
@@ -331,7 +268,7 @@ def _read_layout(
                 f"but {keys.transitions!r} has U={num_transitions} transitions per group."
             ),
         ),
-        _non_finite_check(path_weight, repr(keys.path_weight), "path weights must be finite and >= 0"),
+        non_finite_check(path_weight, repr(keys.path_weight), "path weights must be finite and >= 0"),
         (path_weight < 0, lambda: _negative_weight_message(path_weight, keys)),
         # Padding may zero whole queries, never a whole trajectory: it would have no score.
         (~(path_weight > 0).any(-1), lambda: _unscored_trajectory_message(path_weight, keys)),

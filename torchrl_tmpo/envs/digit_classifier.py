@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from torchrl_tmpo.checks import atomic_file
 from torchrl_tmpo.envs.digits import (
     DIGIT_IMAGE_SHAPE,
     DIGIT_NUM_CLASSES,
@@ -200,10 +201,6 @@ def load_or_train_digit_classifier(cache_dir: str | os.PathLike,
         accuracy = stored["heldout_accuracy"]
     else:
         classifier, accuracy = train_digit_classifier(training)
-        from torchrl_tmpo.trainers.checkpoint import (
-            atomic_file,  # lazy: trainers sit above envs
-        )
-
         with atomic_file(path) as file:
             torch.save({"format": _CACHE_FORMAT, "config": classifier.config(), "state_dict": classifier.state_dict(),
                         "heldout_accuracy": accuracy, "training": asdict(training)}, file)

@@ -3,13 +3,13 @@ records the stochastic transitions."""
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_tmpo.checks import check_integer
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
@@ -17,7 +17,6 @@ __all__ = [
     "FlowSampler",
     "MomentGuard",
     "check_step_moments",
-    "checked_integer",
     "condition_batch_size",
     "format_time",
     "repeat_rows",
@@ -40,29 +39,6 @@ def condition_batch_size(cond, batch_size: int | None) -> int:
     if batch_size is not None and batch_size != size:
         raise ValueError(f"batch_size={batch_size} but the condition has leading size {size}.")
     return size
-
-
-def checked_integer(name: str, value, minimum: int | None = None) -> int:
-    """``value`` as an ``int`` if it is an integer (not a bool) ``>= minimum``; raises otherwise.
-
-    Raises:
-        TypeError: if ``value`` is not an integer (floats such as ``2.0`` and bools are refused).
-        ValueError: if ``value < minimum``.
-
-    Examples:
-        >>> checked_integer("num_steps", 4, minimum=1)
-        4
-        >>> checked_integer("num_steps", 2.5)
-        Traceback (most recent call last):
-        ...
-        TypeError: num_steps must be an integer, got 2.5 (float).
-    """
-    # bool is an Integral subclass, but True as a count or an index is almost always a bug.
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__}).")
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value!r}.")
-    return int(value)
 
 
 def format_time(value: Tensor | float) -> str:
@@ -223,7 +199,7 @@ def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tens
         >>> time_grid(2, "shifted", shift=3.0)
         tensor([1.0000, 0.7500, 0.0000])
     """
-    num_steps = checked_integer("num_steps", num_steps, minimum=1)
+    num_steps = check_integer("num_steps", num_steps, minimum=1)
     grid = torch.linspace(1.0, 0.0, num_steps + 1)
     if kind == "uniform":
         return grid
@@ -325,7 +301,7 @@ class FlowSampler(nn.Module):
             raise ValueError(f"kernel must be stochastic; {type(kernel).__name__} is deterministic (use solver=).")
         if self.solver.stochastic:
             raise ValueError(f"solver must be deterministic; {type(self.solver).__name__} is stochastic.")
-        num_steps = checked_integer("num_steps", num_steps, minimum=1)
+        num_steps = check_integer("num_steps", num_steps, minimum=1)
         if reduction not in LOG_PROB_REDUCTION_CODES:
             raise ValueError(f"reduction must be one of {sorted(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
         if isinstance(grid, Tensor):
@@ -350,7 +326,7 @@ class FlowSampler(nn.Module):
         if stochastic_steps is None:
             steps = list(range(num_steps))
         else:
-            steps = [checked_integer(f"stochastic_steps[{i}]", k) for i, k in enumerate(stochastic_steps)]
+            steps = [check_integer(f"stochastic_steps[{i}]", k) for i, k in enumerate(stochastic_steps)]
             if len(set(steps)) != len(steps):
                 # Deduplicating silently would change how many transitions (and step_noise entries) a sample has.
                 raise ValueError(f"stochastic_steps must be distinct, got {steps}.")
@@ -458,10 +434,10 @@ class FlowSampler(nn.Module):
             >>> mean.shape, none
             (torch.Size([3, 2]), None)
         """
-        k = checked_integer("k", k)
+        k = check_integer("k", k)
         if not 0 <= k < self.num_steps:
             raise ValueError(f"k must lie in [0, {self.num_steps}), got {k}.")
-        num_children = checked_integer("num_children", num_children, minimum=1)
+        num_children = check_integer("num_children", num_children, minimum=1)
         if stochastic is None:
             stochastic = k in self.stochastic_steps
         if not stochastic and (num_children != 1 or noise is not None):

@@ -14,14 +14,14 @@ from tensordict import NestedKey, TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
 
+from torchrl_tmpo.checks import DeferredCheck
+from torchrl_tmpo.checks import non_finite_check as _non_finite_check
+from torchrl_tmpo.checks import raise_first_failure as _raise_first_failure
 from torchrl_tmpo.data.keys import TORCHRL_SAMPLE_LOG_PROB_KEYS
 from torchrl_tmpo.data.trajectory_groups import (
     LOG_PROB_REDUCTION_CODES,
-    DeferredCheck,
     MissingEntryError,
     TrajectoryGroupKeys,
-    _non_finite_check,
-    _raise_first_failure,
     _read_layout,
     group_by_id,
 )

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from torchrl_tmpo.data.trajectory_groups import _non_finite_check, _raise_first_failure
+from torchrl_tmpo.checks import non_finite_check as _non_finite_check, raise_first_failure as _raise_first_failure
 
 __all__ = [
     "check_group_inputs",

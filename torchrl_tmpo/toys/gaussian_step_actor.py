@@ -10,7 +10,8 @@ from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
-from torchrl_tmpo.modules.flow_sampler import checked_integer, condition_batch_size
+from torchrl_tmpo.checks import check_integer
+from torchrl_tmpo.modules.flow_sampler import condition_batch_size
 
 __all__ = ["GaussianStepActor"]
 
@@ -77,7 +78,7 @@ class GaussianStepActor(nn.Module):
             raise ValueError(f"reduction must be one of {tuple(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
         self.event_dim = event_dim
         self.event_shape = (event_dim,)
-        self.num_steps = checked_integer("num_steps", num_steps, minimum=1)
+        self.num_steps = check_integer("num_steps", num_steps, minimum=1)
         self.reduction = reduction
         self.net = nn.Sequential(nn.Linear(event_dim + 1, hidden), nn.Tanh(), nn.Linear(hidden, event_dim))
         log_std = torch.full((event_dim,), math.log(std))
@@ -161,7 +162,7 @@ class GaussianStepActor(nn.Module):
             reduction: the recorded reduction (default: the actor's ``reduction``).
         """
         size = condition_batch_size(cond, batch_size)
-        num_steps = self.num_steps if num_steps is None else checked_integer("num_steps", num_steps, minimum=1)
+        num_steps = self.num_steps if num_steps is None else check_integer("num_steps", num_steps, minimum=1)
         parameter = self.net[0].weight
         x = cond if cond is not None else torch.randn(size, self.event_dim, generator=generator,
                                                       dtype=parameter.dtype, device=parameter.device)

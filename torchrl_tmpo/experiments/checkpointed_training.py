@@ -1,9 +1,9 @@
 """One named training run that resumes exactly: an update per collected batch, checkpointed and logged.
 
 The training loop the example scripts share: each batch a collector yields gets
-:func:`~torchrl_tmpo.trainers.loop.train_step`, one row of metrics in the run's curve and
+:func:`~torchrl_tmpo.trainers.train_step`, one row of metrics in the run's curve and
 in a TorchRL logger, and a progress save in an
-:class:`~torchrl_tmpo.trainers.checkpoint.ExperimentCheckpoint`; a killed run, restarted
+:class:`~torchrl_tmpo.experiments.ExperimentCheckpoint`; a killed run, restarted
 with the same objects built the same way, continues from its last save and ends as an
 uninterrupted one would.
 """
@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from tqdm import tqdm
 
-from torchrl_tmpo.trainers.checkpoint import ExperimentCheckpoint
+from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 from torchrl_tmpo.trainers.loop import train_step
 
 __all__ = ["train_with_checkpoints"]
@@ -55,17 +55,17 @@ def train_with_checkpoints(
     the optimizer's and the collector's states and the curve so far are loaded from it, then
     the global random states (after the caller built its objects, since building draws from
     the global generator). After every update the progress is offered to
-    :meth:`~torchrl_tmpo.trainers.checkpoint.ExperimentCheckpoint.save_progress` (which saves
+    :meth:`~torchrl_tmpo.experiments.ExperimentCheckpoint.save_progress` (which saves
     every ``checkpoint.every`` updates) as ``{"loss", "optimizer", "collector", "curve"}``.
 
     Each update's row is ``batch_metrics(batch, losses)``, with ``losses`` the output of
-    :func:`~torchrl_tmpo.trainers.loop.train_step` (``losses["loss"]``: the summed objective);
+    :func:`~torchrl_tmpo.trainers.train_step` (``losses["loss"]``: the summed objective);
     it is appended to the curve and each entry is logged as ``f"{run}/{key}"`` at step
     ``iteration`` (0-based). Rows are plain floats, so the curve checkpoints as plain data.
 
     Args:
         run: the run's name in the checkpoint and the logger, e.g. ``"tmpo/seed0"``.
-        loss_module: the loss, e.g. from :func:`~torchrl_tmpo.trainers.method_loss.method_loss`.
+        loss_module: the loss, e.g. from :func:`~torchrl_tmpo.experiments.method_loss`.
         optimizer: over ``loss_module.parameters()``.
         collector: yields the run's batches and stops after the last one (e.g. a
             ``GroupedCollector`` with ``total_groups = iterations * num_groups``); it has

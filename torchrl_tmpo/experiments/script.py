@@ -11,7 +11,8 @@ from typing import Any
 
 import torch
 
-from torchrl_tmpo.trainers.checkpoint import CHECKPOINT_ARGUMENTS, atomic_file
+from torchrl_tmpo.checks import atomic_file
+from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS
 
 __all__ = ["script_config", "seed_statistics", "write_json"]
 
@@ -31,7 +32,7 @@ def script_config(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def write_json(path: str | os.PathLike, data: Any, *, indent: int = 1) -> Path:
-    """Writes ``data`` as JSON atomically (:func:`~torchrl_tmpo.trainers.checkpoint.atomic_file`).
+    """Writes ``data`` as JSON atomically (:func:`~torchrl_tmpo.checks.atomic_file`).
 
     Examples:
         >>> import tempfile

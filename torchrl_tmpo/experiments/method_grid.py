@@ -3,7 +3,7 @@
 What the example scripts that compare post-training methods from one SFT policy share: per
 seed, something prepared once (the SFT weights), the starting policy's results, then one run
 per method; every result goes into an
-:class:`~torchrl_tmpo.trainers.checkpoint.ExperimentCheckpoint`, so a resumed experiment
+:class:`~torchrl_tmpo.experiments.ExperimentCheckpoint`, so a resumed experiment
 reads the finished ones back instead of rerunning them.
 """
 
@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, TypeVar
 
-from torchrl_tmpo.trainers.checkpoint import ExperimentCheckpoint
+from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 
 __all__ = ["run_method_grid"]
 
@@ -36,11 +36,11 @@ def run_method_grid(
     ``f"{start_name}/seed{seed}"`` is ``evaluate_start(seed, prepared)``; then for each method
     in order the run ``f"{name}/seed{seed}"`` is ``train_and_evaluate(name, seed, prepared)``
     with ``"seconds"`` (its wall time) added. A run the checkpoint holds as finished is read
-    back (:meth:`~torchrl_tmpo.trainers.checkpoint.ExperimentCheckpoint.finished`) and not
+    back (:meth:`~torchrl_tmpo.experiments.ExperimentCheckpoint.finished`) and not
     computed; a computed one is stored with
-    :meth:`~torchrl_tmpo.trainers.checkpoint.ExperimentCheckpoint.finish`. ``prepare_seed``
+    :meth:`~torchrl_tmpo.experiments.ExperimentCheckpoint.finish`. ``prepare_seed``
     runs every time (cache what it computes with
-    :meth:`~torchrl_tmpo.trainers.checkpoint.ExperimentCheckpoint.cache`).
+    :meth:`~torchrl_tmpo.experiments.ExperimentCheckpoint.cache`).
 
     Args:
         checkpoint: the experiment's checkpoint.
@@ -51,7 +51,7 @@ def run_method_grid(
         prepare_seed: ``seed -> prepared``, e.g. the SFT policy's weights.
         evaluate_start: ``(seed, prepared) -> results`` of the starting policy (plain data).
         train_and_evaluate: ``(name, seed, prepared) -> results`` of one method's run (plain
-            data), e.g. with :func:`~torchrl_tmpo.trainers.checkpointed_training.train_with_checkpoints`.
+            data), e.g. with :func:`~torchrl_tmpo.experiments.train_with_checkpoints`.
         start_name: the starting policy's name among the results.
 
     Returns:

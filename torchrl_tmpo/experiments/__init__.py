@@ -1,0 +1,24 @@
+"""The experiment harness behind the example scripts: a method setting's loss, a resumable training
+run, the seeds x methods grid, checkpointed experiments that resume and merge, and what every script
+writes (its configuration, its metrics, mean and spread over seeds).
+
+Library code (one optimization step, checkpoint files) lives in :mod:`torchrl_tmpo.trainers`; this
+package is how the examples compare methods, kept in the library so that no example copies it.
+"""
+
+from torchrl_tmpo.experiments.checkpointed_training import train_with_checkpoints
+from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint
+from torchrl_tmpo.experiments.method_grid import run_method_grid
+from torchrl_tmpo.experiments.method_loss import method_loss
+from torchrl_tmpo.experiments.script import script_config, seed_statistics, write_json
+
+__all__ = [
+    "CHECKPOINT_ARGUMENTS",
+    "ExperimentCheckpoint",
+    "method_loss",
+    "run_method_grid",
+    "script_config",
+    "seed_statistics",
+    "train_with_checkpoints",
+    "write_json",
+]
