@@ -52,8 +52,9 @@ from tensordict import TensorDictBase
 
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
-from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, dual_target_task
-from torchrl_tmpo.envs.dual_target_fetch import dual_target_fetch_env
+from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS
+from torchrl_tmpo.tasks import dual_target_task
+from torchrl_tmpo.tasks.dual_target.fetch import dual_target_fetch_env
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 from torchrl_tmpo.trainers import train_step
 from timing import MIN_ROUNDS, add_arguments, emit, machine, measure, pin_threads, summarize, target  # ./timing.py
@@ -95,7 +96,7 @@ def env_factory(num_envs: int, max_steps: int) -> functools.partial:
 def collector_options(settings: dict, groups: int) -> dict:
     """The example's ``GroupedCollector`` arguments for ``groups`` groups (endless: ``total_groups=-1``)."""
     task = dual_target_task(TASK)
-    return {"num_groups": groups, "group_size": settings["group_size"], "max_steps": settings["max_steps"],
+    return {"groups_per_batch": groups, "group_size": settings["group_size"], "max_steps": settings["max_steps"],
             "seed": COLLECTOR_SEED, "record_keys": list(task.record_keys), "episode_reward": task.episode_reward()}
 
 

@@ -112,7 +112,7 @@ def counted_call(run):
 
 def grouped_runner(env: EnvBase, policy, max_steps: int):
     """One batch of GroupedCollector per call (env and collector built once)."""
-    collector = GroupedCollector(env, policy, num_groups=GROUPS, group_size=SLOTS, max_steps=max_steps)
+    collector = GroupedCollector(env, policy, groups_per_batch=GROUPS, group_size=SLOTS, max_steps=max_steps)
     batches = iter(collector)
     return (lambda: next(batches)), collector.shutdown
 
@@ -269,7 +269,7 @@ def bench_scaling(env_id: str, observation_key: str, args, max_steps: int) -> di
             schemes.append(SharedMemWeightSyncScheme(atomic=False))
             collector = MultiSyncCollector(
                 [group_env_factory(env_id, counted=False)] * workers, policy,
-                collector_class=functools.partial(GroupedCollector, num_groups=GROUPS, group_size=SLOTS,
+                collector_class=functools.partial(GroupedCollector, groups_per_batch=GROUPS, group_size=SLOTS,
                                                   max_steps=max_steps),
                 # Frames are trajectory groups: a batch holds workers x G groups.
                 frames_per_batch=workers * GROUPS, total_frames=-1, cat_results=0, use_buffers=True,

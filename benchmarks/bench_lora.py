@@ -58,8 +58,8 @@ def run_one(model: str, mode: str, steps: int, rank: int, threads: int) -> dict:
         held = {id(p): p for module in (policy, reference) for p in module.parameters()}
     loss = TrajectoryMatchingLoss(policy, target="anchored", reference_actor=reference, beta=1.0)
     optimizer = torch.optim.Adam(trainable, lr=1e-3)
-    collector = IndependentGroupCollector(policy, lambda x: x.mean((-1, -2, -3)), num_groups=4, group_size=8,
-                                          contexts=torch.arange(10), total_iterations=steps + 1,
+    collector = IndependentGroupCollector(policy, lambda x: x.mean((-1, -2, -3)), groups_per_batch=4, group_size=8,
+                                          contexts=torch.arange(10), total_groups=(steps + 1) * 4,
                                           generator=torch.Generator().manual_seed(0))
     times = []
     for index, batch in enumerate(collector):

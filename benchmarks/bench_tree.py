@@ -117,7 +117,7 @@ def bench_model(net, event_shape, cond, bare, s: dict, args) -> dict:
     sampler = FlowSampler(net, FlowSDE(0.7), event_shape=event_shape, num_steps=steps, stochastic_steps=levels)
     reward = lambda x: -x.flatten(2).pow(2).mean(-1)
     collector = TreeCollector(sampler, cond, reward_fn=reward, branch_factor=b,
-                              scheduler=FixedScheduler(levels, steps), contexts_per_batch=groups, seed=0)
+                              scheduler=FixedScheduler(levels, steps), groups_per_batch=groups, seed=0)
     group_size = b ** len(levels)
     repeated = None if cond is None else cond[torch.arange(groups).repeat_interleave(group_size)]
     generator = torch.Generator().manual_seed(1)

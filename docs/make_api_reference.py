@@ -24,11 +24,15 @@ PACKAGES = [
     "torchrl_tmpo.collectors",
     "torchrl_tmpo.modules",
     "torchrl_tmpo.envs",
+    "torchrl_tmpo.rewards",
+    "torchrl_tmpo.tasks",
     "torchrl_tmpo.data",
     "torchrl_tmpo.metrics",
     "torchrl_tmpo.trainers",
+    "torchrl_tmpo.experiments",
+    "torchrl_tmpo.experiments.strategy_coverage",
+    "torchrl_tmpo.checks",
     "torchrl_tmpo.toys",
-    "torchrl_tmpo.testing",
 ]
 OUT = Path(__file__).resolve().parent / "api"
 

@@ -39,20 +39,15 @@ from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
-from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
+from torchrl_tmpo.rewards import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import MODE_KEPT_THRESHOLD, mode_mass, modes_kept, normalized_entropy  # noqa: E402
-from torchrl_tmpo.modules import (  # noqa: E402
-    FlowNoise,
-    FlowSampler,
-    FlowSDE,
-    MLPVelocity,
-    NoiseHead,
-    OutcomeDensityFlow,
-)
+from torchrl_tmpo.modules import FlowNoise, FlowSampler, FlowSDE, MLPVelocity, NoiseHead  # noqa: E402
+from torchrl_tmpo.modules import OutcomeDensityFlow  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.objectives.functional import boltzmann_log_target  # noqa: E402
 from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA  # noqa: E402
-from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import script_config, write_json  # noqa: E402
 from torchrl_tmpo.trainers import train_step  # noqa: E402
 
 MODE_RADIUS = 0.35
@@ -74,19 +69,11 @@ METHODS = {
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", type=Path, default=Path("runs/five_modes"))
-    parser.add_argument("--updates", type=int, default=300)
-    parser.add_argument("--groups", type=int, default=8)
-    parser.add_argument("--group-size", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=10, help="denoising steps (all stochastic)")
-    parser.add_argument("--beta", type=float, default=1.0)
-    parser.add_argument("--noise-level", type=float, default=0.7, help="Flow-SDE a")
-    parser.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (the frontier's; 1e-3 before 0.6)")
-    parser.add_argument("--pretrain-updates", type=int, default=1500)
-    parser.add_argument("--broad-std", type=float, default=0.8, help="std of the pre-training Gaussian")
-    parser.add_argument("--eval-samples", type=int, default=4000)
-    parser.add_argument("--eval-every", type=int, default=25)
-    parser.add_argument("--seed", type=int, default=0)
+    add_script_arguments(parser, out=Path("runs/five_modes"), updates=300, groups=8, group_size=16,
+                         steps=(10, "denoising steps (all stochastic)"), beta=1.0, noise_level=(0.7, "Flow-SDE a"),
+                         lr=(3e-3, "Adam learning rate (the frontier's; 1e-3 before 0.6)"), pretrain_updates=1500,
+                         broad_std=(0.8, "std of the pre-training Gaussian"), eval_samples=4000, eval_every=25,
+                         seed=0)
     parser.add_argument("--sweep", action="store_true", help="run the setting sweep instead")
     parser.add_argument("--settings", type=str, default=None,
                         help='run these settings instead, a JSON list such as \'[{"loss": "tmpo", '
@@ -169,7 +156,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
         checkpoint.restore_random_state(run)
     # The collector draws from `generator` (saved with the run), so a resumed run continues its stream.
     batches = iter(IndependentGroupCollector(sampler, reward, num_groups, group_size, generator=generator,
-                                             total_iterations=max(args.updates - first_update, 1)))
+                                             total_groups=max(args.updates - first_update, 1) * num_groups))
     start = time.perf_counter() - seconds
     for update in tqdm(range(first_update, args.updates + 1), desc=run, leave=False, disable=None):
         if update % args.eval_every == 0 or update == args.updates:
@@ -212,9 +199,7 @@ def plot_comparison(results: dict, reward: FivePeakReward, out: Path) -> None:
             ax.scatter(points[:, 0], points[:, 1], s=2, alpha=0.5)
             ax.set(xlim=(-2, 2), ylim=(-2, 2), xticks=[], yticks=[], title=f"{name}, update {update}")
             ax.set_aspect("equal")
-    fig.tight_layout()
-    fig.savefig(out / "samples.png", dpi=100)
-    plt.close(fig)
+    save_figure(fig, out / "samples.png", dpi=100)
 
     fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2), sharey=True)
     for ax, name in zip(axes, names):
@@ -225,9 +210,7 @@ def plot_comparison(results: dict, reward: FivePeakReward, out: Path) -> None:
         ax.axhline(MODE_KEPT_THRESHOLD, color="k", lw=0.5, ls=":")
         ax.set(title=name, xlabel="update", ylabel="mode mass")
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "mode_mass.png", dpi=100)
-    plt.close(fig)
+    save_figure(fig, out / "mode_mass.png", dpi=100)
 
 
 def plot_reward_vs_entropy(rows: list[dict], out: Path, label_key) -> None:
@@ -238,9 +221,7 @@ def plot_reward_vs_entropy(rows: list[dict], out: Path, label_key) -> None:
         ax.annotate(label_key(row), (row["mode_entropy"], row["reward"]), fontsize=5)
     ax.set(xlabel="normalized mode entropy", ylabel="mean reward",
            title=f"reward vs mode entropy (o: all 5 modes >= {MODE_KEPT_THRESHOLD})")
-    fig.tight_layout()
-    fig.savefig(out / "reward_vs_entropy.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, out / "reward_vs_entropy.png", dpi=120)
 
 
 def sweep_settings() -> list[dict]:

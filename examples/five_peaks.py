@@ -29,12 +29,13 @@ from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
-from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
+from torchrl_tmpo.rewards import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import normalized_entropy  # noqa: E402
 from torchrl_tmpo.objectives.functional import standardized_target_fixed_point  # noqa: E402
 from torchrl_tmpo.toys import HistogramPolicy  # noqa: E402
 from torchrl_tmpo.metrics import modes_kept  # noqa: E402
-from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import script_config, write_json  # noqa: E402
 from torchrl_tmpo.trainers import train_step  # noqa: E402
 
 METHODS = {"tmpo": TrajectoryMatchingLoss, "reward_max": FlowGRPOLoss}
@@ -42,17 +43,8 @@ METHODS = {"tmpo": TrajectoryMatchingLoss, "reward_max": FlowGRPOLoss}
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", type=Path, default=Path("runs/five_peaks"))
-    parser.add_argument("--steps", type=int, default=400)
-    parser.add_argument("--groups", type=int, default=16)
-    parser.add_argument("--group-size", type=int, default=16)
-    parser.add_argument("--beta", type=float, default=1.0)
-    parser.add_argument("--clip-epsilon", type=float, default=0.2)
-    parser.add_argument("--lr", type=float, default=0.05)
-    parser.add_argument("--bins", type=int, default=200)
-    parser.add_argument("--mode-radius", type=float, default=0.15)
-    parser.add_argument("--eval-every", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
+    add_script_arguments(parser, out=Path("runs/five_peaks"), steps=400, groups=16, group_size=16, beta=1.0,
+                         clip_epsilon=0.2, lr=0.05, bins=200, mode_radius=0.15, eval_every=10, seed=0)
     ExperimentCheckpoint.add_arguments(parser, every=50)
     return parser.parse_args()
 
@@ -80,7 +72,7 @@ def train(name: str, args, reward: FivePeakReward, logger: CSVLogger,
         checkpoint.restore_random_state(name)
     # The collector draws from `generator` (saved above), so a resumed run continues its stream.
     batches = iter(IndependentGroupCollector(policy, reward, args.groups, args.group_size, generator=generator,
-                                             total_iterations=max(args.steps - start, 1)))
+                                             total_groups=max(args.steps - start, 1) * args.groups))
     for step in tqdm(range(start, args.steps + 1), desc=name, leave=False, disable=None):
         if step % args.eval_every == 0 or step == args.steps:
             mass = mode_masses(policy, reward, args.mode_radius)
@@ -109,9 +101,7 @@ def plot(args, reward, policies, histories, target_density, grid) -> None:
         ax.set(ylabel="density", title=name)
         ax.legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("x")
-    fig.tight_layout()
-    fig.savefig(args.out / "densities.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, args.out / "densities.png", dpi=120)
 
     fig, axes = plt.subplots(1, len(histories), figsize=(10, 3.5), sharey=True)
     for ax, (name, history) in zip(axes, histories.items()):
@@ -120,9 +110,7 @@ def plot(args, reward, policies, histories, target_density, grid) -> None:
             ax.plot(history["step"], mass[:, mode], label=f"peak {mode} (h={reward.heights[mode]:.2f})")
         ax.set(title=name, xlabel="update", ylabel="mode mass")
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(args.out / "mode_mass.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, args.out / "mode_mass.png", dpi=120)
 
 
 def main() -> None:

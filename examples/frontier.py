@@ -48,7 +48,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.experiments import save_figure, script_config, seed_statistics, write_json  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent
 TUNING_SEEDS, REPORT_SEEDS = (100, 101, 102), (0, 1, 2)
@@ -244,9 +244,7 @@ def plot_frontier(task: str, report: dict[str, dict], settings: dict[str, dict],
     axes[1].set_title("zoom: settings that kept at least half the start's diversity (labels: swept value)",
                       fontsize=8)
     axes[0].legend(fontsize=6, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    save_figure(fig, path, dpi=130)
 
 
 def fixed_point_convergence(records: list[dict]) -> dict[str, dict]:
@@ -275,9 +273,7 @@ def plot_convergence(task: str, convergence: dict, settings: dict, path: Path) -
              title=f"{task}: distance to the predicted fixed point pi_ref exp(beta R) (reported seeds)")
     axis.title.set_fontsize(8)
     axis.legend(fontsize=5)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    save_figure(fig, path, dpi=130)
 
 
 def plot_group_size(task: str, group_size: dict, path: Path) -> None:
@@ -289,9 +285,7 @@ def plot_group_size(task: str, group_size: dict, path: Path) -> None:
         axis.set(xscale="log", xlabel="group size K (same trajectories per batch)",
                  ylabel=TASKS[task][key], title=f"{task}: chosen matching setting")
         axis.title.set_fontsize(8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    save_figure(fig, path, dpi=130)
 
 
 def group_size_settings(task: str, chosen_setting: dict) -> dict[str, dict]:

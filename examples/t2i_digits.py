@@ -53,34 +53,18 @@ from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
-from torchrl_tmpo.collectors import (  # noqa: E402
-    CoarseToFineScheduler,
-    FixedScheduler,
-    IndependentGroupCollector,
-    RandomWindowScheduler,
-    TreeCollector,
-)
-from torchrl_tmpo.envs import (  # noqa: E402
-    DIGIT_IMAGE_SHAPE,
-    DIGIT_NUM_CLASSES,
-    DigitCorrectnessReward,
-    ScheduledRewardMix,
-    StrokeReward,
-    load_digits_images,
-    load_or_train_digit_classifier,
-)
+from torchrl_tmpo.collectors import CoarseToFineScheduler, FixedScheduler, IndependentGroupCollector  # noqa: E402
+from torchrl_tmpo.collectors import RandomWindowScheduler, TreeCollector  # noqa: E402
+from torchrl_tmpo.rewards import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitCorrectnessReward  # noqa: E402
+from torchrl_tmpo.rewards import ScheduledRewardMix, StrokeReward, load_digits_images  # noqa: E402
+from torchrl_tmpo.rewards import load_or_train_digit_classifier  # noqa: E402
 from torchrl_tmpo.metrics import diversity_summary  # noqa: E402
-from torchrl_tmpo.modules import (  # noqa: E402
-    AdapterDisabledReference,
-    ClassConditionalMLPVelocity,
-    ClassPromptEmbedding,
-    DiffusersVelocity,
-    FlowSampler,
-    FlowSDE,
-    add_lora_adapters,
-)
+from torchrl_tmpo.modules import AdapterDisabledReference, ClassConditionalMLPVelocity  # noqa: E402
+from torchrl_tmpo.modules import ClassPromptEmbedding, DiffusersVelocity, FlowSampler, FlowSDE  # noqa: E402
+from torchrl_tmpo.modules import add_lora_adapters  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
 from torchrl_tmpo.trainers import atomic_file, train_step  # noqa: E402
 
 # Flow-GRPO + KL: the setting examples/frontier.py chose on WallDetour's tuning seeds (KL coefficient 10,
@@ -116,18 +100,12 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--reward", choices=["correctness", "preference", "mix"], default="correctness")
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     parser.add_argument("--lora", type=int, default=None, metavar="RANK", help="train LoRA adapters of this rank only")
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--iterations", type=int, default=40, help="RL updates (one collected batch each)")
-    parser.add_argument("--steps", type=int, default=10, help="denoising steps")
-    parser.add_argument("--branch-factor", type=int, default=2)
-    parser.add_argument("--levels", type=int, default=3, help="tree branch levels: K = branch_factor ** levels")
-    parser.add_argument("--noise-level", type=float, default=0.7, help="Flow-SDE a")
-    parser.add_argument("--lr", type=float, default=3e-4)
-    parser.add_argument("--pretrain-updates", type=int, default=400)
-    parser.add_argument("--pretrain-batch", type=int, default=128)
-    parser.add_argument("--eval-samples", type=int, default=16, help="evaluation samples per prompt")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (small models: 1 is fastest)")
+    add_script_arguments(parser, seeds=3, first_seed=0, iterations=(40, "RL updates (one collected batch each)"),
+                         steps=(10, "denoising steps"), branch_factor=2,
+                         levels=(3, "tree branch levels: K = branch_factor ** levels"),
+                         noise_level=(0.7, "Flow-SDE a"), lr=3e-4, pretrain_updates=400, pretrain_batch=128,
+                         eval_samples=(16, "evaluation samples per prompt"),
+                         threads=(1, "torch threads (small models: 1 is fastest)"))
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, 2 updates, short pre-training")
     ExperimentCheckpoint.add_arguments(parser, every=5)
     args = parser.parse_args()
@@ -226,7 +204,7 @@ def make_collector(args, setting: dict, policy, reward, seed: int):
     generator = torch.Generator().manual_seed(1000 * seed + 17)
     if setting["collector"] == "independent":
         collector = IndependentGroupCollector(policy, reward, group_size=args.group_size, contexts=prompts,
-                                              total_iterations=args.iterations, generator=generator)
+                                              total_groups=args.iterations * len(prompts), generator=generator)
     else:
         steps, levels = args.steps, args.levels
         scheduler = {
@@ -235,7 +213,8 @@ def make_collector(args, setting: dict, policy, reward, seed: int):
             "fixed": lambda: FixedScheduler([round(i * steps / levels) for i in range(levels)], steps),
         }[setting["collector"]]()
         collector = TreeCollector(policy, prompts, reward_fn=reward, branch_factor=args.branch_factor,
-                                  scheduler=scheduler, total_iterations=args.iterations, generator=generator)
+                                  scheduler=scheduler, total_groups=args.iterations * len(prompts),
+                                  generator=generator)
     return collector.set_keys(reward_context="label")  # the rewards read the prompt at "label"
 
 
@@ -353,18 +332,14 @@ def plot(args, results: dict) -> None:
             if row == 0 and column % shown == 1:
                 axis.set_title(f'"{SAMPLE_PROMPTS[column // shown]}"', fontsize=8)
         axes[row, 0].set_ylabel(name, rotation=0, ha="right", va="center", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(args.out / "samples.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, args.out / "samples.png", dpi=120)
     fig, axis = plt.subplots(figsize=(6, 3.2))
     for name in (n for n in names if results[n]["runs"][0]["curve"]):
         rewards = torch.tensor([[row["reward"] for row in run["curve"]] for run in results[name]["runs"]])
         axis.plot(rewards.mean(0), label=name)
     axis.set(xlabel="iteration", ylabel="training reward (batch mean)")
     axis.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(args.out / "curves.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, args.out / "curves.png", dpi=120)
 
 
 def main() -> None:

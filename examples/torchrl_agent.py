@@ -71,7 +71,8 @@ from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
 from torchrl_tmpo.envs import GymnasiumGroupEnv  # noqa: E402
 from torchrl_tmpo.modules import DistributionActor  # noqa: E402
-from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
 from torchrl_tmpo.trainers import total_loss  # noqa: E402
 
 LOSSES = ("matching", "flow_grpo", "ppo")
@@ -86,19 +87,15 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--losses", nargs="+", choices=LOSSES, default=list(LOSSES))
     parser.add_argument("--seeds", type=int, default=None,
                         help="how many seeds (--first-seed, --first-seed + 1, ...; default 3, 1 with --quick)")
-    parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--max-steps", type=int, default=200, help="T, the episode length")
-    parser.add_argument("--pretrain-iterations", type=int, default=60, help="PPO pre-training batches")
-    parser.add_argument("--pretrain-envs", type=int, default=16, help="envs of a pre-training batch (x T frames)")
-    parser.add_argument("--iterations", type=int, default=60, help="post-training batches, each G x K x T env steps")
-    parser.add_argument("--groups", type=int, default=8, help="G")
-    parser.add_argument("--group-size", type=int, default=8, help="K, episodes per shared reset")
-    parser.add_argument("--lr", type=float, default=3e-4)
-    parser.add_argument("--epochs", type=int, default=4, help="passes over each post-training batch")
-    parser.add_argument("--minibatches", type=int, default=4, help="minibatches per pass (post-training)")
-    parser.add_argument("--max-grad-norm", type=float, default=0.5)
-    parser.add_argument("--beta", type=float, default=0.1, help="matching's inverse temperature on raw returns")
-    parser.add_argument("--eval-episodes", type=int, default=64, help="evaluation episodes (fixed resets)")
+    add_script_arguments(parser, first_seed=0, max_steps=(200, "T, the episode length"),
+                         pretrain_iterations=(60, "PPO pre-training batches"),
+                         pretrain_envs=(16, "envs of a pre-training batch (x T frames)"),
+                         iterations=(60, "post-training batches, each G x K x T env steps"), groups=(8, "G"),
+                         group_size=(8, "K, episodes per shared reset"), lr=3e-4,
+                         epochs=(4, "passes over each post-training batch"),
+                         minibatches=(4, "minibatches per pass (post-training)"), max_grad_norm=0.5,
+                         beta=(0.1, "matching's inverse temperature on raw returns"),
+                         eval_episodes=(64, "evaluation episodes (fixed resets)"))
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, a few short iterations")
     ExperimentCheckpoint.add_arguments(parser, every=10)
     args = parser.parse_args()
@@ -158,7 +155,7 @@ def make_loss(args, name: str, actor, critic):
 def make_collector(args, name: str, env, actor, seed: int, batches: int):
     envs = args.groups * args.group_size
     if name in GROUPED:
-        return GroupedCollector(env, actor, num_groups=args.groups, group_size=args.group_size,
+        return GroupedCollector(env, actor, groups_per_batch=args.groups, group_size=args.group_size,
                                 max_steps=args.max_steps, total_groups=batches * args.groups, seed=seed)
     # G x K whole episodes per batch; each batch starts from seeded resets (set_seed before it).
     return Collector(env, actor, frames_per_batch=envs * args.max_steps, total_frames=batches * envs * args.max_steps,
@@ -311,9 +308,7 @@ def plot(args, results: dict, pretraining: list[list[float]]) -> None:
         axes[1].fill_between(x, mean - spread, mean + spread, alpha=0.2)
     axes[1].set_title(f"post-training from the same checkpoint ({args.seeds} seed(s), mean ± std)")
     axes[1].set_xlabel("env steps"), axes[1].legend()
-    fig.tight_layout()
-    fig.savefig(args.out / "return_curves.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, args.out / "return_curves.png", dpi=120)
 
 
 def main() -> None:

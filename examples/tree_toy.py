@@ -28,12 +28,13 @@ from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo import TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import CoarseToFineScheduler, RandomWindowScheduler, TreeCollector  # noqa: E402
-from torchrl_tmpo.envs import FivePeakReward  # noqa: E402
+from torchrl_tmpo.rewards import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import mode_mass, normalized_entropy  # noqa: E402
 from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.metrics import modes_kept  # noqa: E402
-from torchrl_tmpo.experiments import ExperimentCheckpoint, script_config, write_json  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import script_config, write_json  # noqa: E402
 from torchrl_tmpo.trainers import train_step  # noqa: E402
 
 MODE_RADIUS = 0.35
@@ -41,18 +42,9 @@ MODE_RADIUS = 0.35
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--out", type=Path, default=Path("runs/tree_toy"))
-    parser.add_argument("--iterations", type=int, default=150)
-    parser.add_argument("--trees", type=int, default=4, help="contexts (trees) per iteration")
-    parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--branch-factor", type=int, default=3)
-    parser.add_argument("--levels", type=int, default=3)
-    parser.add_argument("--beta", type=float, default=1.0)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--pretrain-updates", type=int, default=1500)
-    parser.add_argument("--eval-every", type=int, default=25)
-    parser.add_argument("--eval-samples", type=int, default=2000)
-    parser.add_argument("--seed", type=int, default=0)
+    add_script_arguments(parser, out=Path("runs/tree_toy"), iterations=150,
+                         trees=(4, "contexts (trees) per iteration"), steps=10, branch_factor=3, levels=3, beta=1.0,
+                         lr=1e-3, pretrain_updates=1500, eval_every=25, eval_samples=2000, seed=0)
     ExperimentCheckpoint.add_arguments(parser, every=25)
     return parser.parse_args()
 
@@ -77,7 +69,7 @@ def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args,
     torch.manual_seed(args.seed)
     sampler = FlowSampler(copy.deepcopy(net), FlowSDE(0.7), event_shape=(2,), num_steps=args.steps)
     collector = TreeCollector(sampler, None, reward_fn=reward, branch_factor=args.branch_factor, scheduler=scheduler,
-                              contexts_per_batch=args.trees, total_iterations=args.iterations,
+                              groups_per_batch=args.trees, total_groups=args.iterations * args.trees,
                               generator=torch.Generator().manual_seed(args.seed + 1))
     loss = TrajectoryMatchingLoss(sampler, beta=args.beta)
     optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
@@ -120,9 +112,7 @@ def plot(results: dict, args) -> None:
         for iteration, levels in zip(history["iteration"], history["branch_levels"]):
             ax.scatter([iteration] * len(levels), levels, s=4, c="C0")
         ax.set(title=f"{name}: branch levels", xlabel="iteration", ylabel="denoising step (0 = noise)")
-    fig.tight_layout()
-    fig.savefig(args.out / "branch_levels.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, args.out / "branch_levels.png", dpi=110)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for name, result in results.items():
         history = result["history"]
@@ -131,9 +121,7 @@ def plot(results: dict, args) -> None:
     axes[0].set(xlabel="iteration", ylabel="mean reward")
     axes[1].set(xlabel="iteration", ylabel="normalized mode entropy")
     axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(args.out / "curves.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, args.out / "curves.png", dpi=110)
 
 
 def main() -> None:

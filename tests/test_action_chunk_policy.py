@@ -28,7 +28,8 @@ def test_rollout_through_multi_action_keeps_chunks_and_transitions():
     torch.testing.assert_close(rollout["action"], rollout["vla_action", "chunk"][:, :2])
     transitions = rollout["chunk_transitions"]
     assert transitions.batch_size == (3, 3)
-    # The stored transitions rescore exactly: on-policy ratio 1.
+    # The rollout stacks 3 sample() calls of one row each; log_prob scores each step's 3 rows in one
+    # network call, which a BLAS may round apart from three 1-row calls: equal to rounding only.
     torch.testing.assert_close(policy.log_prob(transitions), transitions["log_prob"], atol=1e-5, rtol=0)
 
 
@@ -61,3 +62,7 @@ def test_gradient_reaches_the_action_expert_through_both_losses(loss_cls):
 def test_chunk_shorter_than_executed_prefix_raises():
     with pytest.raises(ValueError, match=r"execute_horizon=5 must lie in \[1, H=4\]"):
         _chunk_policy(horizon=4, execute=5)
+    with pytest.raises(ValueError, match=r"execute_horizon must be an integer >= 1, got 0\."):
+        _chunk_policy(horizon=4, execute=0)
+    with pytest.raises(TypeError, match=r"execute_horizon must be an integer, got 2.0 \(float\)\."):
+        _chunk_policy(horizon=4, execute=2.0)

@@ -8,7 +8,7 @@ import torch
 from torchrl.record.loggers.csv import CSVLogger
 
 from torchrl_tmpo.collectors import GroupedCollector
-from torchrl_tmpo.envs import WallDetourEnv
+from torchrl_tmpo.tasks import WallDetourEnv
 from torchrl_tmpo.metrics import route_coverage
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 from torchrl_tmpo.experiments import ExperimentCheckpoint, method_loss, train_with_checkpoints
@@ -36,7 +36,7 @@ def _build():
     policy = ActionChunkPolicy(FlowSampler(net, FlowSDE(0.5), event_shape=(4, 2), num_steps=2), execute_horizon=2)
     loss = method_loss({"loss": "tmpo", "beta": 1.0, "standardize": True, "kl_to_ref_coeff": 0.1}, policy)
     optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
-    collector = GroupedCollector(WallDetourEnv(GROUPS * GROUP_SIZE, max_steps=MAX_STEPS), policy, num_groups=GROUPS,
+    collector = GroupedCollector(WallDetourEnv(GROUPS * GROUP_SIZE, max_steps=MAX_STEPS), policy, groups_per_batch=GROUPS,
                                  group_size=GROUP_SIZE, max_steps=MAX_STEPS, total_groups=ITERATIONS * GROUPS, seed=17,
                                  record_keys=["observation", "success", "route"], episode_reward=_mean_x)
     return loss, optimizer, collector

@@ -64,5 +64,5 @@ def test_bad_statistics_input_names_the_shape(observations, message):
 
 
 def test_a_non_positive_min_scale_is_refused():
-    with pytest.raises(ValueError, match="min_scale must be positive, got 0"):
+    with pytest.raises(ValueError, match=r"min_scale must be a finite number > 0, got 0\."):
         _net().set_observation_normalization(torch.randn(4, 3), min_scale=0)

@@ -87,7 +87,7 @@ def test_a_sampler_records_labels_and_rescores_them(conditioned):
     assert transitions["cond"].dtype == torch.long  # the labels, not the embeddings
     assert set(transitions["cond"][0].unique().tolist()) | set(transitions["cond"][1].unique().tolist()) == {3, 5}
     with torch.no_grad():
-        torch.testing.assert_close(sampler.log_prob(transitions), transitions["log_prob"], atol=1e-4, rtol=1e-5)
+        assert torch.equal(sampler.log_prob(transitions), transitions["log_prob"])  # rescored bit for bit
 
 
 def test_bad_labels_are_named():
@@ -102,8 +102,10 @@ def test_bad_labels_are_named():
         embedding(torch.zeros(2, 3, dtype=torch.long))
     with pytest.raises(KeyError, match="'label'"):
         embedding(TensorDict(digit=torch.zeros(2, dtype=torch.long), batch_size=[2]))
-    with pytest.raises(ValueError, match="num_classes"):
+    with pytest.raises(ValueError, match=r"num_classes must be an integer >= 1, got 0\."):
         ClassPromptEmbedding(0, 8, 4)
+    with pytest.raises(TypeError, match=r"sequence_length must be an integer, got 2.0 \(float\)\."):
+        ClassPromptEmbedding(3, 8, 4, sequence_length=2.0)
 
 
 def test_labels_without_an_encoder_are_refused_with_a_hint():

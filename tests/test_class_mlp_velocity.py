@@ -27,7 +27,7 @@ def test_it_samples_through_the_flow_sampler_and_its_log_prob_is_consistent():
                           event_shape=(1, 4, 4), num_steps=3)
     images, transitions = sampler.sample(torch.tensor([0, 1, 2]), generator=torch.Generator().manual_seed(0))
     assert images.shape == (3, 1, 4, 4) and transitions.batch_size == (3, 3)
-    torch.testing.assert_close(sampler.log_prob(transitions), transitions["log_prob"], atol=1e-4, rtol=1e-5)
+    assert torch.equal(sampler.log_prob(transitions), transitions["log_prob"])  # rescored bit for bit
 
 
 def test_bad_shapes_and_labels_are_refused_naming_them():
@@ -39,5 +39,9 @@ def test_bad_shapes_and_labels_are_refused_naming_them():
         net(x, t, torch.tensor([0, 10]))
     with pytest.raises(ValueError, match=r"integers of shape \[2\]"):
         net(x, t, torch.tensor([0.0, 1.0]))
-    with pytest.raises(ValueError, match="num_classes"):
+    with pytest.raises(ValueError, match=r"num_classes must be an integer >= 1, got 0\."):
         ClassConditionalMLPVelocity((1, 8, 8), num_classes=0)
+    with pytest.raises(TypeError, match=r"event_shape\[1\] must be an integer, got 8.5 \(float\)\."):
+        ClassConditionalMLPVelocity((1, 8.5, 8), num_classes=3)
+    with pytest.raises(TypeError, match=r"hidden must be an integer, got True \(bool\)\."):
+        ClassConditionalMLPVelocity((1, 8, 8), num_classes=3, hidden=True)

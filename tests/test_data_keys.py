@@ -175,10 +175,10 @@ def test_renamed_grouped_collector_keys_flow_to_the_loss():
     from conftest import make_chunk_policy
 
     from torchrl_tmpo.collectors import GroupedCollector
-    from torchrl_tmpo.envs import WallDetourEnv
+    from torchrl_tmpo.tasks import WallDetourEnv
 
     def batch(**renamed):
-        collector = GroupedCollector(WallDetourEnv(4), make_chunk_policy(2, 2), num_groups=2, group_size=2,
+        collector = GroupedCollector(WallDetourEnv(4), make_chunk_policy(2, 2), groups_per_batch=2, group_size=2,
                                      max_steps=4, total_groups=2, record_keys=["success"])
         collector.set_keys(**renamed)
         out = next(iter(collector))

@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 sklearn_datasets = pytest.importorskip("sklearn.datasets")
 
-from torchrl_tmpo.envs import (  # noqa: E402
+from torchrl_tmpo.rewards import (  # noqa: E402
     DigitClassifier,
     DigitClassifierTraining,
     DigitCorrectnessReward,
@@ -20,7 +20,7 @@ from torchrl_tmpo.envs import (  # noqa: E402
     load_or_train_digit_classifier,
     train_digit_classifier,
 )
-from torchrl_tmpo.envs import digit_classifier as digit_classifier_module  # noqa: E402
+from torchrl_tmpo.rewards import digit_classifier as digit_classifier_module  # noqa: E402
 
 QUICK = DigitClassifierTraining(epochs=3)
 

@@ -298,13 +298,14 @@ def test_a_module_without_get_dist_is_refused():
         DistributionActor(torch.nn.Linear(2, 2))
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"reduction": "max"}, r"reduction must be one of \('sum', 'mean'\), got 'max'"),
-    ({"kl_samples": 0}, r"kl_samples must be an integer >= 1, got 0"),
-    ({"kl_samples": True}, r"kl_samples must be an integer >= 1, got True"),
+@pytest.mark.parametrize("kwargs, error, message", [
+    ({"reduction": "max"}, ValueError, r"reduction must be one of \('sum', 'mean'\), got 'max'\."),
+    ({"kl_samples": 0}, ValueError, r"kl_samples must be an integer >= 1, got 0\."),
+    ({"kl_samples": True}, TypeError, r"kl_samples must be an integer, got True \(bool\)\."),
+    ({"kl_samples": 4.0}, TypeError, r"kl_samples must be an integer, got 4.0 \(float\)\."),
 ])
-def test_bad_settings_are_refused(kwargs, message):
-    with pytest.raises(ValueError, match=message):
+def test_bad_settings_are_refused(kwargs, error, message):
+    with pytest.raises(error, match=message):
         DistributionActor(_actor(), **kwargs)
 
 

@@ -13,7 +13,7 @@ from tensordict import TensorDict
 
 pytest.importorskip("gymnasium_robotics")
 
-from torchrl_tmpo.envs import (  # noqa: E402
+from torchrl_tmpo.tasks import (  # noqa: E402
     TARGET_LEFT,
     TARGET_NONE,
     TARGET_RIGHT,
@@ -23,7 +23,7 @@ from torchrl_tmpo.envs import (  # noqa: E402
     reached_target,
     scripted_fetch_episode,
 )
-from torchrl_tmpo.envs.dual_target_fetch import FETCH_BLOCK_START, FETCH_GOAL_OFFSETS  # noqa: E402
+from torchrl_tmpo.tasks.dual_target.fetch import FETCH_BLOCK_START, FETCH_GOAL_OFFSETS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 KILLED_EXIT_CODE = 17  # ExperimentCheckpoint's simulated kill
@@ -185,7 +185,7 @@ def test_fetch_demonstrations_hold_both_goals_in_equal_numbers_of_episodes():
 
 # ------------------------------------------------------------------------------------- robosuite env
 def _robosuite_controller_successes(target: int, seeds: int, block_left: bool = False) -> list[dict]:
-    from torchrl_tmpo.envs import make_dual_target_robosuite, scripted_robosuite_episode
+    from torchrl_tmpo.tasks import make_dual_target_robosuite, scripted_robosuite_episode
 
     env = make_dual_target_robosuite(block_left, dual_target_task("robosuite").max_steps)
     episodes = [scripted_robosuite_episode(env, target, seed=seed) for seed in range(seeds)]
@@ -194,7 +194,7 @@ def _robosuite_controller_successes(target: int, seeds: int, block_left: bool = 
 
 
 def _check_robosuite_placements(episodes: list[dict], target: int) -> None:
-    from torchrl_tmpo.envs.dual_target_robosuite import ROBOSUITE_BLOCK_START, ROBOSUITE_GOAL_OFFSETS
+    from torchrl_tmpo.tasks.dual_target.robosuite import ROBOSUITE_BLOCK_START, ROBOSUITE_GOAL_OFFSETS
 
     goal = np.asarray(ROBOSUITE_BLOCK_START) + np.asarray(ROBOSUITE_GOAL_OFFSETS[target])
     for episode in (e for e in episodes if e["success"]):

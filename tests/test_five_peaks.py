@@ -5,7 +5,7 @@ import torch
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import IndependentGroupCollector
-from torchrl_tmpo.envs import FivePeakReward
+from torchrl_tmpo.rewards import FivePeakReward
 from torchrl_tmpo.objectives.functional import standardized_target_fixed_point
 from torchrl_tmpo.toys import HistogramPolicy
 
@@ -20,7 +20,7 @@ def _train(loss_cls, loss_key, steps, seed, **loss_kwargs):
     optimizer = torch.optim.Adam(policy.parameters(), lr=0.05)
     generator = torch.Generator().manual_seed(seed)
     for groups in IndependentGroupCollector(policy, lambda x: reward(x), 16, 16, generator=generator,
-                                            total_iterations=steps):
+                                            total_groups=16 * steps):
         out = loss(groups)
         optimizer.zero_grad()
         out[loss_key].backward()
@@ -57,7 +57,7 @@ def test_anchored_target_reaches_the_same_fixed_point_from_a_uniform_reference()
     optimizer = torch.optim.Adam(policy.parameters(), lr=0.05)
     generator = torch.Generator().manual_seed(0)
     for groups in IndependentGroupCollector(policy, lambda x: reward(x), 16, 16, generator=generator,
-                                            total_iterations=400):
+                                            total_groups=16 * 400):
         out = loss(groups)
         optimizer.zero_grad()
         out["loss_tm"].backward()

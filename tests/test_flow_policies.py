@@ -49,10 +49,10 @@ KERNELS = ["flow_sde", "flow_noise", "ddim"]
 def test_recomputed_log_prob_equals_sampling_time(name, reduction):
     sampler = _sampler(name, reduction=reduction)
     _, transitions = sampler.sample(batch_size=64, generator=torch.Generator().manual_seed(1))
-    torch.testing.assert_close(sampler.log_prob(transitions), transitions["log_prob"], atol=1e-5, rtol=0)
+    assert torch.equal(sampler.log_prob(transitions), transitions["log_prob"])
     # The on-policy importance ratio is exactly 1.
     ratio = torch.exp(sampler.log_prob(transitions) - transitions["log_prob"])
-    torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=1e-5, rtol=0)
+    assert torch.equal(ratio, torch.ones_like(ratio))
 
 
 @pytest.mark.parametrize("name", KERNELS)
@@ -121,7 +121,7 @@ def test_reference_kl_of_the_loss_matches_the_closed_form(name):
     with torch.no_grad():
         for p in sampler.parameters():
             p.add_(0.2 * torch.randn_like(p))
-    td = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], num_groups=3, group_size=4,
+    td = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], groups_per_batch=3, group_size=4,
                                              generator=torch.Generator().manual_seed(4))))
     out = TrajectoryMatchingLoss(sampler, reference_actor=reference, kl_to_ref_coeff=1.0)(td)
     transitions = td["transitions"]
@@ -140,7 +140,7 @@ def test_reference_kl_of_the_loss_matches_the_closed_form(name):
 @pytest.mark.parametrize("name", KERNELS)
 def test_gradient_reaches_the_velocity_net_through_log_prob(name):
     sampler = _sampler(name)
-    td = next(iter(IndependentGroupCollector(sampler, lambda x: -x.norm(dim=-1), num_groups=2, group_size=6,
+    td = next(iter(IndependentGroupCollector(sampler, lambda x: -x.norm(dim=-1), groups_per_batch=2, group_size=6,
                                              generator=torch.Generator().manual_seed(5))))
     TrajectoryMatchingLoss(sampler, beta=1.0)(td)["loss_tm"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sampler.velocity_net.parameters())
@@ -161,7 +161,7 @@ def test_conditional_sampling_records_the_condition_and_regroups():
     assert td["transitions"].batch_size == (4, 15)
     # Every transition of group g carries context g.
     torch.testing.assert_close(td["transitions", "cond"], cond.unsqueeze(1).expand(4, 15, 3))
-    torch.testing.assert_close(sampler.log_prob(td["transitions"]), td["transitions", "log_prob"], atol=1e-5, rtol=0)
+    assert torch.equal(sampler.log_prob(td["transitions"]), td["transitions", "log_prob"])
 
 
 def test_only_listed_steps_are_stochastic():
@@ -191,8 +191,34 @@ def test_bad_configurations_raise():
 
 
 def test_gaussian_log_prob_rejects_unknown_reduction():
-    with pytest.raises(ValueError, match="reduction must be"):
+    with pytest.raises(ValueError, match=r"reduction must be one of \('sum', 'mean'\), got 'max'\."):
         gaussian_log_prob(torch.zeros(1, 2), torch.zeros(1, 2), torch.ones(()), 1, "max")
+
+
+def _toy(name, **kwargs):
+    from torchrl_tmpo.toys import GaussianStepActor, HistogramPolicy
+
+    return (GaussianStepActor if name == "gaussian" else HistogramPolicy)(**kwargs)
+
+
+@pytest.mark.parametrize("build, error, message", [
+    (lambda: FlowSDE(0.0), ValueError, r"noise_level must be a finite number > 0, got 0.0\."),
+    (lambda: FlowSDE("0.7"), TypeError, r"noise_level must be a real number, got '0.7' \(str\)\."),
+    (lambda: FlowNoise(NoiseHead((2,)), sigma_min=0.0), ValueError, r"sigma_min must be a finite number > 0, got 0.0\."),
+    (lambda: FlowNoise(NoiseHead((2,)), 0.5, 0.1), ValueError, r"FlowNoise needs sigma_min < sigma_max, got 0.5, 0.1\."),
+    (lambda: time_grid(4, "cosine"), ValueError, r"grid must be one of \('uniform', 'shifted'\), got 'cosine'\."),
+    (lambda: FlowSampler(MLPVelocity(2), FlowSDE(), event_shape=(2,), grid="cosine"), ValueError,
+     r"grid must be one of \('uniform', 'shifted'\), got 'cosine'\."),
+    (lambda: _toy("gaussian", reduction="max"), ValueError, r"reduction must be one of \('sum', 'mean'\), got 'max'\."),
+    (lambda: _toy("gaussian", event_dim=0), ValueError, r"event_dim must be an integer >= 1, got 0\."),
+    (lambda: _toy("gaussian", std=0.0), ValueError, r"std must be a finite number > 0, got 0.0\."),
+    (lambda: _toy("histogram", num_bins=2.0), TypeError, r"num_bins must be an integer, got 2.0 \(float\)\."),
+    (lambda: _toy("histogram", reduction="max"), ValueError, r"reduction must be one of \('sum', 'mean'\), got 'max'\."),
+    (lambda: _toy("histogram", high=float("nan")), ValueError, r"high must be a finite number, got nan\."),
+])
+def test_kernel_grid_and_toy_arguments_are_checked_with_one_wording(build, error, message):
+    with pytest.raises(error, match=message):
+        build()
 
 
 def test_flow_matching_bc_recovers_both_modes_of_a_two_mode_data_set():
@@ -214,3 +240,176 @@ def test_flow_matching_bc_recovers_both_modes_of_a_two_mode_data_set():
     share = near.float().mean(0)
     assert (share > 0.35).all(), share
     assert share.sum() > 0.85, share
+
+
+# --------------------------------------------------------------------------- recorded == recomputed
+# Every kernel x velocity net the library ships: the log-density FlowSampler records while sampling
+# and the one log_prob recomputes go through the same function on the same rows (one recorded step
+# at a time), so they are equal bit for bit. B = 6 on purpose: MKL rounds the last rows of a
+# 6-row product apart from the same rows of a longer one, which a single [B * n]-row evaluation hit.
+_B = 6
+
+
+def _tiny_sd3():
+    diffusers = pytest.importorskip("diffusers")
+    return diffusers.SD3Transformer2DModel(
+        sample_size=4, patch_size=2, in_channels=1, num_layers=1, attention_head_dim=8, num_attention_heads=2,
+        joint_attention_dim=16, caption_projection_dim=16, pooled_projection_dim=8, out_channels=1,
+        pos_embed_max_size=4)
+
+
+def _tiny_flux():
+    diffusers = pytest.importorskip("diffusers")
+    return diffusers.FluxTransformer2DModel(
+        patch_size=1, in_channels=4, num_layers=1, num_single_layers=1, attention_head_dim=8,
+        num_attention_heads=2, joint_attention_dim=16, pooled_projection_dim=8, axes_dims_rope=(2, 2, 4))
+
+
+def _diffusers_net(transformer):
+    from torchrl_tmpo.modules import ClassPromptEmbedding, DiffusersVelocity
+
+    return DiffusersVelocity(transformer, cond_encoder=ClassPromptEmbedding.for_transformer(transformer, 3))
+
+
+def _velocity_net(name):
+    """(net, event_shape, condition of batch [_B]), random init (no download)."""
+    from torchrl_tmpo.modules import ChunkVelocity, ClassConditionalMLPVelocity
+
+    torch.manual_seed(0)
+    labels = torch.arange(_B) % 3
+    if name == "mlp":
+        return MLPVelocity(4, hidden=32, cond_dim=3), (4,), torch.randn(_B, 3)
+    if name == "chunk":
+        observation = TensorDict({"observation": torch.randn(_B, 5)}, [_B])
+        return ChunkVelocity(horizon=3, action_dim=2, observation_dim=5, hidden=32), (3, 2), observation
+    if name == "class_mlp":
+        return ClassConditionalMLPVelocity((1, 4, 4), num_classes=3, hidden=32), (1, 4, 4), labels
+    if name == "sd3":
+        return _diffusers_net(_tiny_sd3()), (1, 4, 4), labels
+    return _diffusers_net(_tiny_flux()), (1, 4, 4), labels
+
+
+VELOCITY_NETS = ["mlp", "chunk", "class_mlp", "sd3", "flux"]
+
+
+def _exact_sampler(kernel, net, dtype=torch.float32, num_steps=5):
+    velocity_net, event_shape, cond = _velocity_net(net)
+    torch.manual_seed(1)
+    if kernel == "flow_sde":
+        transition, steps = FlowSDE(0.7), None
+    elif kernel == "flow_noise":
+        transition, steps = FlowNoise(NoiseHead(event_shape, hidden=16)), None
+    else:  # DDIM's last step (to alpha_bar = 1) has zero variance
+        transition, steps = DDIM(eta=1.0), list(range(num_steps - 1))
+    sampler = FlowSampler(velocity_net, transition, event_shape=event_shape, num_steps=num_steps,
+                          stochastic_steps=steps).to(dtype)
+    if isinstance(cond, TensorDict) or cond.is_floating_point():
+        cond = cond.to(dtype)
+    return sampler, cond
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("net", VELOCITY_NETS)
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_recorded_and_recomputed_log_prob_are_bitwise_equal(kernel, net, dtype):
+    sampler, cond = _exact_sampler(kernel, net, dtype)
+    _, transitions = sampler.sample(cond, generator=torch.Generator().manual_seed(0))
+    recorded = transitions["log_prob"]
+    with torch.no_grad():
+        assert torch.equal(sampler.log_prob(transitions), recorded)
+        # A reshape, a transpose and an interleaving of the steps that keeps each step's rows in order.
+        assert torch.equal(sampler.log_prob(transitions.reshape(2, -1)), recorded.reshape(2, -1))
+        transposed = transitions.transpose(0, 1).contiguous()
+        assert torch.equal(sampler.log_prob(transposed), recorded.transpose(0, 1))
+        flat = transitions.reshape(-1)
+        steps = flat["step"]
+        slots = steps[torch.randperm(steps.shape[0], generator=torch.Generator().manual_seed(2))]
+        interleaved = torch.empty_like(steps)
+        for k in sampler.stochastic_steps:  # the slots of step k take its rows, in their order
+            interleaved[slots == k] = (steps == k).nonzero().squeeze(1)
+        assert torch.equal(sampler.log_prob(flat[interleaved]), recorded.reshape(-1)[interleaved])
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_action_chunk_policy_and_group_collector_layouts_rescore_bitwise(kernel):
+    from torchrl_tmpo.modules import ActionChunkPolicy
+
+    sampler, cond = _exact_sampler(kernel, "chunk")
+    policy = ActionChunkPolicy(sampler, execute_horizon=2, generator=torch.Generator().manual_seed(0))
+    td = policy(TensorDict({"observation": cond["observation"].reshape(2, 3, 5)}, [2, 3]))
+    with torch.no_grad():
+        assert torch.equal(policy.log_prob(td["chunk_transitions"]), td["chunk_transitions", "log_prob"])
+    # The collector's [G, K * n] layout (G * K = 6 rows per step).
+    sampler, _ = _exact_sampler(kernel, "mlp")
+    batch = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], group_size=3,
+                                                contexts=torch.randn(2, 3), seed=0)))
+    with torch.no_grad():
+        assert torch.equal(sampler.log_prob(batch["transitions"]), batch["transitions", "log_prob"])
+
+
+def test_transition_moments_are_the_moments_sampling_used():
+    sampler, cond = _exact_sampler("flow_noise", "mlp")
+    _, transitions = sampler.sample(cond, generator=torch.Generator().manual_seed(0))
+    mean, std = sampler.transition_moments(transitions)
+    assert mean.shape == std.shape == transitions["x"].shape
+    recomputed = gaussian_log_prob(transitions["x_next"], mean, std, 1)
+    torch.testing.assert_close(recomputed, transitions["log_prob"], atol=1e-5, rtol=0)
+    recomputed.sum().backward()
+    assert all(p.grad is not None for p in sampler.velocity_net.parameters())
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_rows_without_a_shared_step_are_rescored_with_per_row_times(kernel):
+    sampler, cond = _exact_sampler(kernel, "mlp")
+    _, transitions = sampler.sample(cond, generator=torch.Generator().manual_seed(0))
+    recorded = transitions["log_prob"]
+    without_step = transitions.exclude("step")
+    foreign_step = transitions.clone().set("step", torch.full_like(transitions["step"], 99))
+    with torch.no_grad():
+        for variant in (without_step, foreign_step):
+            torch.testing.assert_close(sampler.log_prob(variant), recorded, atol=5e-4, rtol=0)
+        # Times that differ within a step: that step is scored per row, in the right order; the
+        # other steps still share their times and rescore bit for bit.
+        shifted = transitions.clone()
+        shifted["t"][0, 0] = shifted["t"][0, 0] - 0.05
+        lp = sampler.log_prob(shifted)
+        assert torch.equal(lp[:, 1:], recorded[:, 1:])
+        torch.testing.assert_close(lp[1:, 0], recorded[1:, 0], atol=5e-4, rtol=0)
+        assert (lp[0, 0] - recorded[0, 0]).abs() > 1e-3
+
+
+# Rows rescored in other batches than sampling drew (a loss's micro_batch chunks) agree only to
+# rounding; the bounds FlowSampler.log_prob documents, measured on these nets at random init.
+_CHUNKED_FLOAT32_BOUND = {"flow_sde": 2e-5, "flow_noise": 2e-5, "ddim": 1e-3}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("net", ["mlp", "chunk", "class_mlp"])
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_chunked_rescoring_differs_by_rounding_only(kernel, net, dtype):
+    sampler, cond = _exact_sampler(kernel, net, dtype)
+    _, transitions = sampler.sample(cond, generator=torch.Generator().manual_seed(0))
+    flat = transitions.reshape(-1)
+    with torch.no_grad():
+        for chunk in (1, 4, 7):
+            chunked = torch.cat([sampler.log_prob(flat[i:i + chunk]) for i in range(0, flat.shape[0], chunk)])
+            ratio = torch.exp(chunked - flat["log_prob"])
+            if dtype == torch.float64:  # the ratio moves by less than 1e-6 (in fact ~1e-13)
+                assert (ratio - 1).abs().max() <= 1e-6
+            else:
+                assert (chunked - flat["log_prob"]).abs().max() <= _CHUNKED_FLOAT32_BOUND[kernel]
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_losses_see_an_on_policy_ratio_of_exactly_one(kernel):
+    from torchrl_tmpo import FlowGRPOLoss
+
+    sampler, _ = _exact_sampler(kernel, "mlp")
+    batch = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], group_size=3,
+                                                contexts=torch.randn(2, 3), seed=0)))
+    out = FlowGRPOLoss(sampler, clip_epsilon=0.2)(batch)
+    assert out["ratio_mean"].item() == 1.0 and out["kl_approx"].item() == 0.0
+    assert out["clip_fraction"].item() == 0.0
+    # The anchored target scores each path by log pi - log pi_old: exactly 0 on-policy.
+    out = TrajectoryMatchingLoss(sampler, beta=1.0, target="anchored", reference_actor=copy.deepcopy(sampler))(batch)
+    assert out["score_std"].item() == 0.0

@@ -43,7 +43,7 @@ class TerminatingEnv(EnvBase):
 
 def _collect(env_fn, groups=3, size=2, max_steps=7, seed=0, **kwargs):
     policy = _policy(kwargs.pop("observation_dim", 3), seed=seed)
-    collector = GroupedCollector(SerialEnv(groups * size, env_fn), policy, num_groups=groups, group_size=size,
+    collector = GroupedCollector(SerialEnv(groups * size, env_fn), policy, groups_per_batch=groups, group_size=size,
                                  max_steps=max_steps, total_groups=groups, seed=seed, **kwargs)
     batches = list(collector)
     collector.shutdown()
@@ -86,11 +86,13 @@ def test_chunk_accounting_masks_and_weights():
 def test_bad_input_raises():
     policy = _policy(3)
     with pytest.raises(ValueError, match="group_size must be an integer >= 2"):
-        GroupedCollector(SerialEnv(3, lambda: GymEnv("Pendulum-v1")), policy, num_groups=3, group_size=1, max_steps=4)
+        GroupedCollector(SerialEnv(3, lambda: GymEnv("Pendulum-v1")), policy, groups_per_batch=3, group_size=1,
+                         max_steps=4)
     with pytest.raises(ValueError, match=r"env batch is \(4,\) but G x K = 3 x 2 needs \(6,\)"):
-        GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, num_groups=3, group_size=2, max_steps=4)
+        GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, groups_per_batch=3, group_size=2,
+                         max_steps=4)
     with pytest.raises(ValueError, match="GymEnv cannot share resets"):
-        GroupedCollector(GymEnv("Pendulum-v1"), policy, num_groups=1, group_size=2, max_steps=4)
+        GroupedCollector(GymEnv("Pendulum-v1"), policy, groups_per_batch=1, group_size=2, max_steps=4)
 
 
 class ShortChunkPolicy(ActionChunkPolicy):
@@ -104,7 +106,7 @@ class ShortChunkPolicy(ActionChunkPolicy):
 def test_a_chunk_shorter_than_the_executed_prefix_raises():
     base = _policy(2)
     policy = ShortChunkPolicy(base.sampler, execute_horizon=2)
-    collector = GroupedCollector(SerialEnv(2, TerminatingEnv), policy, num_groups=1, group_size=2, max_steps=4)
+    collector = GroupedCollector(SerialEnv(2, TerminatingEnv), policy, groups_per_batch=1, group_size=2, max_steps=4)
     with pytest.raises(ValueError, match=r"chunk of 1 actions .* execute_horizon H'=2"):
         next(iter(collector))
     collector.shutdown()
@@ -133,12 +135,12 @@ def test_recorded_steps_are_compacted_per_slot_and_feed_the_episode_reward():
 
 
 def test_success_efficiency_reward_from_recorded_success():
-    from torchrl_tmpo.collectors import SuccessEfficiencyReward
-    from torchrl_tmpo.envs import WallDetourEnv
+    from torchrl_tmpo.rewards import SuccessEfficiencyReward
+    from torchrl_tmpo.tasks import WallDetourEnv
 
     env = WallDetourEnv(4, max_steps=30)
     policy = _policy(2, action_dim=2)
-    collector = GroupedCollector(env, policy, num_groups=2, group_size=2, max_steps=30, total_groups=2,
+    collector = GroupedCollector(env, policy, groups_per_batch=2, group_size=2, max_steps=30, total_groups=2,
                                  record_keys=["success"], episode_reward=SuccessEfficiencyReward())
     td = next(iter(collector))
     success = td["steps", "success"].squeeze(-1) & td["steps", "valid"]
@@ -151,7 +153,7 @@ def test_success_efficiency_reward_from_recorded_success():
 
 def test_missing_record_key_is_named():
     policy = _policy(2)
-    collector = GroupedCollector(SerialEnv(2, TerminatingEnv), policy, num_groups=1, group_size=2, max_steps=4,
+    collector = GroupedCollector(SerialEnv(2, TerminatingEnv), policy, groups_per_batch=1, group_size=2, max_steps=4,
                                  record_keys=["not_there"])
     with pytest.raises(KeyError, match="not_there"):
         next(iter(collector))
@@ -165,7 +167,7 @@ def test_pointmaze_groups_share_resets():
         pytest.skip("gymnasium-robotics is not installed")
     env = grouped_env(pointmaze_env, num_groups=2, group_size=2)
     policy = _policy(4, seed=1, action_dim=2)
-    collector = GroupedCollector(env, policy, num_groups=2, group_size=2, max_steps=4, total_groups=2, seed=5)
+    collector = GroupedCollector(env, policy, groups_per_batch=2, group_size=2, max_steps=4, total_groups=2, seed=5)
     td = next(iter(collector))
     collector.shutdown()
     first = td["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 4)[:, :, 0, 0]
@@ -189,7 +191,7 @@ def test_an_env_error_names_the_slot_and_leaves_no_worker(backend):
     from torchrl_tmpo.envs import grouped_env
 
     env = grouped_env(FailingEnv, num_groups=2, group_size=2, backend=backend)
-    collector = GroupedCollector(env, _policy(2), num_groups=2, group_size=2, max_steps=6, total_groups=2)
+    collector = GroupedCollector(env, _policy(2), groups_per_batch=2, group_size=2, max_steps=6, total_groups=2)
     # SerialEnv re-raises the slot's own error; for ParallelEnv, whose failed worker (one per slot)
     # only prints it, the collector adds the slot's reported error to TorchRL's "worker i dead".
     with pytest.raises(RuntimeError, match=r"slot [23] raised during a step: ValueError\('simulator exploded'\)"):
@@ -212,7 +214,7 @@ def test_works_as_the_collector_class_of_multi_sync_collector():
     policy.generator = None  # the global-RNG noise path (a policy with a generator is tested below)
     collector = MultiSyncCollector(
         [_pendulum_groups, _pendulum_groups], policy,
-        collector_class=functools.partial(GroupedCollector, num_groups=2, group_size=2, max_steps=4),
+        collector_class=functools.partial(GroupedCollector, groups_per_batch=2, group_size=2, max_steps=4),
         # Frames are trajectory groups: a batch is 2 workers x 2 groups, 12 groups are 3 batches.
         frames_per_batch=4, total_frames=12, cat_results=0, use_buffers=True,
     )
@@ -246,7 +248,7 @@ def test_works_with_ray_collector():
     try:
         collector = RayCollector(
             [make_env, make_env], policy, collector_class=GroupedCollector,
-            collector_kwargs={"num_groups": 2, "group_size": 2, "max_steps": 4},
+            collector_kwargs={"groups_per_batch": 2, "group_size": 2, "max_steps": 4},
             # sync=False yields one worker's batch (2 groups) at a time: 8 groups are 4 batches.
             remote_configs={"num_cpus": 1, "memory": 1024**3}, frames_per_batch=2, total_frames=8, sync=False,
         )
@@ -283,7 +285,7 @@ def test_workers_reseed_their_copy_of_the_noise_generator_from_their_reset_seed(
     original = policy.generator.get_state()
     states = []
     for worker in (0, 1, 2):
-        collector = GroupedCollector(_pendulum_groups(), copy.deepcopy(policy), num_groups=2, group_size=2,
+        collector = GroupedCollector(_pendulum_groups(), copy.deepcopy(policy), groups_per_batch=2, group_size=2,
                                      max_steps=4, seed=5, worker_idx=worker)
         states.append(collector.chunk_policy.generator.get_state())
         assert collector.seed == 5 + worker * WORKER_SEED_STRIDE
@@ -300,11 +302,9 @@ def test_multi_sync_collector_takes_a_policy_with_a_noise_generator():
 
     from torchrl.collectors import MultiSyncCollector
 
-    from torchrl_tmpo.collectors.grouped_collector import GROUPED_STATE_KEY
-
     collector = MultiSyncCollector(
         [_pendulum_groups, _pendulum_groups], _policy(3),
-        collector_class=functools.partial(GroupedCollector, num_groups=2, group_size=2, max_steps=4),
+        collector_class=functools.partial(GroupedCollector, groups_per_batch=2, group_size=2, max_steps=4),
         frames_per_batch=4, total_frames=8, cat_results=0, use_buffers=True,
     )
     try:
@@ -313,5 +313,5 @@ def test_multi_sync_collector_takes_a_policy_with_a_noise_generator():
     finally:
         collector.shutdown()
     assert len(batches) == 2 and all(batch.batch_size == (4,) for batch in batches)
-    generators = [state[f"worker{w}"][GROUPED_STATE_KEY]["policy_generator_state"] for w in (0, 1)]
+    generators = [state[f"worker{w}"]["generator"] for w in (0, 1)]
     assert not torch.equal(torch.as_tensor(generators[0]), torch.as_tensor(generators[1]))

@@ -16,10 +16,12 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import GroupedCollector
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
-from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS
+from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS, register_gymnasium_robotics
 from conftest import make_chunk_policy as _policy  # noqa: E402
 
 needs_robotics = pytest.mark.skipif(not HAS_GYMNASIUM_ROBOTICS, reason="gymnasium-robotics is not installed")
+if HAS_GYMNASIUM_ROBOTICS:  # registered on first use, not on import: these tests make the envs by name
+    register_gymnasium_robotics()
 PENDULUM = functools.partial(gymnasium.make, "Pendulum-v1")
 POINTMAZE = functools.partial(gymnasium.make, "PointMaze_UMaze-v3")
 
@@ -228,7 +230,7 @@ def test_the_stock_collector_with_multi_action_auto_resets_finished_slots():
 def test_grouped_collector_on_pointmaze():
     env = GymnasiumGroupEnv(POINTMAZE, 4)
     policy = _policy(4, 2)
-    collector = GroupedCollector(env, policy, num_groups=2, group_size=2, max_steps=6, total_groups=2, seed=5)
+    collector = GroupedCollector(env, policy, groups_per_batch=2, group_size=2, max_steps=6, total_groups=2, seed=5)
     td = next(iter(collector))
     collector.shutdown()
     first = td["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 4)[:, :, 0, 0]  # query 0, step 0
@@ -297,7 +299,7 @@ def test_metaworld_mt1_variants_specs_and_expert(metaworld_env):
 def test_grouped_collector_on_metaworld(metaworld_env):
     metaworld_group_env, _ = metaworld_env
     env = metaworld_group_env("reach-v3", num_groups=2, group_size=2, max_episode_steps=3)
-    collector = GroupedCollector(env, _policy(39, 4), num_groups=2, group_size=2, max_steps=4, total_groups=2)
+    collector = GroupedCollector(env, _policy(39, 4), groups_per_batch=2, group_size=2, max_steps=4, total_groups=2)
     td = next(iter(collector))
     collector.shutdown()
     first = td["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 39)[:, :, 0, 0]

@@ -47,7 +47,7 @@ def test_fewer_groups_than_contexts_draws_a_subset_and_rewards_may_be_tensordict
     sampler = _sampler(cond_dim=3)
     contexts = torch.arange(18.0).reshape(6, 3)
     reward = TensorDictModule(lambda x: x.sum(-1), in_keys=["sample"], out_keys=["reward"])
-    collector = IndependentGroupCollector(sampler, reward, 2, 3, contexts=contexts, total_iterations=4, seed=0)
+    collector = IndependentGroupCollector(sampler, reward, 2, 3, contexts=contexts, total_groups=8, seed=0)
     batches = list(collector)
     assert len(batches) == len(collector) == 4 and collector.iteration == 4
     picked = {tuple(row.tolist()) for td in batches for row in td["context"]}
@@ -61,7 +61,7 @@ def test_fewer_groups_than_contexts_draws_a_subset_and_rewards_may_be_tensordict
 def test_restored_collector_continues_bitwise_like_an_uninterrupted_run(tmp_path):
     def make(seed):
         return IndependentGroupCollector(_sampler(cond_dim=3), lambda x: -x.norm(dim=-1), 2, 3,
-                                         contexts=torch.arange(12.0).reshape(4, 3), total_iterations=3, seed=seed)
+                                         contexts=torch.arange(12.0).reshape(4, 3), total_groups=6, seed=seed)
 
     uninterrupted = list(make(5))
     interrupted = make(5)
@@ -75,7 +75,7 @@ def test_restored_collector_continues_bitwise_like_an_uninterrupted_run(tmp_path
     _assert_bitwise_equal(resumed[0], uninterrupted[1])
     _assert_bitwise_equal(resumed[1], uninterrupted[2])
     assert list(restored) == []
-    restored.set_seed(5)  # restarts the stream; the counter stays
+    assert restored.set_seed(5) == 6  # restarts the stream (returns the next free seed); the counter stays
     restored.iteration = 0
     _assert_bitwise_equal(next(iter(restored)), uninterrupted[0])
 
@@ -89,36 +89,39 @@ def test_the_global_rng_seeds_an_unseeded_collector():
 
 
 @pytest.mark.parametrize("kwargs, error, pattern", [
-    ({"num_groups": None}, ValueError, "without contexts, num_groups sets the number of groups"),
+    ({"groups_per_batch": None}, ValueError, "IndependentGroupCollector without contexts needs groups_per_batch"),
     ({"group_size": None}, TypeError, "needs group_size"),
     ({"group_size": 1}, ValueError, r"group_size must be an integer >= 2, got 1"),
-    ({"num_groups": 2.0}, TypeError, r"num_groups must be an integer, got 2.0"),
-    ({"total_iterations": 0}, ValueError, r"total_iterations must be an integer >= 1, got 0"),
+    ({"groups_per_batch": 2.0}, TypeError, r"groups_per_batch must be an integer or None, got 2.0"),
+    ({"total_groups": 0}, ValueError, r"total_groups must be a positive multiple of groups_per_batch=2 .*got 0"),
+    ({"total_groups": 3}, ValueError, r"total_groups must be a positive multiple of groups_per_batch=2 .*got 3"),
+    ({"total_groups": 4.0}, TypeError, r"total_groups must be an integer, got 4.0 \(float\)"),
     ({"seed": 1, "generator": torch.Generator()}, ValueError, "either generator= or seed="),
     ({"generator": 3}, TypeError, "generator must be a torch.Generator"),
 ])
 def test_bad_arguments_are_refused_naming_them(kwargs, error, pattern):
-    arguments = {"num_groups": 2, "group_size": 3, **kwargs}
+    arguments = {"groups_per_batch": 2, "group_size": 3, **kwargs}
     with pytest.raises(error, match=pattern):
-        IndependentGroupCollector(_sampler(), lambda x: x[..., 0], arguments.pop("num_groups"),
+        IndependentGroupCollector(_sampler(), lambda x: x[..., 0], arguments.pop("groups_per_batch"),
                                   arguments.pop("group_size"), **arguments)
 
 
 def test_bad_state_and_too_many_groups_are_refused():
-    with pytest.raises(ValueError, match="num_groups=5 exceeds the 4 contexts"):
+    with pytest.raises(ValueError, match="groups_per_batch=5 exceeds the 4 contexts"):
         IndependentGroupCollector(_sampler(cond_dim=3), lambda x: x[..., 0], 5, 2, contexts=torch.zeros(4, 3))
     collector = IndependentGroupCollector(_sampler(), lambda x: x[..., 0], 2, 2, seed=0)
     assert set(collector.state_dict()) == {"iteration", "generator"}
     with pytest.raises(KeyError, match=r"IndependentGroupCollector state is missing \['generator'\]"):
         collector.load_state_dict({"iteration": 0})
-    with pytest.raises(ValueError, match=r'state\["iteration"\]=2 exceeds total_iterations=1'):
+    with pytest.raises(ValueError, match=r'state\["iteration"\]=2 exceeds the 1 batches of this collector '
+                                         r'\(total_groups=2 // groups_per_batch=2\)'):
         collector.load_state_dict({**collector.state_dict(), "iteration": 2})
 
 
 def test_tree_and_independent_collectors_share_one_base():
     tree = TreeCollector(_sampler(), None, reward_fn=lambda x: x[..., 0], branch_factor=2,
-                         scheduler=FixedScheduler([1], 3), contexts_per_batch=2, total_iterations=2, seed=0)
-    independent = IndependentGroupCollector(_sampler(), lambda x: x[..., 0], 2, 2, total_iterations=2, seed=0)
+                         scheduler=FixedScheduler([1], 3), groups_per_batch=2, total_groups=4, seed=0)
+    independent = IndependentGroupCollector(_sampler(), lambda x: x[..., 0], 2, 2, total_groups=4, seed=0)
     for collector in (tree, independent):
         assert len(collector) == 2 and collector.iteration == 0
         assert all(callable(getattr(collector, name)) for name in ("set_seed", "state_dict", "load_state_dict",

@@ -111,17 +111,20 @@ def test_cache_reference_log_prob_serves_both_losses_and_refuses_the_others():
 
 
 @pytest.mark.parametrize(
-    ("kwargs", "message"),
+    ("kwargs", "error", "message"),
     [
-        ({"kl_in_reward_coeff": 0.1}, "kl_in_reward_coeff was given but reference_actor is None"),
-        ({"kl_in_reward_coeff": -1.0, "reference": True}, "kl_in_reward_coeff must be a finite number >= 0, got -1.0"),
-        ({"kl_in_reward_coeff": float("nan"), "reference": True}, "kl_in_reward_coeff must be a finite number"),
-        ({"kl_in_reward_coeff": True, "reference": True}, "kl_in_reward_coeff must be a finite number"),
-        ({"reference": True}, "reference_actor is unused"),
+        ({"kl_in_reward_coeff": 0.1}, ValueError, "kl_in_reward_coeff was given but reference_actor is None"),
+        ({"kl_in_reward_coeff": -1.0, "reference": True}, ValueError,
+         "kl_in_reward_coeff must be a finite number >= 0, got -1.0"),
+        ({"kl_in_reward_coeff": float("nan"), "reference": True}, ValueError,
+         "kl_in_reward_coeff must be a finite number"),
+        ({"kl_in_reward_coeff": True, "reference": True}, TypeError,
+         r"kl_in_reward_coeff must be a real number, got True \(bool\)"),
+        ({"reference": True}, ValueError, "reference_actor is unused"),
     ],
 )
-def test_bad_configurations_name_the_argument(kwargs, message):
+def test_bad_configurations_name_the_argument(kwargs, error, message):
     actor = make_gaussian_actor()
     reference = copy.deepcopy(actor) if kwargs.pop("reference", False) else None
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(error, match=message):
         FlowGRPOLoss(actor, reference_actor=reference, **kwargs)

@@ -249,8 +249,10 @@ def test_a_view_sharing_trainable_parameters_is_refused():
 
 
 def test_bad_lora_input_is_named():
-    with pytest.raises(ValueError, match="rank"):
+    with pytest.raises(ValueError, match=r"rank must be an integer >= 1, got 0\."):
         add_lora_adapters(class_conditional_policy(), rank=0)
+    with pytest.raises(TypeError, match=r"rank must be an integer, got 2.0 \(float\)\."):
+        add_lora_adapters(class_conditional_policy(), rank=2.0)
     with pytest.raises(ValueError, match="exactly one DiffusersVelocity.*holds 0"):
         add_lora_adapters(nn.Linear(2, 2), rank=2)
     with pytest.raises(ValueError, match="no peft adapter|has none"):

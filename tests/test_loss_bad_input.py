@@ -70,6 +70,7 @@ def test_group_standardize_maps_an_unrepresentable_constant_group_to_exact_zeros
     # divided by 1e-8 (this is what the issue observed for 0.7 in float32).
     assert F.group_standardize(rewards).abs().max().item() == 0.0
     assert F.group_advantage(rewards).abs().max().item() == 0.0
+    assert F.group_advantage(rewards, informative=F.informative_groups(rewards)).abs().max().item() == 0.0
 
 
 @given(
@@ -163,6 +164,35 @@ def test_standardization_eps_is_an_argument_of_both_losses():
 def test_bad_eps_arguments_are_refused_by_name(make, name):
     with pytest.raises(ValueError, match=rf"{name} must be a finite number >= 0"):
         make(_actor())
+
+
+@pytest.mark.parametrize(
+    "make, error, match",
+    [
+        (lambda actor: FlowGRPOLoss(actor, clip_epsilon=0.0), ValueError, r"clip_epsilon must be a finite number > 0, got 0.0"),
+        (lambda actor: FlowGRPOLoss(actor, clip_epsilon=float("inf")), ValueError, r"clip_epsilon must be a finite number > 0"),
+        (lambda actor: FlowGRPOLoss(actor, clip_epsilon="0.2"), TypeError, r"clip_epsilon must be a real number, got '0.2' \(str\)"),
+        (lambda actor: TrajectoryMatchingLoss(actor, beta=-1.0), ValueError, r"beta must be a finite number >= 0, got -1.0"),
+        (lambda actor: TrajectoryMatchingLoss(actor, beta=True), TypeError, r"beta must be a real number, got True \(bool\)"),
+        (lambda actor: TrajectoryMatchingLoss(actor, reward_eps=None), TypeError, r"reward_eps must be a real number, got None"),
+        (lambda actor: TrajectoryMatchingLoss(actor, score_reduction="max"), ValueError,
+         r"score_reduction must be one of \('sum', 'mean'\), got 'max'"),
+        (lambda actor: TrajectoryMatchingLoss(actor, target="tilted"), ValueError,
+         r"target must be one of \('paper', 'anchored'\), got 'tilted'"),
+    ],
+)
+def test_bad_arguments_raise_type_or_value_errors_in_the_checks_wording(make, error, match):
+    # torchrl_tmpo.checks: TypeError for a wrong type, ValueError for a value out of range.
+    with pytest.raises(error, match=match):
+        make(_actor())
+
+
+def test_scheduled_non_positive_clip_epsilon_is_refused():
+    actor = _actor()
+    loss = FlowGRPOLoss(actor)
+    loss.clip_epsilon = 0.0
+    with pytest.raises(ValueError, match=r"clip_epsilon must be a finite number > 0, got 0.0"):
+        loss(_groups(actor))
 
 
 # ----------------------------------------------------------------------------- 2. shared validation
@@ -592,14 +622,14 @@ def test_torchrl_action_log_prob_is_read_without_set_keys():
 @pytest.mark.parametrize("make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss], ids=["tm", "grpo"])
 @pytest.mark.parametrize("value", [True, False, 2.0, "4"])
 def test_micro_batch_refuses_non_integers(make_loss, value):
-    with pytest.raises(TypeError, match=r"micro_batch must be a positive int"):
+    with pytest.raises(TypeError, match=r"micro_batch must be an integer or None, got"):
         make_loss(_actor(), micro_batch=value)
 
 
 @pytest.mark.parametrize("make_loss", [TrajectoryMatchingLoss, FlowGRPOLoss], ids=["tm", "grpo"])
 @pytest.mark.parametrize("value", [0, -3])
 def test_micro_batch_refuses_non_positive_sizes(make_loss, value):
-    with pytest.raises(ValueError, match=rf"micro_batch must be a positive int or None, got {value}"):
+    with pytest.raises(ValueError, match=rf"micro_batch must be an integer >= 1, got {value}"):
         make_loss(_actor(), micro_batch=value)
 
 
@@ -722,6 +752,9 @@ def test_indistinguishable_groups_against_a_direct_definition():
     rewards = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [0.0, 1.0, 1.0]])
     scores = torch.tensor([[-1e3, -1e3, -1e3], [-2.0, -2.1, -2.0], [-5.0, -5.0, -5.0]])
     assert F.indistinguishable_groups(scores, rewards).tolist() == [True, False, False]
+    # The losses pass the mask they computed once instead of the rewards.
+    informative = F.informative_groups(rewards)
+    assert F.indistinguishable_groups(scores, None, informative=informative).tolist() == [True, False, False]
 
 
 # ----------------------------------------------------------------------------- schedulable coefficients
@@ -731,5 +764,5 @@ def test_scheduled_negative_beta_is_refused():
     actor = _actor()
     loss = TrajectoryMatchingLoss(actor)
     loss.beta = -1.0
-    with pytest.raises(ValueError, match=r"beta must be a finite scalar >= 0, got -1.0"):
+    with pytest.raises(ValueError, match=r"beta must be a finite number >= 0, got -1.0"):
         loss(_groups(actor))

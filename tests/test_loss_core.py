@@ -1,4 +1,5 @@
-"""The loss core (issue 11, section 4): compute once, validate once, scale with K.
+"""The loss core (issue 11, section 4; issue 20): compute once, validate once, scale with K,
+write a loss once (its forward math; ``micro_batch`` is derived with autograd).
 
 Each test compares against an independent computation: the old expanded gather kept here
 as the reference, the functional layer on *every* transition, one-pass autograd graphs in
@@ -6,6 +7,7 @@ float64, or call counts of instrumented actors.
 """
 
 import copy
+import inspect
 
 import hypothesis.strategies as st
 import numpy as np
@@ -18,6 +20,7 @@ from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.objectives import TrajectoryGroupLoss
 from torchrl_tmpo.objectives import functional as F
 from torchrl_tmpo.objectives import trajectory_matching
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_terms_gradient, linear_two_pass_loss
@@ -109,7 +112,9 @@ def test_flat_gather_equals_the_expanded_gather_with_equal_gradients(paths):
     scores = F.path_scores(scores_values, index, weight)
     torch.testing.assert_close(scores, (_expanded_gather(values, index) * weight).sum(-1), atol=1e-12, rtol=0)
     scores.sum().backward()
-    expected_grad = F.transition_credit(torch.ones(scores.shape, dtype=torch.float64), index, weight, values.shape[-1])
+    # d sum(s) / d log_prob(u) = sum of the weights of the path elements that read u.
+    one_hot = torch.nn.functional.one_hot(index, values.shape[-1]).to(weight.dtype)
+    expected_grad = (one_hot * weight.unsqueeze(-1)).sum((-3, -2))
     torch.testing.assert_close(scores_values.grad, expected_grad, atol=1e-12, rtol=0)
 
 
@@ -202,13 +207,13 @@ def test_a_forward_reads_back_to_the_host_twice(name, padded):
 def test_the_log_target_is_computed_once_per_forward(monkeypatch, micro_batch, target):
     actor = _actor()
     calls = []
-    log_target = trajectory_matching._log_target
+    log_target = trajectory_matching.boltzmann_log_target
 
     def counting_log_target(*args, **kwargs):
         calls.append(1)
         return log_target(*args, **kwargs)
 
-    monkeypatch.setattr(trajectory_matching, "_log_target", counting_log_target)
+    monkeypatch.setattr(trajectory_matching, "boltzmann_log_target", counting_log_target)
     kwargs = {"target": target, "reference_actor": _perturbed_copy(actor)} if target == "anchored" else {}
     loss = TrajectoryMatchingLoss(actor, micro_batch=micro_batch, **kwargs)
     loss(_groups(actor))["loss_tm"].backward()
@@ -236,17 +241,26 @@ def test_the_informative_mask_is_computed_once_per_forward(monkeypatch, name):
     assert len(calls) == 1
 
 
-def test_terms_from_log_target_equals_matching_terms():
+def test_the_losses_log_target_is_the_prior_alone_on_uninformative_groups():
+    # The losses compute the target once (informative mask given): informative groups get
+    # softmax(beta R~ + prior), uninformative ones softmax(prior), and the KL from that
+    # log-target equals torch.distributions' on the same q and p.
     generator = torch.Generator().manual_seed(0)
     scores, rewards = torch.randn(5, 4, generator=generator), torch.randn(5, 4, generator=generator)
     rewards[1] = 0.3
     prior = torch.randn(5, 4, generator=generator)
-    expected = F.matching_terms(scores, rewards, 1.7, 1e-6, prior, uniform_uninformative=True)
     informative = F.informative_groups(rewards)
-    log_target = F._log_target(rewards, 1.7, 1e-8, prior, True, informative)
-    got = F.terms_from_log_target(scores, log_target, informative)
-    for a, b in zip(got, expected):
-        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    log_target = F.boltzmann_log_target(rewards, 1.7, 1e-8, prior, informative=informative)
+    standardized = (rewards - rewards.mean(-1, keepdim=True)) / (rewards.std(-1, correction=0, keepdim=True) + 1e-8)
+    logits = torch.where(informative.unsqueeze(-1), 1.7 * standardized, torch.zeros_like(rewards)) + prior
+    torch.testing.assert_close(log_target, torch.log_softmax(logits, -1))
+    expected = torch.distributions.kl_divergence(torch.distributions.Categorical(logits=logits),
+                                                 torch.distributions.Categorical(logits=scores))
+    torch.testing.assert_close(F.matching_kl(scores, log_target), expected)
+    # Without the mask (the validated functional), the uninformative group's target keeps its rewards;
+    # it never enters the loss either way.
+    torch.testing.assert_close(F.trajectory_matching_loss(scores, rewards, 1.7, target_log_prior=prior),
+                               F.masked_mean(expected, informative))
 
 
 # ----------------------------------------------------------------------------- skipping unused transitions
@@ -514,7 +528,7 @@ def test_flow_grpo_micro_batch_recomputes_only_transitions_with_a_gradient():
 
 @pytest.mark.parametrize("value", [True, False, 2.0, "4"])
 def test_flow_grpo_micro_batch_refuses_non_integers(value):
-    with pytest.raises(TypeError, match=r"micro_batch must be a positive int"):
+    with pytest.raises(TypeError, match=r"micro_batch must be an integer or None, got"):
         FlowGRPOLoss(_actor(), micro_batch=value)
 
 
@@ -581,3 +595,165 @@ def test_chunked_apply_covers_every_row_in_order():
 def test_linear_two_pass_loss_needs_one_term_per_value():
     with pytest.raises(ValueError, match="one term per value"):
         linear_two_pass_loss([torch.zeros(())], [], TensorDict({}, [1]), [], chunk_size=1)
+
+
+# ----------------------------------------------------------------------------- out_keys and select_out_keys
+
+
+def _loss_key(loss):
+    return "loss_objective" if isinstance(loss, FlowGRPOLoss) else "loss_tm"
+
+
+def _every_loss(actor):
+    losses = _all_losses(actor)
+    losses["grpo-kl-in-reward"] = FlowGRPOLoss(actor, reference_actor=_perturbed_copy(actor), kl_in_reward_coeff=0.5)
+    losses["grpo-kl-in-reward-micro"] = FlowGRPOLoss(actor, reference_actor=_perturbed_copy(actor),
+                                                     kl_in_reward_coeff=0.5, micro_batch=5)
+    return losses
+
+
+@pytest.mark.parametrize("name", list(_every_loss(_actor())))
+def test_out_keys_list_exactly_what_forward_returns(name):
+    actor = _actor()
+    loss = _every_loss(actor)[name]
+    out = loss(_groups(actor))
+    assert list(out.keys()) == [key for key in out.keys() if key in loss.out_keys]
+    assert set(out.keys()) == set(loss.out_keys)
+    assert all(value.requires_grad == key.startswith("loss_") for key, value in out.items())
+
+
+@pytest.mark.parametrize("name", list(_every_loss(_actor())))
+def test_select_out_keys_keeps_only_the_selected_outputs(name):
+    # TorchRL's LossModule convention: select_out_keys(...) changes out_keys in place and the
+    # forward returns only those; reset_out_keys() undoes it.
+    actor = _actor()
+    loss = _every_loss(actor)[name]
+    everything = loss.out_keys
+    selected = [_loss_key(loss), "frac_informative"] + (["loss_kl_to_ref"] if "loss_kl_to_ref" in everything else [])
+    assert loss.select_out_keys(*selected) is loss
+    assert loss.out_keys == selected
+    out = loss(_groups(actor))
+    assert set(out.keys()) == set(selected)
+    _total(out).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+    assert loss.reset_out_keys() is loss
+    assert loss.out_keys == everything
+    assert set(loss(_groups(actor)).keys()) == set(everything)
+    with pytest.raises(RuntimeError, match="non existent"):
+        loss.select_out_keys("loss_bc")
+
+
+def test_select_out_keys_selection_gives_the_same_values():
+    actor = _actor()
+    td = _groups(actor)
+    full = TrajectoryMatchingLoss(actor)(td)
+    out = TrajectoryMatchingLoss(actor).select_out_keys("loss_tm")(td)
+    assert list(out.keys()) == ["loss_tm"]
+    assert torch.equal(out["loss_tm"], full["loss_tm"])
+
+
+# ----------------------------------------------------------------------------- the target, chosen once
+
+
+def test_the_target_string_is_resolved_to_a_target_object_once():
+    actor = _actor()
+    paper = TrajectoryMatchingLoss(actor)
+    anchored = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=_perturbed_copy(actor))
+    assert isinstance(paper._target, trajectory_matching.PaperTarget)
+    assert isinstance(anchored._target, trajectory_matching.AnchoredTarget)
+    assert (paper.target, anchored.target) == ("paper", "anchored")
+    # The anchored target reads the recorded log-density (an in_key) and the reference; the paper's neither.
+    recorded = ("transitions", "log_prob")
+    assert recorded in anchored.in_keys and recorded not in paper.in_keys
+    assert anchored._reads_reference_log_prob and not paper._reads_reference_log_prob
+
+
+# ----------------------------------------------------------------------------- a new loss on the core
+
+
+class RewardWeightedRegressionLoss(TrajectoryGroupLoss):
+    """Reward-weighted regression on trajectory groups, written against the loss core.
+
+    ``loss_rwr = -mean over informative groups of sum_i softmax(beta R~)_i s_i``, plus a small
+    non-linear penalty on the scores (``loss_score_l2``), so that the two-pass gradient has
+    two non-trivial loss values to derive. Nothing here is about ``micro_batch``.
+    """
+
+    term_keys = ("loss_rwr", "loss_score_l2", "weight_entropy")
+
+    def __init__(self, actor, *, beta=1.0, score_l2=1e-3, **kwargs):
+        super().__init__(actor, **kwargs)
+        self.register_coeff_buffer("beta", beta)
+        self.score_l2 = score_l2
+
+    def loss_terms(self, log_prob, scores, batch):
+        log_weight = F.boltzmann_log_target(batch.reward, self.beta.detach(), informative=batch.informative)
+        weight = log_weight.exp()
+        return {
+            "loss_rwr": -F.masked_mean((weight * scores).sum(-1), batch.informative),
+            "loss_score_l2": self.score_l2 * (scores**2).mean(),
+            "weight_entropy": -(weight * log_weight).sum(-1).mean(),
+        }
+
+
+def test_a_new_loss_is_one_function_under_sixty_lines():
+    assert len(inspect.getsource(RewardWeightedRegressionLoss).splitlines()) < 60
+
+
+@pytest.mark.parametrize("micro_batch", [1, 4, 1000])
+@pytest.mark.parametrize("with_reference", [False, True], ids=["no-kl", "kl"])
+def test_a_new_loss_gets_micro_batch_for_free(micro_batch, with_reference, float64):
+    actor = _actor(learn_std=True)
+    td = _finish_early(_groups(actor, num_groups=3, group_size=5, steps=4), steps_kept=2)
+    td[REWARD][1] = 0.5  # one uninformative group: weight 0 in loss_rwr, not in loss_score_l2
+    kwargs = {"beta": 2.0}
+    if with_reference:
+        kwargs.update(reference_actor=_perturbed_copy(actor), kl_to_ref_coeff=0.5)
+    one_pass = RewardWeightedRegressionLoss(actor, **kwargs)
+    out = one_pass(td)
+    assert set(out.keys()) == set(one_pass.out_keys)
+    _total(out).backward()
+    expected = _grads(actor)
+    actor.zero_grad()
+    micro = RewardWeightedRegressionLoss(actor, micro_batch=micro_batch, **copy.deepcopy(kwargs))
+    out_micro = micro(td)
+    assert set(out_micro.keys()) == set(out.keys())
+    for key in out.keys():
+        torch.testing.assert_close(out_micro[key], out[key].detach(), atol=1e-12, rtol=1e-10)
+    _total(out_micro).backward()
+    for got, want in zip(_grads(actor), expected):
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
+    # Each loss value on its own, too.
+    for key in [key for key in out.keys() if key.startswith("loss_")]:
+        actor.zero_grad()
+        one_pass(td)[key].backward()
+        expected = _grads(actor)
+        actor.zero_grad()
+        micro(td)[key].backward()
+        for got, want in zip(_grads(actor), expected):
+            torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-10)
+
+
+def test_a_loss_without_loss_terms_says_so():
+    class Unwritten(TrajectoryGroupLoss):
+        term_keys = ("loss_x",)
+
+    actor = _actor()
+    with pytest.raises(NotImplementedError, match="Unwritten must implement loss_terms"):
+        Unwritten(actor)(_groups(actor))
+
+
+def test_objectives_import_no_private_name_from_another_package():
+    import ast
+    from pathlib import Path
+
+    folder = Path(trajectory_matching.__file__).parent
+    offenders = []
+    for path in sorted(folder.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("torchrl_tmpo"):
+                if node.module.startswith("torchrl_tmpo.objectives"):
+                    continue
+                offenders += [f"{path.name}: {alias.name} from {node.module}" for alias in node.names
+                              if alias.name.startswith("_")]
+    assert offenders == []

@@ -294,7 +294,7 @@ def test_anchored_target_on_policy_is_reward_weighted_regression(float64):
     # Reference = sampling policy = actor: q = softmax(beta R~), p = uniform, so the gradient is
     # -sum_i (q_i - 1/K) grad s_i / |valid| (all groups informative here).
     reward = td["trajectories", "episode_reward"]
-    q = F.boltzmann_target(reward, 1.5)
+    q = F.boltzmann_log_target(reward, 1.5).exp()
     scores = F.path_scores(actor.log_prob(td["transitions"]), td["trajectories", "path_index"],
                            td["trajectories", "path_weight"])
     (-((q - 1 / 6) * scores).sum() / 3).backward()
@@ -327,7 +327,7 @@ def test_anchored_target_tilts_toward_the_reference():
     old = F.path_scores(td["transitions", "log_prob"], index, weight)
     ref = F.path_scores(reference.log_prob(td["transitions"]), index, weight)
     log_q = F.boltzmann_log_target(reward, 1.0, log_prior=ref - old)
-    torch.testing.assert_close(anchored["target_entropy"], F.categorical_entropy(log_q).mean())
+    torch.testing.assert_close(anchored["target_entropy"], torch.distributions.Categorical(logits=log_q).entropy().mean())
     assert not torch.isclose(anchored["target_entropy"], paper["target_entropy"])
 
 
@@ -337,7 +337,7 @@ def test_raw_reward_target_uses_an_explicit_temperature():
     reward = td["trajectories", "episode_reward"]
     out = TrajectoryMatchingLoss(actor, beta=2.0, standardize_rewards=False)(td)
     log_q = torch.log_softmax(2.0 * reward, -1)
-    torch.testing.assert_close(out["target_entropy"], F.categorical_entropy(log_q).mean())
+    torch.testing.assert_close(out["target_entropy"], torch.distributions.Categorical(logits=log_q).entropy().mean())
     # Scaling raw rewards changes the target (standardized targets would not move).
     td["trajectories", "episode_reward"] = 10 * reward
     assert not torch.isclose(TrajectoryMatchingLoss(actor, beta=2.0, standardize_rewards=False)(td)["target_entropy"],

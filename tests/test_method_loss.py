@@ -11,6 +11,7 @@ from conftest import make_chunk_policy
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
 from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA
 from torchrl_tmpo.experiments import method_loss
+from torchrl_tmpo.experiments.strategy_coverage import SCRIPT_SETTING_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,12 +134,12 @@ def _example(name: str):
 def test_every_method_of_the_examples_and_the_frontier_grid_builds():
     """The key check must accept every setting the scripts ship with (a refusal would break a run)."""
     wall_detour, dual_target, frontier = _example("wall_detour"), _example("dual_target"), _example("frontier")
-    settings = [(s, wall_detour.SCRIPT_SETTING_KEYS) for s in wall_detour.METHODS.values()]
-    settings += [(s, dual_target.SCRIPT_SETTING_KEYS) for s in dual_target.METHODS.values()]
+    settings = [(s, SCRIPT_SETTING_KEYS) for s in wall_detour.METHODS.values()]
+    settings += [(s, SCRIPT_SETTING_KEYS) for s in dual_target.METHODS.values()]
     grid = frontier.grid("wall_detour", quick=False)
-    settings += [(entry["setting"], wall_detour.SCRIPT_SETTING_KEYS) for entry in grid.values()]
+    settings += [(entry["setting"], SCRIPT_SETTING_KEYS) for entry in grid.values()]
     chosen = next(entry["setting"] for entry in grid.values() if entry["family"] == "matching_anchored")
-    settings += [(entry["setting"], wall_detour.SCRIPT_SETTING_KEYS)
+    settings += [(entry["setting"], SCRIPT_SETTING_KEYS)
                  for entry in frontier.group_size_settings("wall_detour", chosen).values()]
     for setting, script_keys in settings:
         assert isinstance(method_loss(setting, make_chunk_policy(2, 2), script_keys=script_keys),

@@ -39,8 +39,8 @@ def test_p_term_averages_to_zero_for_fixed_std_flow_sde_paths():
     sampler = FlowSampler(MLPVelocity(2, hidden=8, time_dim=4), FlowSDE(0.7), event_shape=(2,), num_steps=4,
                           reduction="mean")
     generator = torch.Generator().manual_seed(1)
-    collector = IndependentGroupCollector(sampler, lambda x: x[..., 0], num_groups=4, group_size=8,
-                                          generator=generator, total_iterations=NUM_BATCHES)
+    collector = IndependentGroupCollector(sampler, lambda x: x[..., 0], groups_per_batch=4, group_size=8,
+                                          generator=generator, total_groups=4 * NUM_BATCHES)
     samples = torch.stack([_p_term_gradient(sampler, batch) for batch in collector])
     # Under a zero mean each z^2 is ~chi^2(1); their average over the 146 correlated
     # coordinates measured 0.5-1.3 across seeds at this size; a real bias grows linearly in N.
@@ -53,6 +53,6 @@ def test_p_term_does_not_vanish_for_a_free_shape_density():
     with torch.no_grad():
         policy.logits.copy_(torch.randn(20))
     generator = torch.Generator().manual_seed(1)
-    collector = IndependentGroupCollector(policy, lambda x: x[..., 0], 4, 8, generator=generator, total_iterations=200)
+    collector = IndependentGroupCollector(policy, lambda x: x[..., 0], 4, 8, generator=generator, total_groups=4 * 200)
     samples = torch.stack([_p_term_gradient(policy, batch) for batch in collector])
     assert _mean_squared_z(samples) > 50.0  # measured > 2000

@@ -18,17 +18,20 @@ WORKER_ENV = functools.partial(grouped_env, functools.partial(GymEnv, "Pendulum-
 
 
 def _collector(policy, total_groups=6, **kwargs):
-    return MultiSyncGroupedCollector(WORKER_ENV, policy, num_workers=2, num_groups=2 * GROUPS_PER_WORKER,
+    return MultiSyncGroupedCollector(WORKER_ENV, policy, num_workers=2, groups_per_batch=2 * GROUPS_PER_WORKER,
                                      group_size=SLOTS, max_steps=MAX_STEPS, total_groups=total_groups, seed=3,
                                      **kwargs)
 
 
-def test_yields_total_groups_over_num_groups_batches_of_whole_groups():
+def test_yields_total_groups_over_groups_per_batch_batches_of_whole_groups():
     collector = _collector(make_chunk_policy(3), total_groups=6)
     try:
+        assert (collector.groups_per_batch, collector.total_groups, len(collector)) == (2, 6, 3)
         batches = [batch.clone() for batch in collector]
+        counts = collector.iteration, collector.frames
     finally:
         collector.shutdown()
+    assert counts == (3, 6)  # batches and groups yielded, as every group collector counts them
     assert len(batches) == 3 and all(batch.batch_size == (2,) for batch in batches)
     for batch in batches:
         first = batch["transitions", "cond", "observation"].reshape(2, SLOTS, -1, 3)[:, :, 0]
@@ -80,24 +83,36 @@ def test_a_run_resumed_from_its_state_dict_continues_with_the_same_batches():
         torch.testing.assert_close(actual, wanted)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"num_workers": 0}, "num_workers must be an int >= 1, got 0"),
-    ({"num_workers": 2, "num_groups": 3}, r"num_groups \(3\) must be a positive multiple of num_workers \(2\)"),
-    ({"num_workers": 2, "num_groups": 2, "total_groups": 5}, "multiple of num_groups \\(2\\), got 5"),
+@pytest.mark.parametrize("kwargs, error, message", [
+    ({"num_workers": 0}, ValueError, r"num_workers must be an integer >= 1, got 0\."),
+    ({"num_workers": 1.0}, TypeError, r"num_workers must be an integer, got 1.0 \(float\)"),
+    ({"num_workers": 2, "groups_per_batch": 3}, ValueError,
+     r"groups_per_batch \(3\) must be a positive multiple of num_workers \(2\)"),
+    ({"num_workers": 2, "groups_per_batch": 2, "total_groups": 5}, ValueError,
+     r"multiple of groups_per_batch=2 \(each batch holds 2 groups\), got 5"),
 ])
-def test_bad_counts_are_refused_by_name_before_any_worker_starts(kwargs, message):
-    arguments = {"num_groups": 2, "group_size": SLOTS, "max_steps": MAX_STEPS, **kwargs}
-    with pytest.raises(ValueError, match=message):
+def test_bad_counts_are_refused_by_name_before_any_worker_starts(kwargs, error, message):
+    arguments = {"groups_per_batch": 2, "group_size": SLOTS, "max_steps": MAX_STEPS, **kwargs}
+    with pytest.raises(error, match=message):
         MultiSyncGroupedCollector(WORKER_ENV, make_chunk_policy(3), **arguments)
+
+
+def test_the_deprecated_num_groups_still_works_with_a_warning():
+    arguments = {"group_size": SLOTS, "max_steps": MAX_STEPS, "num_workers": 2}
+    with pytest.warns(DeprecationWarning, match=r"MultiSyncGroupedCollector\(num_groups=...\) is deprecated: "
+                                                r"pass groups_per_batch= instead"):
+        # Checked under the name it was passed by, before any worker starts.
+        with pytest.raises(ValueError, match=r"num_groups \(3\) must be a positive multiple of num_workers \(2\)"):
+            MultiSyncGroupedCollector(WORKER_ENV, make_chunk_policy(3), num_groups=3, **arguments)
 
 
 def test_one_worker_collects_what_an_in_process_grouped_collector_collects():
     policy = make_chunk_policy(3)
-    single = GroupedCollector(WORKER_ENV(), make_chunk_policy(3), num_groups=GROUPS_PER_WORKER, group_size=SLOTS,
+    single = GroupedCollector(WORKER_ENV(), make_chunk_policy(3), groups_per_batch=GROUPS_PER_WORKER, group_size=SLOTS,
                               max_steps=MAX_STEPS, total_groups=2, seed=3)
     expected = [batch["trajectories", "episode_reward"].clone() for batch in single]
     single.shutdown()
-    multi = MultiSyncGroupedCollector(WORKER_ENV, policy, num_workers=1, num_groups=GROUPS_PER_WORKER,
+    multi = MultiSyncGroupedCollector(WORKER_ENV, policy, num_workers=1, groups_per_batch=GROUPS_PER_WORKER,
                                       group_size=SLOTS, max_steps=MAX_STEPS, total_groups=2, seed=3)
     try:
         actual = [batch["trajectories", "episode_reward"].clone() for batch in multi]

@@ -50,10 +50,10 @@ def test_density_integrates_to_one_and_sampling_inverts_the_map():
 def test_recorded_log_prob_is_recomputed_exactly_and_gradients_flow():
     torch.manual_seed(0)
     policy = OutcomeDensityFlow(MLPVelocity(2, hidden=16), event_dim=2, num_steps=8)
-    td = next(iter(IndependentGroupCollector(policy, lambda x: x[..., 0], num_groups=3, group_size=4,
+    td = next(iter(IndependentGroupCollector(policy, lambda x: x[..., 0], groups_per_batch=3, group_size=4,
                                              generator=torch.Generator().manual_seed(2))))
     assert td["transitions"].batch_size == (3, 4)
-    torch.testing.assert_close(policy.log_prob(td["transitions"]), td["transitions", "log_prob"])
+    assert torch.equal(policy.log_prob(td["transitions"]), td["transitions", "log_prob"])
     TrajectoryMatchingLoss(policy)(td)["loss_tm"].backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.velocity_net.parameters())
 
@@ -63,3 +63,10 @@ def test_failed_inversion_raises():
     policy = OutcomeDensityFlow(LinearVelocity(-2.0 * torch.eye(2)), event_dim=2, num_steps=2)
     with pytest.raises(RuntimeError, match="could not invert its Euler map"):
         policy.sample(batch_size=4)
+
+
+def test_an_unknown_reduction_is_refused():
+    policy = OutcomeDensityFlow(MLPVelocity(2, hidden=8), event_dim=2, num_steps=2)
+    _, transitions = policy.sample(batch_size=2)
+    with pytest.raises(ValueError, match=r"reduction must be one of \('sum', 'mean'\), got 'max'\."):
+        policy.log_prob(transitions, reduction="max")

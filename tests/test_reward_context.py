@@ -28,10 +28,10 @@ def _sampler():
 
 def _collector(kind, reward_fn, contexts, seed=0):
     if kind == "independent":
-        return IndependentGroupCollector(_sampler(), reward_fn, num_groups=2, group_size=3, contexts=contexts,
-                                         total_iterations=2, seed=seed)
+        return IndependentGroupCollector(_sampler(), reward_fn, groups_per_batch=2, group_size=3, contexts=contexts,
+                                         total_groups=4, seed=seed)
     return TreeCollector(_sampler(), contexts, reward_fn=reward_fn, branch_factor=2,
-                         scheduler=FixedScheduler([0, 2], 4), contexts_per_batch=2, total_iterations=2, seed=seed)
+                         scheduler=FixedScheduler([0, 2], 4), groups_per_batch=2, total_groups=4, seed=seed)
 
 
 @pytest.mark.parametrize("kind", ["independent", "tree"])
@@ -81,7 +81,7 @@ def test_tensordict_contexts_are_expanded_entry_by_entry():
 
 
 def test_a_reward_reading_the_context_without_contexts_is_refused_naming_the_key():
-    collector = IndependentGroupCollector(_sampler_unconditional(), _prompted_reward("prompt"), num_groups=2,
+    collector = IndependentGroupCollector(_sampler_unconditional(), _prompted_reward("prompt"), groups_per_batch=2,
                                           group_size=3, seed=0).set_keys(reward_context="prompt")
     with pytest.raises(ValueError, match=r"at 'prompt'.*no contexts"):
         next(iter(collector))

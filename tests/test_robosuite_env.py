@@ -127,7 +127,7 @@ def test_grouped_collector_groups_share_resets(env):
     batched = robosuite_group_env(groups, size, horizon=HORIZON)
     observation_dim = batched.observation_spec["observation"].shape[-1]
     policy = _chunk_policy(observation_dim, batched.action_spec.shape[-1])
-    collector = GroupedCollector(batched, policy, num_groups=groups, group_size=size, max_steps=4,
+    collector = GroupedCollector(batched, policy, groups_per_batch=groups, group_size=size, max_steps=4,
                                  total_groups=groups, seed=seed)
     td = next(iter(collector))
     collector.shutdown()

@@ -112,7 +112,7 @@ def test_the_deferred_check_names_the_first_failing_step_not_a_later_one():
     with pytest.raises(ValueError, match=expected):
         sampler.sample(batch_size=2)
     tree = TreeCollector(sampler, None, reward_fn=lambda x: x[..., 0], branch_factor=2,
-                         scheduler=FixedScheduler([4], 5), contexts_per_batch=2, seed=0)
+                         scheduler=FixedScheduler([4], 5), groups_per_batch=2, seed=0)
     with pytest.raises(ValueError, match=expected):
         tree.expand(None, [4])
 
@@ -126,7 +126,7 @@ def test_moments_are_checked_once_per_sample_and_once_per_tree(monkeypatch):
     assert calls == [6]  # one read of the 6 steps' verdicts
     calls.clear()
     tree = TreeCollector(sampler, None, reward_fn=lambda x: x[..., 0], branch_factor=2,
-                         scheduler=FixedScheduler([1, 3], 6), contexts_per_batch=2, max_batch=3, seed=0)
+                         scheduler=FixedScheduler([1, 3], 6), groups_per_batch=2, max_batch=3, seed=0)
     tree.expand(None, [1, 3])
     assert len(calls) == 1 and calls[0] > 6  # max_batch chunks observed separately, read once
 

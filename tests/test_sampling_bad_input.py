@@ -53,7 +53,7 @@ def _flow_sampler(num_steps=6, kernel="flow_sde", seed=0, **kwargs):
 
 
 def _tree(sampler, levels, *, scheduler=None, **kwargs):
-    kwargs.setdefault("contexts_per_batch", 2)
+    kwargs.setdefault("groups_per_batch", 2)
     return TreeCollector(sampler, kwargs.pop("contexts", None), reward_fn=lambda x: -x.norm(dim=-1),
                          branch_factor=kwargs.pop("branch_factor", 2),
                          scheduler=scheduler or FixedScheduler(levels, sampler.num_steps), **kwargs)
@@ -135,7 +135,7 @@ def test_the_same_near_zero_step_samples_in_float64_with_the_closed_form_std():
     a_over_a_next = math.exp(-(0.1 * (t - t_next) + 0.5 * 19.9 * (t**2 - t_next**2)))
     expected = math.sqrt(one_minus_alpha_bar(t_next) / one_minus_alpha_bar(t) * (1 - a_over_a_next))
     torch.testing.assert_close(std[:, 1], torch.full((4, 2), expected, dtype=torch.float64), rtol=1e-6, atol=0)
-    torch.testing.assert_close(sampler.log_prob(transitions), transitions["log_prob"], rtol=0, atol=1e-10)
+    assert torch.equal(sampler.log_prob(transitions), transitions["log_prob"])
 
 
 # ---------------------------------------------------------------- 7: dtype and device
@@ -151,7 +151,7 @@ def test_a_double_sampler_samples_and_scores_in_float64(kernel):
     mean, std = sampler.transition_moments(transitions)
     expected = torch.distributions.Normal(mean, std).log_prob(transitions["x_next"]).sum(-1)
     torch.testing.assert_close(transitions["log_prob"], expected, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(sampler.log_prob(transitions), transitions["log_prob"], rtol=0, atol=1e-12)
+    assert torch.equal(sampler.log_prob(transitions), transitions["log_prob"])
 
 
 def test_noise_is_drawn_in_the_times_dtype():
@@ -178,7 +178,7 @@ def test_outcome_density_flow_samples_in_float64():
     policy = OutcomeDensityFlow(MLPVelocity(2, hidden=8), event_dim=2, num_steps=4).double()
     x, transitions = policy.sample(batch_size=3, generator=torch.Generator().manual_seed(0))
     assert x.dtype == torch.float64
-    torch.testing.assert_close(policy.log_prob(transitions), transitions["log_prob"], rtol=0, atol=1e-12)
+    assert torch.equal(policy.log_prob(transitions), transitions["log_prob"])
 
 
 def test_a_float64_grid_that_collapses_in_float32_is_refused():
@@ -222,7 +222,7 @@ def test_flow_sampler_records_its_reduction_code(reduction):
     elementwise = torch.distributions.Normal(mean, std).log_prob(transitions["x_next"])
     expected = elementwise.sum(-1) if reduction == "sum" else elementwise.mean(-1)
     torch.testing.assert_close(transitions["log_prob"], expected, atol=1e-5, rtol=1e-5)
-    groups = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], num_groups=2, group_size=3)))
+    groups = next(iter(IndependentGroupCollector(sampler, lambda x: x[..., 0], groups_per_batch=2, group_size=3)))
     assert (groups["transitions", key] == LOG_PROB_REDUCTION_CODES[reduction]).all()
 
 
@@ -251,7 +251,7 @@ def test_outcome_density_flow_records_the_sum_code():
 
 
 def test_unknown_reduction_is_refused_at_construction():
-    with pytest.raises(ValueError, match=r"reduction must be one of \['mean', 'sum'\], got 'max'"):
+    with pytest.raises(ValueError, match=r"reduction must be one of \('sum', 'mean'\), got 'max'\."):
         FlowSampler(MLPVelocity(2), FlowSDE(0.7), event_shape=(2,), reduction="max")
 
 
@@ -268,7 +268,7 @@ def _resumable(*, seed=None, generator=None, scheduler="coarse_to_fine"):
         torch.manual_seed(0)
         sampler = FlowSampler(MLPVelocity(2, hidden=16, cond_dim=2), FlowSDE(0.7), event_shape=(2,), num_steps=8)
     return TreeCollector(sampler, contexts, reward_fn=lambda x: -x.norm(dim=-1), branch_factor=2,
-                         scheduler=schedule, contexts_per_batch=3, total_iterations=3, seed=seed,
+                         scheduler=schedule, groups_per_batch=3, total_groups=9, seed=seed,
                          generator=generator)
 
 
@@ -337,7 +337,7 @@ def test_bad_collector_state_and_seed_arguments_are_refused():
     assert set(state) == {"iteration", "generator", "scheduler"}
     with pytest.raises(KeyError, match=r"missing \['generator'\]"):
         collector.load_state_dict({"iteration": 0, "scheduler": {}})
-    with pytest.raises(ValueError, match=r'state\["iteration"\]=4 exceeds total_iterations=3'):
+    with pytest.raises(ValueError, match=r'state\["iteration"\]=4 exceeds the 3 batches of this collector'):
         collector.load_state_dict({**state, "iteration": 4})
 
 
@@ -358,7 +358,7 @@ def test_bad_branch_factor_is_refused_at_construction(value, error, pattern):
 
 @pytest.mark.parametrize("name, value, error", [
     ("max_batch", 2.0, TypeError), ("max_batch", 0, ValueError),
-    ("contexts_per_batch", 1.5, TypeError), ("total_iterations", 0, ValueError),
+    ("groups_per_batch", 1.5, TypeError), ("total_groups", 0, ValueError),
 ])
 def test_bad_collector_sizes_are_refused_naming_the_argument(name, value, error):
     with pytest.raises(error, match=rf"{name} must be .*{value!r}"):
@@ -451,7 +451,7 @@ def test_flow_sampler_refuses_bad_steps(kwargs, error, pattern):
 
 @pytest.mark.parametrize("eta", [-0.5, float("nan"), float("inf")])
 def test_ddim_refuses_a_negative_or_non_finite_eta(eta):
-    with pytest.raises(ValueError, match=rf"DDIM needs a finite eta >= 0, got {eta!r}"):
+    with pytest.raises(ValueError, match=rf"eta must be a finite number >= 0, got {eta!r}\."):
         DDIM(eta)
 
 

@@ -48,7 +48,7 @@ def _deterministic_return(actor, starts=16):
 
     Deterministic: a group's two slots are identical, so the batch holds ``starts`` distinct episodes.
     """
-    collector = GroupedCollector(_pendulum(2 * starts), actor, num_groups=starts, group_size=2, max_steps=STEPS,
+    collector = GroupedCollector(_pendulum(2 * starts), actor, groups_per_batch=starts, group_size=2, max_steps=STEPS,
                                  total_groups=starts, seed=EVALUATION_SEED, exploration_type=ExplorationType.DETERMINISTIC)
     return next(iter(collector))["trajectories", "episode_reward"].mean().item()
 
@@ -105,7 +105,7 @@ def test_both_losses_train_a_probabilistic_actor(make_loss, loss_key, distributi
     # The user's code: the actor above, then these lines.
     loss_fn = make_loss(DistributionActor(actor))
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=1e-2)
-    collector = GroupedCollector(_pendulum(), actor, num_groups=GROUPS, group_size=SLOTS, max_steps=STEPS,
+    collector = GroupedCollector(_pendulum(), actor, groups_per_batch=GROUPS, group_size=SLOTS, max_steps=STEPS,
                                  total_groups=GROUPS * 10)
     for batch in collector:
         for _ in range(4):
@@ -122,7 +122,7 @@ def test_both_losses_train_a_probabilistic_actor(make_loss, loss_key, distributi
 
 def test_a_probabilistic_actor_is_collected_one_action_per_query():
     actor = _actor(D.Normal, hidden=(8,))
-    collector = GroupedCollector(_pendulum(8), actor, num_groups=2, group_size=4, max_steps=5, total_groups=2)
+    collector = GroupedCollector(_pendulum(8), actor, groups_per_batch=2, group_size=4, max_steps=5, total_groups=2)
     assert isinstance(collector.chunk_policy, DistributionActor) and collector.chunk_policy.actor is actor
     batch = next(iter(collector))
     transitions = batch["transitions"]
@@ -137,7 +137,7 @@ def test_a_probabilistic_actor_is_collected_one_action_per_query():
 
 def test_the_recorded_action_is_the_executed_one():
     actor = _actor(TanhNormal, hidden=(8,))
-    batch = next(iter(GroupedCollector(_pendulum(8), actor, num_groups=2, group_size=4, max_steps=1, total_groups=2)))
+    batch = next(iter(GroupedCollector(_pendulum(8), actor, groups_per_batch=2, group_size=4, max_steps=1, total_groups=2)))
     observation, action = batch["transitions", "observation"].double(), batch["transitions", "action"].double()
     # Pendulum-v1's reward of one step: -(theta^2 + 0.1 theta_dot^2 + 0.001 u^2), theta from the observation.
     theta = torch.atan2(observation[..., 1], observation[..., 0])
@@ -147,24 +147,24 @@ def test_the_recorded_action_is_the_executed_one():
 
 def test_path_weights_are_length_normalized_by_default_and_exact_on_request():
     actor = _actor(hidden=(8,))
-    batches = {score: next(iter(GroupedCollector(_pendulum(8), actor, num_groups=2, group_size=4, max_steps=6,
+    batches = {score: next(iter(GroupedCollector(_pendulum(8), actor, groups_per_batch=2, group_size=4, max_steps=6,
                                                  total_groups=2, trajectory_score=score)))
                for score in ("length_normalized", "exact")}
     torch.testing.assert_close(batches["length_normalized"]["trajectories", "path_weight"], torch.full((2, 4, 6), 1 / 6))
     torch.testing.assert_close(batches["exact"]["trajectories", "path_weight"], torch.ones(2, 4, 6))
     with pytest.raises(ValueError, match=r"trajectory_score must be one of \('length_normalized', 'exact'\), got 'sum'"):
-        GroupedCollector(_pendulum(8), actor, num_groups=2, group_size=4, max_steps=6, trajectory_score="sum")
+        GroupedCollector(_pendulum(8), actor, groups_per_batch=2, group_size=4, max_steps=6, trajectory_score="sum")
 
 
 def test_a_policy_that_is_neither_a_chunk_policy_nor_stochastic_is_refused():
     with pytest.raises(TypeError, match=r"ActionChunkPolicy or a single-step TorchRL stochastic policy.*Linear"):
-        GroupedCollector(_pendulum(4), torch.nn.Linear(3, 1), num_groups=2, group_size=2, max_steps=3)
+        GroupedCollector(_pendulum(4), torch.nn.Linear(3, 1), groups_per_batch=2, group_size=2, max_steps=3)
 
 
 def test_on_policy_flow_grpo_ratio_is_one_and_a_step_changes_it():
     actor = _actor(hidden=(16,))
     policy = DistributionActor(actor)
-    batch = next(iter(GroupedCollector(_pendulum(8), actor, num_groups=2, group_size=4, max_steps=5, total_groups=2)))
+    batch = next(iter(GroupedCollector(_pendulum(8), actor, groups_per_batch=2, group_size=4, max_steps=5, total_groups=2)))
     loss_fn = FlowGRPOLoss(policy)
     out = loss_fn(batch)
     torch.testing.assert_close(out["ratio_mean"], torch.tensor(1.0))
@@ -243,7 +243,7 @@ def test_a_deterministic_collection_warns_and_a_random_one_does_not(make_loss):
     actor = _actor(hidden=(16,))
     losses = {}
     for exploration in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
-        batch = next(iter(GroupedCollector(_pendulum(8), actor, num_groups=2, group_size=4, max_steps=5,
+        batch = next(iter(GroupedCollector(_pendulum(8), actor, groups_per_batch=2, group_size=4, max_steps=5,
                                            total_groups=2, exploration_type=exploration)))
         loss_fn = make_loss(DistributionActor(actor))
         with warnings.catch_warnings(record=True) as record:

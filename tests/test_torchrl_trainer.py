@@ -43,7 +43,7 @@ def _actor(seed=0):
 
 def _collector(actor, batches=BATCHES):
     env = GymnasiumGroupEnv(functools.partial(gymnasium.make, "Pendulum-v1"), GROUPS * SLOTS)
-    return GroupedCollector(env, actor, num_groups=GROUPS, group_size=SLOTS, max_steps=STEPS,
+    return GroupedCollector(env, actor, groups_per_batch=GROUPS, group_size=SLOTS, max_steps=STEPS,
                             total_groups=GROUPS * batches)
 
 

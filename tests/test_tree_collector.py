@@ -36,7 +36,7 @@ def _sampler(num_steps=6, cond_dim=0, seed=0):
 def _collector(sampler, levels, b=3, groups=2, seed=0, **kwargs):
     return TreeCollector(sampler, kwargs.pop("contexts", None), reward_fn=kwargs.pop("reward_fn", lambda x: -x.norm(dim=-1)),
                          branch_factor=b, scheduler=FixedScheduler(levels, sampler.num_steps),
-                         contexts_per_batch=groups, generator=torch.Generator().manual_seed(seed), **kwargs)
+                         groups_per_batch=groups, generator=torch.Generator().manual_seed(seed), **kwargs)
 
 
 @pytest.mark.parametrize("num_steps, levels, b", [(6, [0, 1, 2], 3), (6, [3, 4, 5], 3), (8, [1, 5], 2),
@@ -117,7 +117,7 @@ def test_contexts_and_tensordict_module_rewards():
     contexts = torch.randn(5, 3)
     reward = TensorDictModule(lambda x: x.sum(-1), in_keys=["sample"], out_keys=["reward"])
     collector = TreeCollector(sampler, contexts, reward_fn=reward, branch_factor=2,
-                              scheduler=FixedScheduler([1, 3], 6), contexts_per_batch=4, total_iterations=2,
+                              scheduler=FixedScheduler([1, 3], 6), groups_per_batch=4, total_groups=8,
                               generator=torch.Generator().manual_seed(0))
     batches = list(collector)
     assert len(batches) == 2
@@ -133,6 +133,11 @@ def test_bad_configuration_raises():
         _collector(sampler, [1], b=1)
     with pytest.raises(ValueError, match="plans 8 steps but the policy has 6"):
         TreeCollector(sampler, None, reward_fn=lambda x: x[..., 0], scheduler=FixedScheduler([1], 8),
-                      contexts_per_batch=1)
+                      groups_per_batch=1)
+    with pytest.raises(ValueError, match="TreeCollector without contexts needs groups_per_batch"):
+        TreeCollector(sampler, None, reward_fn=lambda x: x[..., 0], scheduler=FixedScheduler([1], 6))
+    with pytest.raises(ValueError, match="groups_per_batch=3 exceeds the 2 contexts"):
+        TreeCollector(sampler, torch.zeros(2, 0), reward_fn=lambda x: x[..., 0], scheduler=FixedScheduler([1], 6),
+                      groups_per_batch=3)
     with pytest.raises(ValueError, match="branch_levels must be non-empty"):
         _collector(sampler, [1]).expand(None, [], num_groups=1)

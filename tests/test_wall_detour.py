@@ -10,9 +10,9 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_tmpo.collectors import GroupedCollector
-from torchrl_tmpo.envs import ROUTE_LEFT, ROUTE_NONE, ROUTE_RIGHT, WallDetourEnv, scripted_rollout
-from torchrl_tmpo.envs.wall_detour import LEFT_BLOCK, WALL
-from torchrl_tmpo.envs.wall_detour_demos import wall_detour_demonstrations
+from torchrl_tmpo.tasks import ROUTE_LEFT, ROUTE_NONE, ROUTE_RIGHT, WallDetourEnv, scripted_rollout
+from torchrl_tmpo.tasks.wall_detour.env import LEFT_BLOCK, WALL
+from torchrl_tmpo.tasks.wall_detour.demonstrations import wall_detour_demonstrations
 from torchrl_tmpo.metrics import route_coverage
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 
@@ -115,7 +115,7 @@ def test_grouped_collector_records_routes_success_and_steps():
     net = ChunkVelocity(4, 2, observation_dim=2, hidden=16, num_blocks=1)
     policy = ActionChunkPolicy(FlowSampler(net, FlowSDE(0.5), event_shape=(4, 2), num_steps=2), execute_horizon=2,
                                generator=torch.Generator().manual_seed(0))
-    collector = GroupedCollector(WallDetourEnv(6), policy, num_groups=3, group_size=2, max_steps=9, total_groups=3,
+    collector = GroupedCollector(WallDetourEnv(6), policy, groups_per_batch=3, group_size=2, max_steps=9, total_groups=3,
                                  record_keys=["observation", "success", "route"])
     td = next(iter(collector))
     first = td["transitions", "cond", "observation"].reshape(3, 2, -1, 2, 2)[:, :, 0, 0]

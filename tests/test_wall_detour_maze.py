@@ -4,14 +4,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, ROUTE_LEFT, ROUTE_RIGHT
+from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS
+from torchrl_tmpo.tasks import ROUTE_LEFT, ROUTE_RIGHT
 
 pytestmark = pytest.mark.skipif(not HAS_GYMNASIUM_ROBOTICS, reason="gymnasium-robotics is not installed")
 
 
 def _drive(block_left, route, seed=0, steps=250):
     """The scripted PD controller (no noise, no jitter) in a raw gymnasium maze."""
-    from torchrl_tmpo.envs.wall_detour_maze import make_wall_detour_maze, scripted_maze_episode
+    from torchrl_tmpo.tasks.wall_detour.maze import make_wall_detour_maze, scripted_maze_episode
 
     env = make_wall_detour_maze(block_left, steps)
     episode = scripted_maze_episode(env, route, seed=seed, max_steps=steps)
@@ -20,7 +21,7 @@ def _drive(block_left, route, seed=0, steps=250):
 
 
 def test_both_routes_succeed_left_is_shorter_and_block_left_blocks_left_only():
-    from torchrl_tmpo.envs.wall_detour_maze import MAZE_ROUTE_BOUNDARY
+    from torchrl_tmpo.tasks.wall_detour.maze import MAZE_ROUTE_BOUNDARY
     from torchrl_tmpo.metrics import label_routes
 
     left_ok, left_path = _drive(False, ROUTE_LEFT)
@@ -35,7 +36,7 @@ def test_both_routes_succeed_left_is_shorter_and_block_left_blocks_left_only():
 
 
 def test_maze_demonstrations_hold_both_routes():
-    from torchrl_tmpo.envs.wall_detour_maze import wall_detour_maze_demonstrations
+    from torchrl_tmpo.tasks.wall_detour.maze import wall_detour_maze_demonstrations
 
     data = wall_detour_maze_demonstrations(2, horizon=8)
     assert set(data["route"].tolist()) == {ROUTE_LEFT, ROUTE_RIGHT}
@@ -43,7 +44,7 @@ def test_maze_demonstrations_hold_both_routes():
 
 
 def test_maze_groups_share_resets_through_the_transform():
-    from torchrl_tmpo.envs.wall_detour_maze import POLICY_OBSERVATION_KEY, wall_detour_maze_env
+    from torchrl_tmpo.tasks.wall_detour.maze import POLICY_OBSERVATION_KEY, wall_detour_maze_env
 
     env = wall_detour_maze_env(4)
     start = env.reset(TensorDict({"group_seed": torch.tensor([7, 7, 8, 8])}, [4]))[POLICY_OBSERVATION_KEY]
@@ -52,7 +53,7 @@ def test_maze_groups_share_resets_through_the_transform():
 
 
 def test_policy_observation_is_position_velocity_then_goal_like_the_demonstrations():
-    from torchrl_tmpo.envs.wall_detour_maze import POLICY_OBSERVATION_KEY, wall_detour_maze_env
+    from torchrl_tmpo.tasks.wall_detour.maze import POLICY_OBSERVATION_KEY, wall_detour_maze_env
 
     env = wall_detour_maze_env(2)
     td = env.reset(TensorDict({"group_seed": torch.tensor([1, 2])}, [2]))

@@ -7,7 +7,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import pytest  # noqa: E402
 
 from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
-from torchrl_tmpo.envs import ROUTE_LEFT, ROUTE_RIGHT, WALL_DETOUR_TASKS, wall_detour_task  # noqa: E402
+from torchrl_tmpo.tasks import ROUTE_LEFT, ROUTE_RIGHT, WALL_DETOUR_TASKS, wall_detour_task  # noqa: E402
 
 from conftest import make_chunk_policy  # noqa: E402
 
@@ -26,7 +26,7 @@ def test_task_builds_its_env_records_its_keys_and_labels_routes(name):
     collector = GroupedCollector(env, make_chunk_policy(observation_dim, 2, horizon=task.horizon,
                                                         execute=task.execute, hidden=8,
                                                         observation_key=task.observation_key),
-                                 num_groups=2, group_size=2, max_steps=max_steps, total_groups=2,
+                                 groups_per_batch=2, group_size=2, max_steps=max_steps, total_groups=2,
                                  record_keys=list(task.record_keys), episode_reward=task.episode_reward())
     batch = next(iter(collector))
     routes, success = task.routes_and_success(batch)

@@ -6,11 +6,22 @@
 context draw, the reward call (with the group's context for a reward module that reads it,
 :func:`call_reward`) and the checkpoint state. A subclass implements
 :meth:`GroupCollectorBase._collect` (one batch) and may add entries to the state.
+
+**One collector API.** These two and :class:`~torchrl_tmpo.collectors.GroupedCollector` count
+the same way, in TorchRL's terms with a frame being a trajectory group (TorchRL's
+``frames_per_batch`` / ``total_frames``): ``groups_per_batch`` (G) groups per batch,
+``total_groups`` in all (a multiple of G), ``len(collector) == total_groups // groups_per_batch``
+batches, ``iteration`` the batches yielded so far, ``frames`` the groups yielded so far.
+``set_seed(seed)`` returns the next free seed (TorchRL's convention), and ``state_dict()`` holds
+``"iteration"`` and the noise generator's state ``"generator"`` at its top level (plus a
+collector's own entries); ``load_state_dict`` resumes bitwise.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -21,7 +32,8 @@ from torchrl_tmpo.data.keys import CollectorKeys, replace_keys
 from torchrl_tmpo.checks import check_integer
 from torchrl_tmpo.modules.flow_sampler import condition_batch_size
 
-__all__ = ["GroupCollectorBase", "RewardFn", "call_reward"]
+__all__ = ["GroupCollectorBase", "RewardFn", "call_reward", "checked_total_groups", "module_device",
+           "renamed_argument"]
 
 RewardFn = Callable[[Tensor], Tensor] | TensorDictModuleBase
 """Final samples ``[G, K, *event]`` -> rewards ``[G, K]``, or a TensorDictModule reading the samples at
@@ -93,8 +105,13 @@ def _expanded_context(context, context_key: NestedKey, batch_size: torch.Size, o
     return context.unsqueeze(1).expand(num_groups, group_size, *context.shape[1:])
 
 
-def _module_device(module) -> torch.device:
-    """The device of a module's first parameter or buffer (CPU for anything else)."""
+def module_device(module) -> torch.device:
+    """The device of a module's first parameter or buffer (CPU for anything else).
+
+    Examples:
+        >>> module_device(nn.Linear(2, 2)), module_device(lambda x: x)
+        (device(type='cpu'), device(type='cpu'))
+    """
     if isinstance(module, nn.Module):
         for tensor in module.parameters():
             return tensor.device
@@ -103,12 +120,61 @@ def _module_device(module) -> torch.device:
     return torch.device("cpu")
 
 
+def renamed_argument(owner: str, new_name: str, new_value: Any, old_name: str, old_value: Any, *,
+                     hint: str = "", stacklevel: int = 3) -> tuple[Any, str]:
+    """The value of a renamed argument and the name it was passed by (``None`` means not passed).
+
+    The old name still works for one release, with a ``DeprecationWarning`` naming the new one.
+
+    Raises:
+        TypeError: if both names are passed.
+
+    Examples:
+        >>> renamed_argument("TreeCollector", "groups_per_batch", 4, "contexts_per_batch", None)
+        (4, 'groups_per_batch')
+    """
+    if old_value is None:
+        return new_value, new_name
+    if new_value is not None:
+        raise TypeError(f"{owner} got both {new_name}= and {old_name}=, its deprecated name: pass {new_name}= only.")
+    warnings.warn(f"{owner}({old_name}=...) is deprecated: pass {new_name}= instead{hint}; the old name will be "
+                  "removed in the next release.", DeprecationWarning, stacklevel=stacklevel)
+    return old_value, old_name
+
+
+def checked_total_groups(total_groups: Any, groups_per_batch: int, *, endless: bool = False) -> int:
+    """``total_groups`` checked: an integer multiple of ``groups_per_batch`` >= 1 (or -1 with ``endless``).
+
+    Raises:
+        TypeError: if it is not an integer.
+        ValueError: if it is not a positive multiple of ``groups_per_batch`` (nor -1 with ``endless``).
+
+    Examples:
+        >>> checked_total_groups(12, 4)
+        12
+        >>> checked_total_groups(6, 4)
+        Traceback (most recent call last):
+        ...
+        ValueError: total_groups must be a positive multiple of groups_per_batch=4 (each batch holds 4 groups), got 6.
+    """
+    total_groups = check_integer("total_groups", total_groups)
+    if endless and total_groups == -1:
+        return total_groups
+    if total_groups < 1 or total_groups % groups_per_batch:
+        endless_words = "-1 (endless) or " if endless else ""
+        raise ValueError(
+            f"total_groups must be {endless_words}a positive multiple of groups_per_batch={groups_per_batch} (each "
+            f"batch holds {groups_per_batch} groups), got {total_groups!r}."
+        )
+    return total_groups
+
+
 class GroupCollectorBase:
     """A resumable iterator over batches of trajectory groups, with checkpointable randomness.
 
     Iteration resumes where it stopped: ``iteration`` counts the batches produced so far, a
     new ``iter(collector)`` continues from it, and the collector is exhausted once
-    ``iteration == total_iterations`` (``len(collector) == total_iterations``).
+    ``iteration == len(collector) == total_groups // groups_per_batch``.
     ``state_dict()`` / ``load_state_dict()`` save and restore the counter and the noise
     generator (plus a subclass's entries), as tensors and plain data only, so a restored
     collector produces bitwise the batches an uninterrupted run would (on CPU).
@@ -116,20 +182,26 @@ class GroupCollectorBase:
     Args:
         policy: the sampling policy (its weights are not part of the collector's state).
         reward_fn: see :data:`RewardFn`.
+
+    Keyword Args:
         contexts: ``[N, ...]`` tensor or TensorDict of contexts, or None (unconditional).
-        groups_per_batch: G; with contexts, a random subset of G contexts is drawn per batch
+        groups_per_batch: G, an integer in ``[1, N]`` (default: all N contexts; required
+            without contexts). With contexts, a random subset of G contexts is drawn per batch
             when G < N (all N, in order, otherwise).
-        total_iterations: batches to produce, an integer >= 1.
+        total_groups: groups to produce in all, a positive multiple of G (default: one batch,
+            G): ``total_groups // G`` batches.
         generator: a ``torch.Generator`` that the collector uses (and advances) itself.
         seed: seeds the collector's own generator instead. With neither, the own generator is
             seeded from torch's global RNG (so ``torch.manual_seed`` still makes a run reproducible).
         generator_device: device of the own generator (default CPU).
         keys: where the batches are written (default :class:`~torchrl_tmpo.data.CollectorKeys`).
+        total_iterations: deprecated, batches to produce: use ``total_groups = total_iterations * G``.
 
     Raises:
-        TypeError: if ``total_iterations`` or ``seed`` is not an integer, or ``generator`` is not a
-            ``torch.Generator``.
-        ValueError: if both ``generator`` and ``seed`` are given, or ``total_iterations < 1``.
+        TypeError: if a size or ``seed`` is not an integer, ``generator`` is not a
+            ``torch.Generator``, or an argument is passed by both its name and its deprecated name.
+        ValueError: if both ``generator`` and ``seed`` are given, ``groups_per_batch`` is missing
+            without contexts or out of range, or ``total_groups`` is not a positive multiple of it.
     """
 
     def __init__(
@@ -138,21 +210,37 @@ class GroupCollectorBase:
         reward_fn: RewardFn,
         *,
         contexts=None,
-        groups_per_batch: int | None,
-        total_iterations: int,
-        generator: torch.Generator | None,
-        seed: int | None,
+        groups_per_batch: int | None = None,
+        total_groups: int | None = None,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
         generator_device: torch.device | str | None = None,
         keys: CollectorKeys | None = None,
+        total_iterations: int | None = None,
     ) -> None:
-        total_iterations = check_integer("total_iterations", total_iterations, minimum=1)
+        owner = type(self).__name__
+        groups_per_batch = check_integer("groups_per_batch", groups_per_batch, minimum=1, allow_none=True)
+        if contexts is None:
+            if groups_per_batch is None:
+                raise ValueError(f"{owner} without contexts needs groups_per_batch (the groups per batch).")
+        else:
+            num_contexts = condition_batch_size(contexts, None)
+            if groups_per_batch is None:
+                groups_per_batch = num_contexts
+            elif groups_per_batch > num_contexts:
+                raise ValueError(f"groups_per_batch={groups_per_batch} exceeds the {num_contexts} contexts.")
+        if total_iterations is not None:
+            renamed_argument(owner, "total_groups", total_groups, "total_iterations", total_iterations,
+                             hint=" (total_groups = total_iterations * groups_per_batch)", stacklevel=4)
+            total_groups = check_integer("total_iterations", total_iterations, minimum=1) * groups_per_batch
+        total_groups = checked_total_groups(groups_per_batch if total_groups is None else total_groups,
+                                            groups_per_batch)
         if generator is not None and seed is not None:
             raise ValueError("give either generator= or seed=, not both (seed= seeds the collector's own generator).")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}.")
         self.policy, self.contexts, self.reward_fn = policy, contexts, reward_fn
-        self.total_iterations = total_iterations
-        self._groups_per_batch = groups_per_batch
+        self.groups_per_batch, self.total_groups = groups_per_batch, total_groups
         # Always own a generator (unless one is given) so that state_dict captures every random
         # draw; torch's global RNG would be shared with, and advanced by, everything else.
         self.generator = generator if generator is not None else torch.Generator(device=generator_device or "cpu")
@@ -175,15 +263,34 @@ class GroupCollectorBase:
         self.keys = replace_keys(self.keys, **renamed)
         return self
 
-    def set_seed(self, seed: int) -> None:
+    @property
+    def frames(self) -> int:
+        """Trajectory groups yielded so far (``iteration * groups_per_batch``; TorchRL's frames)."""
+        return self.iteration * self.groups_per_batch
+
+    @property
+    def total_iterations(self) -> int:
+        """Deprecated: ``len(collector)``, the batches to produce (``total_groups // groups_per_batch``)."""
+        warnings.warn(f"{type(self).__name__}.total_iterations is deprecated: use len(collector) (the batches, "
+                      "total_groups // groups_per_batch); the old name will be removed in the next release.",
+                      DeprecationWarning, stacklevel=2)
+        return len(self)
+
+    def set_seed(self, seed: int) -> int:
         """Reseeds the noise / context-order generator (``generator.manual_seed(seed)``).
 
         ``iteration`` is unchanged.
 
+        Returns:
+            ``seed + 1``, the next free seed (TorchRL's convention: seed another object with it;
+            the collector draws everything from this one seed).
+
         Raises:
             TypeError: if ``seed`` is not an integer.
         """
-        self.generator.manual_seed(check_integer("seed", seed))
+        seed = check_integer("seed", seed)
+        self.generator.manual_seed(seed)
+        return seed + 1
 
     _EXTRA_STATE_KEYS: tuple[str, ...] = ()
     """The entries :meth:`_extra_state` adds to :meth:`state_dict` (required by :meth:`load_state_dict`)."""
@@ -213,16 +320,17 @@ class GroupCollectorBase:
             KeyError: if ``state`` lacks an entry of :meth:`state_dict`.
             TypeError: if ``state["iteration"]`` is not an integer or ``state["generator"]``
                 not a uint8 tensor.
-            ValueError: if ``state["iteration"]`` is outside ``[0, total_iterations]``.
+            ValueError: if ``state["iteration"]`` is outside ``[0, len(collector)]``.
         """
         expected = ["iteration", "generator", *self._EXTRA_STATE_KEYS]
         missing = [key for key in expected if key not in state]
         if missing:
             raise KeyError(f"{type(self).__name__} state is missing {missing}; it has {sorted(state)}.")
         iteration = check_integer('state["iteration"]', state["iteration"], minimum=0)
-        if iteration > self.total_iterations:
+        if iteration > len(self):
             raise ValueError(
-                f'state["iteration"]={iteration} exceeds total_iterations={self.total_iterations}.'
+                f'state["iteration"]={iteration} exceeds the {len(self)} batches of this collector '
+                f"(total_groups={self.total_groups} // groups_per_batch={self.groups_per_batch})."
             )
         generator_state = state["generator"]
         if not isinstance(generator_state, Tensor) or generator_state.dtype != torch.uint8:
@@ -237,12 +345,14 @@ class GroupCollectorBase:
         """Releases nothing (no workers, no env): here for the interface of TorchRL's collectors."""
 
     def __len__(self) -> int:
-        return self.total_iterations
+        """The batches to produce: ``total_groups // groups_per_batch``."""
+        return self.total_groups // self.groups_per_batch
 
     def __iter__(self) -> Iterator[TensorDict]:
-        while self.iteration < self.total_iterations:
+        total = len(self)
+        while self.iteration < total:
             iteration = self.iteration
-            progress = iteration / max(self.total_iterations - 1, 1)
+            progress = iteration / max(total - 1, 1)
             batch = self._collect(iteration, progress)
             # Counted after the batch is complete (a failed batch is not counted) and before the
             # yield: a state_dict taken while the caller holds this batch resumes with the next one.
@@ -250,7 +360,7 @@ class GroupCollectorBase:
             yield batch
 
     def _collect(self, iteration: int, progress: float) -> TensorDict:
-        """One batch (batch ``[G]``) for the given iteration; ``progress = iteration / (total - 1)``."""
+        """One batch (batch ``[G]``) for the given iteration; ``progress = iteration / (len(self) - 1)``."""
         raise NotImplementedError
 
     def _context_batch(self):
@@ -258,9 +368,9 @@ class GroupCollectorBase:
         if self.contexts is None:
             return None
         size = condition_batch_size(self.contexts, None)
-        if self._groups_per_batch is None or self._groups_per_batch >= size:
+        if self.groups_per_batch >= size:
             return self.contexts
-        index = torch.randperm(size, generator=self.generator, device=self.generator.device)[: self._groups_per_batch]
+        index = torch.randperm(size, generator=self.generator, device=self.generator.device)[: self.groups_per_batch]
         if self.contexts.device is not None:  # a TensorDict may have no device
             index = index.to(self.contexts.device)
         return self.contexts[index]

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import numbers
-import time
-import traceback
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
@@ -17,24 +14,49 @@ from torchrl.envs import EnvBase
 from torchrl.envs.batched_envs import BatchedEnvBase
 from torchrl.envs.utils import set_exploration_type
 
-from torchrl_tmpo.collectors.torchrl_internals import frames_collected, runner_output_queue, write_batches_in_place
+from torchrl_tmpo.checks import check_choice, check_integer
+from torchrl_tmpo.collectors.group_collector_base import checked_total_groups, renamed_argument
 from torchrl_tmpo.data.keys import CollectorKeys, replace_keys
 from torchrl_tmpo.data.trajectory_groups import independent_groups
-from torchrl_tmpo.envs.shared_reset import pop_error_reports, static_attribute
+from torchrl_tmpo.envs.shared_reset import pop_error_records, static_attribute
 from torchrl_tmpo.modules.action_chunk_policy import GENERATOR_STATE_KEY
 from torchrl_tmpo.modules.distribution_actor import DistributionActor
+from torchrl_tmpo.torchrl_internals import (
+    PARTIAL_STEP_KEY,
+    frames_collected,
+    send_error_to_runner,
+    write_batches_in_place,
+)
+from torchrl_tmpo.worker_errors import add_note, error_record, rebuild_error
 
-__all__ = ["GroupedCollector", "GroupedCollectorWorkerError", "GROUPED_STATE_KEY"]
+__all__ = ["GroupedCollector", "WORKER_SEED_STRIDE"]
 
 _EPISODE_REWARDS = ("sum", "terminal")
 _TRAJECTORY_SCORES = ("length_normalized", "exact")
-PARTIAL_STEP_KEY = "_step"  # TorchRL's partial-step mask
 DONE_NAME = "done"  # the last element of the env's done key that is the union of terminated/truncated
 WORKER_SEED_STRIDE = 10_000_019  # a prime: worker w's reset seeds start w strides away
-GROUPED_STATE_KEY = "grouped_collector"  # GroupedCollector.state_dict()'s own entry
-# A failing worker stays alive this long after sending its error, so that the parent, which
-# polls the queue and checks its workers in turn, reads the error before it sees a dead worker.
-_FAILURE_GRACE_S = 0.5
+# GroupedCollector.state_dict()'s own entries, beside TorchRL's (the policy's generator: when it has one).
+_OWN_STATE_KEYS = ("iteration", "base_seed", "generator")
+_OLD_STATE_KEY = "grouped_collector"  # where 0.7's state_dict nested them (still loaded)
+
+
+class _GroupedCollectorWorkerError(RuntimeError):
+    """Deprecated: no longer raised (a worker's error reaches the main process as its own type)."""
+
+
+def __getattr__(name: str):
+    # Deprecated in 0.8 (CHANGELOG): still importable for one release, with a DeprecationWarning.
+    if name == "GROUPED_STATE_KEY":
+        warnings.warn("GROUPED_STATE_KEY is deprecated: GroupedCollector.state_dict() holds 'iteration', "
+                      "'base_seed' and 'generator' at its top level now (a state saved under 'grouped_collector' "
+                      "still loads); the name will be removed in the next release.", DeprecationWarning, stacklevel=2)
+        return _OLD_STATE_KEY
+    if name == "GroupedCollectorWorkerError":
+        warnings.warn("GroupedCollectorWorkerError is deprecated and no longer raised: a worker's error reaches the "
+                      "main process as the worker's own exception type and message (torchrl_tmpo.worker_errors); the "
+                      "name will be removed in the next release.", DeprecationWarning, stacklevel=2)
+        return _GroupedCollectorWorkerError
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _group_seed_source(env: EnvBase) -> tuple[str, NestedKey | None] | None:
@@ -103,37 +125,6 @@ def _group_policy(policy: Any) -> Any:
     )
 
 
-def _check_positive_int(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}.")
-
-
-class GroupedCollectorWorkerError(RuntimeError):
-    """A GroupedCollector failed inside a TorchRL multi-process worker (raised in the parent).
-
-    Its message holds the worker's error and traceback.
-    """
-
-
-def _raise_worker_error(message: str) -> None:
-    raise GroupedCollectorWorkerError(message)
-
-
-class _WorkerFailure:
-    """Unpickles as a raised :class:`GroupedCollectorWorkerError`.
-
-    TorchRL's parent process reads its workers' batches with ``queue_out.get()`` and lets
-    any exception other than a timeout through: a failure put into that queue surfaces as
-    the parent's exception, with the worker's message.
-    """
-
-    def __init__(self, message: str) -> None:
-        self.message = message
-
-    def __reduce__(self):
-        return _raise_worker_error, (self.message,)
-
-
 class GroupedCollector(Collector):
     """Rollouts of G groups x K slots: each group shares one reset, each slot its own action noise.
 
@@ -141,7 +132,7 @@ class GroupedCollector(Collector):
     group g are reset with the same seed: through ``list_of_kwargs`` on a ``SerialEnv`` /
     ``ParallelEnv`` (possibly inside a ``TransformedEnv``), or through the reset entry named by
     the env's ``group_seed_key`` (natively batched envs such as
-    :class:`~torchrl_tmpo.envs.WallDetourEnv` and the adapters of :mod:`torchrl_tmpo.envs`,
+    :class:`~torchrl_tmpo.tasks.WallDetourEnv` and the adapters of :mod:`torchrl_tmpo.envs`,
     which may clone a simulator state instead of re-seeding). The policy (an
     :class:`~torchrl_tmpo.modules.ActionChunkPolicy`) is queried, the first ``H'`` actions
     of its chunk are executed one env step at a time (fewer when the episode ends inside the
@@ -169,30 +160,37 @@ class GroupedCollector(Collector):
     slots wait), so an env-step budget cannot fit the group structure; and TorchRL counts a
     batch's frames as its ``numel``, which is G here. So the run is bounded by
     ``total_groups``, and this collector refuses ``total_frames`` (naming ``total_groups``)
-    and any ``frames_per_batch`` other than ``num_groups``. Under TorchRL's multi-process
+    and any ``frames_per_batch`` other than ``groups_per_batch``. Under TorchRL's multi-process
     runners, which count frames the same way, one frame is one group: each worker must be
-    handed ``frames_per_batch == num_groups`` (``MultiSyncCollector`` and
-    ``RayCollector(sync=True)``: ``frames_per_batch = num_groups * num_workers``;
+    handed ``frames_per_batch == groups_per_batch`` (``MultiSyncCollector`` and
+    ``RayCollector(sync=True)``: ``frames_per_batch = groups_per_batch * num_workers``;
     ``MultiaSyncCollector`` and ``RayCollector(sync=False)``: ``frames_per_batch =
-    num_groups``), and their ``total_frames`` counts groups: ``MultiSyncCollector`` with W
-    workers yields exactly ``total_frames / (num_groups * W)`` batches.
-    ``collector.frames`` / the ``"frames"`` of :meth:`state_dict` count groups too.
+    groups_per_batch``), and their ``total_frames`` counts groups: ``MultiSyncCollector`` with W
+    workers yields exactly ``total_frames / (groups_per_batch * W)`` batches.
+    ``collector.frames`` / the ``"frames"`` of :meth:`state_dict` count groups too, and
+    ``iteration`` the batches collected. These are the counts, ``set_seed`` return and state
+    layout of every group collector
+    (:class:`~torchrl_tmpo.collectors.group_collector_base.GroupCollectorBase`).
 
     **Failures.** An env error names its slot when the env is built with
     :func:`~torchrl_tmpo.envs.grouped_env` (:class:`~torchrl_tmpo.envs.shared_reset.SlotEnvFactory`).
-    With ``backend="parallel"`` the slot's error and traceback, which TorchRL's
-    ``ParallelEnv`` only prints in the dead worker, are added to the error raised here (other
-    ``ParallelEnv`` factories are not instrumented: their error says ``worker i dead``). An
-    env error closes the env and the collector, leaving no worker process behind. Inside a
-    ``MultiSyncCollector`` / ``MultiaSyncCollector`` worker, any error of a rollout is sent to
-    the parent, which raises a :class:`GroupedCollectorWorkerError` naming the worker, with
-    the error and its traceback (instead of ``At least one process failed``); call the
-    runner's ``shutdown()`` afterwards as after any error.
+    Wherever it was raised, the main process raises the same exception: the slot's own error
+    type, message and cause, as a ``SerialEnv`` raises it in-process. From a worker process it
+    travels by the one channel of :mod:`torchrl_tmpo.worker_errors` (an error record), with
+    notes naming the worker and holding its traceback: from a ``ParallelEnv`` worker built by
+    ``grouped_env(..., backend="parallel")`` (TorchRL's own ``worker i dead`` is in a note;
+    other ``ParallelEnv`` factories are not instrumented: their error says ``worker i dead``),
+    and, for any error of a rollout, from a ``MultiSyncCollector`` / ``MultiaSyncCollector``
+    worker (instead of ``At least one process failed``; call the runner's ``shutdown()``
+    afterwards as after any error). An env error closes the env and the collector, leaving no
+    worker process behind.
 
-    **Checkpoints.** :meth:`state_dict` adds, under ``GROUPED_STATE_KEY``, the iteration
-    counter (which picks the next reset seeds and ``traj_ids``), the base seed, and the noise
-    generator state of the ActionChunkPolicy when it has one, to TorchRL's state (policy
-    weights, frame and iteration counters). It holds tensors and plain Python data only:
+    **Checkpoints.** :meth:`state_dict` adds to TorchRL's state (policy weights, frame and
+    iteration counters) the entries ``"iteration"`` (the batches collected, which picks the
+    next reset seeds and ``traj_ids``), ``"base_seed"`` and, when the ActionChunkPolicy has a
+    noise generator, ``"generator"`` (its state), at the top level as in every group
+    collector's state (a state saved by 0.7, under ``"grouped_collector"``, still loads). It
+    holds tensors and plain Python data only:
     ``torch.load(path, weights_only=True)`` reads it. A fresh collector (fresh env, policy
     with the same architecture) that loads it continues bitwise like the uninterrupted run.
     A policy with ``generator=None`` draws its noise from torch's global RNG, which is not
@@ -208,12 +206,12 @@ class GroupedCollector(Collector):
         policy: an ActionChunkPolicy, or a single-step TorchRL stochastic policy (see above).
 
     Keyword Args:
-        num_groups, group_size: G (>= 1) and K (>= 2).
+        groups_per_batch, group_size: G (>= 1), the groups per batch, and K (>= 2).
         max_steps: L (>= 1), the env-step budget of a trajectory.
         episode_reward: ``"sum"`` of step rewards, ``"terminal"`` (last executed step), or a
             callable ``(rewards [N, L], mask [N, L]) -> [N]``, or, when ``record_keys`` are set,
             ``(rewards, mask, steps) -> [N]`` where ``steps`` is the TensorDict ``[N, L]`` of the
-            recorded entries (e.g. :class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward`).
+            recorded entries (e.g. :class:`~torchrl_tmpo.rewards.SuccessEfficiencyReward`).
             Step ``l`` of a row is that slot's l-th executed step; ``mask`` marks executed steps.
         record_keys: entries of the env's ``"next"`` data to keep per executed step, written to
             ``("steps", key)`` ``[G, K, L]`` (with ``("steps", "valid")``) and their value at
@@ -232,16 +230,18 @@ class GroupedCollector(Collector):
             its per-transition terms with these weights, so it is unaffected by the scale.
         keys: where the batch entries are written (default
             :class:`~torchrl_tmpo.data.CollectorKeys`; see also :meth:`set_keys`).
-        total_groups: groups to collect in all, a multiple of ``num_groups`` (-1: endless); each
-            iteration yields G, so ``len(collector) == total_groups // num_groups``.
+        total_groups: groups to collect in all, a multiple of ``groups_per_batch`` (-1: endless);
+            each iteration yields G, so ``len(collector) == total_groups // groups_per_batch``.
         seed: base seed of the shared resets: group g of iteration i uses ``seed + i * G + g``,
             plus ``worker_idx * WORKER_SEED_STRIDE`` when a multi-process runner (TorchRL's
             ``MultiSyncCollector`` or ``RayCollector``) passes its ``worker_idx``, so that
-            workers never collect the same groups. ``set_seed`` changes it. A worker
+            workers never collect the same groups. ``set_seed`` changes it (and returns the next free
+            seed, ``seed + WORKER_SEED_STRIDE``). A worker
             ``w > 0`` also reseeds its copy of the policy's noise generator (if it has one)
             with its first reset seed, so that workers never draw the same action noise.
-        frames_per_batch: only for TorchRL's runners, which pass it: must equal ``num_groups``.
+        frames_per_batch: only for TorchRL's runners, which pass it: must equal ``groups_per_batch``.
         total_frames: only ``-1`` (what TorchRL's runners pass); bound the run with ``total_groups``.
+        num_groups: deprecated name of ``groups_per_batch``.
         **kwargs: passed to TorchRL's ``Collector``.
 
     Examples:
@@ -250,15 +250,15 @@ class GroupedCollector(Collector):
         >>> sampler = FlowSampler(ChunkVelocity(4, 1, observation_dim=3), FlowSDE(0.5), event_shape=(4, 1),
         ...                       num_steps=2)
         >>> policy = ActionChunkPolicy(sampler, execute_horizon=2)
-        >>> collector = GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, num_groups=2,
+        >>> collector = GroupedCollector(SerialEnv(4, lambda: GymEnv("Pendulum-v1")), policy, groups_per_batch=2,
         ...                              group_size=2, max_steps=5, total_groups=4)
         >>> len(collector)
         2
         >>> td = next(iter(collector))
         >>> td["trajectories", "env_steps"].tolist(), td["trajectories", "num_queries"].tolist()
         ([[5, 5], [5, 5]], [[3, 3], [3, 3]])
-        >>> collector.state_dict()[GROUPED_STATE_KEY]["iteration"], collector.frames
-        (1, 2)
+        >>> collector.state_dict()["iteration"], collector.iteration, collector.frames
+        (1, 1, 2)
         >>> collector.shutdown()
     """
 
@@ -267,7 +267,7 @@ class GroupedCollector(Collector):
         create_env_fn: EnvBase | Callable[..., EnvBase],
         policy,
         *,
-        num_groups: int,
+        groups_per_batch: int | None = None,
         group_size: int,
         max_steps: int,
         episode_reward: str | Callable = "sum",
@@ -278,32 +278,32 @@ class GroupedCollector(Collector):
         trajectory_score: str = "length_normalized",
         frames_per_batch: int | None = None,
         total_frames: int | None = None,
+        num_groups: int | None = None,
         **kwargs,
     ) -> None:
-        _check_positive_int("num_groups", num_groups)
-        _check_positive_int("max_steps", max_steps)
+        groups_per_batch, name = renamed_argument("GroupedCollector", "groups_per_batch", groups_per_batch,
+                                                  "num_groups", num_groups)
+        if groups_per_batch is None:
+            raise TypeError("GroupedCollector needs groups_per_batch (G, the trajectory groups per batch).")
+        groups_per_batch = check_integer(name, groups_per_batch, minimum=1)
+        max_steps = check_integer("max_steps", max_steps, minimum=1)
+        group_size = check_integer("group_size", group_size, minimum=2)
+        total_groups = checked_total_groups(total_groups, groups_per_batch, endless=True)
+        seed = check_integer("seed", seed)
         self.keys = keys if keys is not None else CollectorKeys()
-        if isinstance(group_size, bool) or not isinstance(group_size, numbers.Integral) or group_size < 2:
-            raise ValueError(f"group_size must be an integer >= 2 (a group compares K trajectories), got {group_size!r}.")
-        if isinstance(total_groups, bool) or not isinstance(total_groups, numbers.Integral) or not (
-            total_groups == -1 or (total_groups >= 1 and total_groups % num_groups == 0)
-        ):
-            raise ValueError(
-                f"total_groups must be -1 (endless) or a positive multiple of num_groups={num_groups} (each batch "
-                f"holds num_groups groups), got {total_groups!r}."
-            )
         if total_frames is not None and total_frames != -1:
             raise ValueError(
                 f"GroupedCollector counts trajectory groups, not env steps (a batch's env steps vary): pass "
-                f"total_groups (a multiple of num_groups={num_groups}) instead of total_frames={total_frames!r}."
+                f"total_groups (a multiple of groups_per_batch={groups_per_batch}) instead of "
+                f"total_frames={total_frames!r}."
             )
-        if frames_per_batch is not None and frames_per_batch != num_groups:
+        if frames_per_batch is not None and frames_per_batch != groups_per_batch:
             raise ValueError(
-                f"GroupedCollector's batches hold num_groups={num_groups} trajectory groups, and TorchRL counts a "
-                f"batch's frames as its numel: frames_per_batch must be {num_groups} for each collector, got "
-                f"{frames_per_batch!r} (MultiSyncCollector: frames_per_batch = num_groups x num_workers; "
-                "MultiaSyncCollector: frames_per_batch = num_groups; total_frames then counts groups). "
-                "Bound a single collector's run with total_groups."
+                f"GroupedCollector's batches hold groups_per_batch={groups_per_batch} trajectory groups, and TorchRL "
+                f"counts a batch's frames as its numel: frames_per_batch must be {groups_per_batch} for each "
+                f"collector, got {frames_per_batch!r} (MultiSyncCollector: frames_per_batch = groups_per_batch x "
+                "num_workers; MultiaSyncCollector: frames_per_batch = groups_per_batch; total_frames then counts "
+                "groups). Bound a single collector's run with total_groups."
             )
         if policy is not None:  # refused before TorchRL's Collector tries to wrap it
             _group_policy(policy)
@@ -312,8 +312,7 @@ class GroupedCollector(Collector):
         kwargs.pop("use_buffers", None)  # set by MultiCollector; this collector builds its own batches
         if not callable(episode_reward) and episode_reward not in _EPISODE_REWARDS:
             raise ValueError(f"episode_reward must be one of {_EPISODE_REWARDS} or a callable, got {episode_reward!r}.")
-        if trajectory_score not in _TRAJECTORY_SCORES:
-            raise ValueError(f"trajectory_score must be one of {_TRAJECTORY_SCORES}, got {trajectory_score!r}.")
+        check_choice("trajectory_score", trajectory_score, _TRAJECTORY_SCORES)
         source = _group_seed_source(create_env_fn)
         if source is None:
             raise ValueError(
@@ -322,10 +321,10 @@ class GroupedCollector(Collector):
                 "`group_seed_key` (see torchrl_tmpo.envs.shared_reset)."
             )
         self._reset_mode, self._group_seed_key = source
-        slots = num_groups * group_size
+        slots = groups_per_batch * group_size
         if tuple(create_env_fn.batch_size) != (slots,):
             raise ValueError(
-                f"the env batch is {tuple(create_env_fn.batch_size)} but G x K = {num_groups} x {group_size} "
+                f"the env batch is {tuple(create_env_fn.batch_size)} but G x K = {groups_per_batch} x {group_size} "
                 f"needs ({slots},)."
             )
         kwargs.setdefault("auto_register_policy_transforms", False)  # the chunk policy needs no env transform
@@ -333,11 +332,12 @@ class GroupedCollector(Collector):
         # group counts are set below.
         super().__init__(create_env_fn, policy, frames_per_batch=slots, total_frames=-1, use_buffers=False,
                          **kwargs)
+        self.total_groups = total_groups
         self.total_frames = total_groups if total_groups > 0 else float("inf")  # counted in groups
-        self.requested_frames_per_batch = num_groups  # len(collector), TorchRL's progress stats
-        self.num_groups, self.group_size, self.max_steps = num_groups, group_size, max_steps
+        self.requested_frames_per_batch = groups_per_batch  # len(collector), TorchRL's progress stats
+        self.groups_per_batch, self.group_size, self.max_steps = groups_per_batch, group_size, max_steps
         self.episode_reward = episode_reward
-        self._base_seed = int(seed)
+        self._base_seed = seed
         self.seed = self._base_seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
         self.record_keys = list(record_keys)
         self.trajectory_score = trajectory_score
@@ -356,7 +356,7 @@ class GroupedCollector(Collector):
             # Multi-process runners share the first batch's memory and then only signal: every
             # batch is written in place into it (fixed shapes, see max_queries).
             write_batches_in_place(self)
-        self._iteration = 0
+        self.iteration = 0  # batches collected (picks the reset seeds and traj_ids)
         self._shared_batch = None  # under multi-process runners: the batch every rollout writes into
         # The env's "done" (it also lists "terminated" / "truncated"; "done" is their union).
         dones = [key for key in self.env.done_keys if (key if isinstance(key, str) else key[-1]) == DONE_NAME]
@@ -372,55 +372,94 @@ class GroupedCollector(Collector):
         return self
 
     @property
+    def num_groups(self) -> int:
+        """Deprecated name of ``groups_per_batch``."""
+        warnings.warn("GroupedCollector.num_groups is deprecated: use groups_per_batch; the old name will be removed "
+                      "in the next release.", DeprecationWarning, stacklevel=2)
+        return self.groups_per_batch
+
+    @property
     def frames(self) -> int:
         """Trajectory groups yielded so far (TorchRL's frame counter; see the class docstring)."""
         return frames_collected(self)
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        """Sets the base seed of the shared resets (and the env's); returns the next free seed."""
-        self._base_seed = int(seed)
+        """Sets the base seed of the shared resets (and the env's).
+
+        Returns:
+            ``seed + WORKER_SEED_STRIDE``, the next free seed (TorchRL's convention).
+
+        Raises:
+            TypeError: if ``seed`` is not an integer.
+        """
+        seed = check_integer("seed", seed)
+        self._base_seed = seed
         self.seed = self._base_seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
         super().set_seed(seed, static_seed=static_seed)
         return seed + WORKER_SEED_STRIDE
 
     def state_dict(self) -> dict:
-        """TorchRL's collector state plus ``GROUPED_STATE_KEY``: iteration, base seed, noise generator.
+        """TorchRL's collector state plus the collector's own ``"iteration"``, ``"base_seed"``, ``"generator"``.
 
-        ``state[GROUPED_STATE_KEY]`` is ``{"iteration": int, "base_seed": int}`` plus
-        ``"policy_generator_state"`` (a uint8 tensor) when the ActionChunkPolicy has a
-        generator. Tensors and plain Python data only (``torch.load(..., weights_only=True)``).
-        Torch's global RNG, the noise source of a policy without a generator, is not included.
+        The same top-level entries as every group collector's state: ``"iteration"`` (int, the
+        batches collected), ``"base_seed"`` (int) and, when the ActionChunkPolicy has a noise
+        generator, ``"generator"`` (its state, a uint8 tensor); beside them TorchRL's entries
+        (``"policy_state_dict"``, ``"env_state_dict"``, ``"frames"``, ``"iter"``, ...). Tensors
+        and plain Python data only (``torch.load(..., weights_only=True)``). Torch's global RNG,
+        the noise source of a policy without a generator, is not included.
         """
         state = _plain_state(super().state_dict(), "state_dict()")
-        grouped = {"iteration": int(self._iteration), "base_seed": int(self._base_seed)}
+        clash = [key for key in _OWN_STATE_KEYS if key in state]
+        if clash:  # a TorchRL release that writes one of these names would be overwritten silently
+            raise RuntimeError(f"TorchRL's collector state now has {clash}: GroupedCollector's own entries clash.")
+        state["iteration"], state["base_seed"] = int(self.iteration), int(self._base_seed)
         generator_state = self._generator_state_dict()
         if generator_state:
-            grouped["policy_generator_state"] = next(iter(generator_state.values()))
-        state[GROUPED_STATE_KEY] = grouped
+            state["generator"] = next(iter(generator_state.values()))
         return state
 
     def load_state_dict(self, state_dict: dict, **kwargs) -> None:
-        """Loads :meth:`state_dict` (TorchRL's part first); the next batch continues the saved run."""
-        if GROUPED_STATE_KEY not in state_dict:
+        """Loads :meth:`state_dict` (TorchRL's part first); the next batch continues the saved run.
+
+        A state saved by torchrl_tmpo 0.7 (the own entries nested under ``"grouped_collector"``,
+        the generator as ``"policy_generator_state"``) loads too, with a ``DeprecationWarning``.
+
+        Raises:
+            KeyError: if the state has no ``"iteration"`` or ``"base_seed"`` (nor a 0.7 entry).
+            ValueError: if the state's noise generator and the policy's do not match (one has
+                none).
+        """
+        own = {key: state_dict[key] for key in _OWN_STATE_KEYS if key in state_dict}
+        if "iteration" not in own and _OLD_STATE_KEY in state_dict:
+            warnings.warn(f"this GroupedCollector state has the 0.7 layout (its entries under {_OLD_STATE_KEY!r}): "
+                          "it loads, but save it again to get the current layout ('iteration', 'base_seed', "
+                          "'generator' at the top level); the old layout will not load after the next release.",
+                          DeprecationWarning, stacklevel=2)
+            old = state_dict[_OLD_STATE_KEY]
+            own = {"iteration": old["iteration"], "base_seed": old["base_seed"]}
+            if old.get("policy_generator_state") is not None:
+                own["generator"] = old["policy_generator_state"]
+        missing = [key for key in ("iteration", "base_seed") if key not in own]
+        if missing:
             raise KeyError(
-                f"the state has no {GROUPED_STATE_KEY!r} entry (the iteration and seed of a GroupedCollector); "
-                f"it has {sorted(map(str, state_dict))}."
+                f"the state has no {missing} entry (the batch count and base seed of a GroupedCollector's "
+                f"state_dict); it has {sorted(map(str, state_dict))}."
             )
-        grouped = state_dict[GROUPED_STATE_KEY]
-        torchrl_state = {key: value for key, value in state_dict.items() if key != GROUPED_STATE_KEY}
+        torchrl_state = {key: value for key, value in state_dict.items()
+                         if key not in _OWN_STATE_KEYS and key != _OLD_STATE_KEY}
         super().load_state_dict(torchrl_state, **kwargs)
         # Multi-process runners ship worker states as TensorDicts: numbers come back as tensors.
-        self._iteration = int(grouped["iteration"])
-        self._base_seed = int(grouped["base_seed"])
+        self.iteration = int(own["iteration"])
+        self._base_seed = int(own["base_seed"])
         self.seed = self._base_seed + (self.worker_idx or 0) * WORKER_SEED_STRIDE
-        generator_state = grouped.get("policy_generator_state")
+        generator_state = own.get("generator")
         load_generator = getattr(self.chunk_policy, "load_generator_state_dict", None)
         if load_generator is not None:
             load_generator({} if generator_state is None else {GENERATOR_STATE_KEY: generator_state})
         elif generator_state is not None:
             raise ValueError(
-                f"the state holds 'policy_generator_state' but the policy {type(self.chunk_policy).__name__} "
-                "has no load_generator_state_dict."
+                f"the state holds 'generator' (a policy's noise generator) but the policy "
+                f"{type(self.chunk_policy).__name__} has no load_generator_state_dict."
             )
 
     def _generator_state_dict(self) -> dict:
@@ -428,7 +467,7 @@ class GroupedCollector(Collector):
         return state() if state is not None else {}
 
     def _shared_reset(self) -> TensorDictBase:
-        seeds = [self.seed + self._iteration * self.num_groups + g for g in range(self.num_groups)]
+        seeds = [self.seed + self.iteration * self.groups_per_batch + g for g in range(self.groups_per_batch)]
         slot_seeds = [seed for seed in seeds for _ in range(self.group_size)]
         if self._reset_mode == "group_seed":
             request = TensorDict({self._group_seed_key: torch.tensor(slot_seeds)}, batch_size=self.env.batch_size)
@@ -453,17 +492,22 @@ class GroupedCollector(Collector):
             with set_exploration_type(self.exploration_type):
                 return self._collect_groups()
         except Exception as error:
-            # Inside a TorchRL worker process the parent only sees the worker die: send it the error.
-            self._send_error_to_runner(error)
+            # Inside a TorchRL worker process the parent only sees the worker die: send it the
+            # error's record, which it raises as this very error (torchrl_tmpo.worker_errors).
+            if self.worker_idx is not None:
+                send_error_to_runner(error_record(
+                    error, f"GroupedCollector worker {self.worker_idx} of a TorchRL multi-process collector, during a "
+                           "rollout"))
             raise
 
     def _env_call(self, method: Callable[..., TensorDictBase], *args, **kwargs) -> TensorDictBase:
-        """``method(*args, **kwargs)``; on an env error, close everything and name the slot's error."""
+        """``method(*args, **kwargs)``; on an env error, close everything and raise the slot's own error."""
         try:
             return method(*args, **kwargs)
         except Exception as error:
-            # A ParallelEnv worker's own error only reached its stderr; SlotEnvFactory reported it.
-            reports = pop_error_reports(self.env)
+            # A ParallelEnv worker's own error never left it (TorchRL raises "worker i dead");
+            # SlotEnvFactory sent its record, raised here as that error (torchrl_tmpo.worker_errors).
+            records = pop_error_records(self.env)
             # Leave no worker process behind (a ParallelEnv's other workers are alive); closing
             # complains about the failed worker: the env's error is the one to report.
             try:
@@ -471,37 +515,17 @@ class GroupedCollector(Collector):
             except Exception:
                 pass
             self.shutdown(raise_on_error=False)
-            if not reports:
+            if not records:  # raised in this process (a SerialEnv, a natively batched env): as is
                 raise
-            raise RuntimeError(
-                "\n\n".join(reports) + f"\n\n(TorchRL's {type(error).__name__}: {error})"
-            ) from error
-
-    def _send_error_to_runner(self, error: Exception) -> None:
-        """Puts the error into the output queue of the TorchRL worker loop running this collector.
-
-        The parent raises it on reading (see ``_WorkerFailure``); without a worker loop
-        (a single process, Ray) this does nothing.
-        """
-        queue = runner_output_queue() if self.worker_idx is not None else None
-        if queue is None:
-            return
-        message = (
-            f"GroupedCollector worker {self.worker_idx} failed during a rollout: {type(error).__name__}: {error}"
-            f"\n\nTraceback in the worker process:\n{''.join(traceback.format_exception(error))}"
-        )
-        try:
-            queue.put(_WorkerFailure(message), timeout=1.0)
-            # Flush now: the process ends right after this error.
-            queue.close()
-            queue.join_thread()
-        except Exception:  # a full or broken queue: the parent still sees the worker die
-            return
-        time.sleep(_FAILURE_GRACE_S)
+            worker_error = rebuild_error(records[0])
+            for other in records[1:]:
+                add_note(worker_error, f"{other.get('origin')} failed too: {other.get('type')}: {other.get('message')}")
+            add_note(worker_error, f"TorchRL reported: {type(error).__name__}: {error}")
+            raise worker_error  # noqa: B904 - its cause is the worker's own (rebuilt) cause
 
     def _collect_groups(self) -> TensorDictBase:
         policy = self.chunk_policy
-        slots, horizon = self.num_groups * self.group_size, self.execute_horizon
+        slots, horizon = self.groups_per_batch * self.group_size, self.execute_horizon
         td = self._shared_reset()
         active = torch.ones(slots, dtype=torch.bool)
         env_steps = torch.zeros(slots, dtype=torch.long)
@@ -550,7 +574,7 @@ class GroupedCollector(Collector):
             # A copy of a real query (valid times for the kernels), masked out by weight 0.
             queries.append((queries[0][0].clone(), torch.zeros(slots, dtype=torch.bool)))
             executed.append(torch.zeros(slots, dtype=torch.long))
-        self._iteration += 1
+        self.iteration += 1
         steps = self._compact_steps(torch.stack(reward_mask, -1), torch.stack(rewards, -1), records)
         out = self._layout(queries, executed, steps, env_steps, ended_inside)
         if not self.return_same_td:
@@ -584,7 +608,7 @@ class GroupedCollector(Collector):
         return compact
 
     def _layout(self, queries, executed, steps, env_steps, ended_inside) -> TensorDict:
-        groups, size = self.num_groups, self.group_size
+        groups, size = self.groups_per_batch, self.group_size
         valid = torch.stack([mask for _, mask in queries], -1)  # [N, T]
         transitions = torch.stack([record for record, _ in queries], 1)  # [N, T, n]
         num_queries = valid.sum(-1)
@@ -616,6 +640,6 @@ class GroupedCollector(Collector):
             for key, value in final.items(True, True):
                 td.set(("trajectories",) + ((key,) if isinstance(key, str) else key), value.reshape(groups, size, *value.shape[1:]))
         # One trajectory id per group, the bookkeeping TorchRL's multi-process collectors read.
-        first = (self._iteration - 1) * groups
+        first = (self.iteration - 1) * groups
         td.set(keys.traj_ids, torch.arange(first, first + groups))
         return td

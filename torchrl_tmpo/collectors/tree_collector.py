@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase, RewardFn, call_reward
-from torchrl_tmpo.collectors.schedulers import BranchScheduler, validated_branch_levels
 from torchrl_tmpo.checks import check_integer
+from torchrl_tmpo.collectors.group_collector_base import GroupCollectorBase, RewardFn, call_reward, renamed_argument
+from torchrl_tmpo.collectors.schedulers import BranchScheduler, validated_branch_levels
 from torchrl_tmpo.data.keys import CollectorKeys
 from torchrl_tmpo.modules.flow_sampler import (
     FlowSampler,
@@ -85,9 +86,11 @@ class TreeCollector(GroupCollectorBase):
 
     Iteration resumes where it stopped: ``iteration`` counts the batches produced so
     far, a new ``iter(collector)`` continues from it, and the collector is exhausted
-    once ``iteration == total_iterations``. ``state_dict()`` / ``load_state_dict()``
-    save and restore the counter, the noise generator and the scheduler, so a
-    restored collector produces bitwise the batches an uninterrupted run would (on CPU).
+    once ``iteration == len(collector) == total_groups // groups_per_batch``.
+    ``state_dict()`` / ``load_state_dict()`` save and restore the counter, the noise
+    generator and the scheduler, so a restored collector produces bitwise the batches an
+    uninterrupted run would (on CPU). Counting, ``set_seed`` and the state's layout are the API
+    all group collectors share (:class:`~torchrl_tmpo.collectors.group_collector_base.GroupCollectorBase`).
 
     Args:
         policy: a :class:`~torchrl_tmpo.modules.FlowSampler` (its kernel, solver and grid).
@@ -102,8 +105,10 @@ class TreeCollector(GroupCollectorBase):
         branch_factor: b, an integer >= 2.
         scheduler: picks the branch levels each iteration (gets ``progress`` and ``iteration``);
             every answer must be distinct integers in ``[0, num_steps)``.
-        contexts_per_batch: G per iteration (default: all contexts; required without contexts).
-        total_iterations: length of the iteration; progress = iteration / (total - 1).
+        groups_per_batch: G, the trees per batch (default: all contexts; required without contexts).
+        total_groups: trees to grow in all, a positive multiple of G (default: one batch):
+            ``len(collector) == total_groups // groups_per_batch`` batches, and the scheduler's
+            ``progress = iteration / (len(collector) - 1)``.
         max_batch: most rows per model call, an integer >= 1 (default: unbounded).
         generator: a ``torch.Generator`` for the noise and the context order; the collector
             uses (and advances) this very object. Give either ``generator`` or ``seed``.
@@ -112,21 +117,24 @@ class TreeCollector(GroupCollectorBase):
             ``torch.manual_seed`` still makes a run reproducible).
         keys: where the batches are written (default :class:`~torchrl_tmpo.data.CollectorKeys`);
             :meth:`set_keys` renames some.
+        contexts_per_batch: deprecated name of ``groups_per_batch``.
+        total_iterations: deprecated: batches to produce; use ``total_groups = total_iterations * G``.
 
     Raises:
-        TypeError: if ``branch_factor``, ``max_batch``, ``contexts_per_batch``,
-            ``total_iterations`` or ``seed`` is not an integer, or ``generator`` is not a
-            ``torch.Generator``.
-        ValueError: if one of them is out of range, or the scheduler plans another number
-            of steps than the policy.
+        TypeError: if ``branch_factor``, ``max_batch``, ``groups_per_batch``, ``total_groups``
+            or ``seed`` is not an integer, ``generator`` is not a ``torch.Generator``, or an
+            argument is passed by both its name and its deprecated name.
+        ValueError: if one of them is out of range (``groups_per_batch`` above the number of
+            contexts, ``total_groups`` not a multiple of it), or the scheduler plans another
+            number of steps than the policy.
 
     Examples:
         >>> from torchrl_tmpo.collectors import FixedScheduler
         >>> from torchrl_tmpo.modules import FlowSDE, MLPVelocity
         >>> sampler = FlowSampler(MLPVelocity(2, hidden=8), FlowSDE(0.7), event_shape=(2,), num_steps=6)
         >>> collector = TreeCollector(sampler, None, reward_fn=lambda x: x[..., 0], branch_factor=3,
-        ...                           scheduler=FixedScheduler([1, 3, 4], 6), contexts_per_batch=2,
-        ...                           total_iterations=2, seed=0)
+        ...                           scheduler=FixedScheduler([1, 3, 4], 6), groups_per_batch=2,
+        ...                           total_groups=4, seed=0)
         >>> td = next(iter(collector))
         >>> td["transitions"].batch_size, td["trajectories", "path_index"].shape, td["nfe"].tolist()
         (torch.Size([2, 39]), torch.Size([2, 27, 3]), [44, 44])
@@ -143,40 +151,50 @@ class TreeCollector(GroupCollectorBase):
         reward_fn: RewardFn,
         branch_factor: int = 3,
         scheduler: BranchScheduler,
-        contexts_per_batch: int | None = None,
-        total_iterations: int = 1,
+        groups_per_batch: int | None = None,
+        total_groups: int | None = None,
         max_batch: int | None = None,
         generator: torch.Generator | None = None,
         seed: int | None = None,
         keys: CollectorKeys | None = None,
+        contexts_per_batch: int | None = None,
+        total_iterations: int | None = None,
     ) -> None:
         branch_factor = _checked_branch_factor(branch_factor)
         if scheduler.num_steps != policy.num_steps:
             raise ValueError(
                 f"the scheduler plans {scheduler.num_steps} steps but the policy has {policy.num_steps}."
             )
-        if contexts is None and contexts_per_batch is None:
-            raise ValueError("without contexts, contexts_per_batch sets the number of trees per iteration.")
-        if contexts_per_batch is not None:
-            contexts_per_batch = check_integer("contexts_per_batch", contexts_per_batch, minimum=1)
+        groups_per_batch, name = renamed_argument(type(self).__name__, "groups_per_batch", groups_per_batch,
+                                                  "contexts_per_batch", contexts_per_batch)
+        check_integer(name, groups_per_batch, minimum=1, allow_none=True)
         if max_batch is not None:
             max_batch = check_integer("max_batch", max_batch, minimum=1)
-        total_iterations = check_integer("total_iterations", total_iterations, minimum=1)
-        super().__init__(policy, reward_fn, contexts=contexts, groups_per_batch=contexts_per_batch,
-                         total_iterations=total_iterations, generator=generator, seed=seed, keys=keys)
+        super().__init__(policy, reward_fn, contexts=contexts, groups_per_batch=groups_per_batch,
+                         total_groups=total_groups, generator=generator, seed=seed, keys=keys,
+                         total_iterations=total_iterations)
         self.branch_factor, self.scheduler = branch_factor, scheduler
-        self.contexts_per_batch = contexts_per_batch
         self.max_batch = max_batch
 
-    def set_seed(self, seed: int) -> None:
+    @property
+    def contexts_per_batch(self) -> int:
+        """Deprecated name of ``groups_per_batch``."""
+        warnings.warn("TreeCollector.contexts_per_batch is deprecated: use groups_per_batch; the old name will be "
+                      "removed in the next release.", DeprecationWarning, stacklevel=2)
+        return self.groups_per_batch
+
+    def set_seed(self, seed: int) -> int:
         """Reseeds the noise / context-order generator (``generator.manual_seed(seed)``).
 
         The scheduler keeps its own seed, and ``iteration`` is unchanged.
 
+        Returns:
+            ``seed + 1``, the next free seed (TorchRL's convention).
+
         Raises:
             TypeError: if ``seed`` is not an integer.
         """
-        super().set_seed(seed)
+        return super().set_seed(seed)
 
     _EXTRA_STATE_KEYS = ("scheduler",)
 
@@ -206,7 +224,7 @@ class TreeCollector(GroupCollectorBase):
             KeyError: if ``state`` lacks ``"iteration"``, ``"generator"`` or ``"scheduler"``.
             TypeError: if ``state["iteration"]`` is not an integer or ``state["generator"]``
                 not a uint8 tensor.
-            ValueError: if ``state["iteration"]`` is outside ``[0, total_iterations]``.
+            ValueError: if ``state["iteration"]`` is outside ``[0, len(collector)]``.
         """
         super().load_state_dict(state)
 
@@ -260,7 +278,7 @@ class TreeCollector(GroupCollectorBase):
             cond: ``[G, ...]`` contexts (or None).
             branch_levels: distinct integer steps in ``[0, num_steps)``, in any order
                 (repeated levels are refused: they would silently shrink K).
-            num_groups: G without contexts (default: ``contexts_per_batch``).
+            num_groups: G of this call without contexts (default: ``groups_per_batch``).
 
         Raises:
             TypeError / ValueError: on bad ``branch_levels`` or ``num_groups``; ValueError if
@@ -270,7 +288,7 @@ class TreeCollector(GroupCollectorBase):
         policy = self.policy
         levels = validated_branch_levels(branch_levels, policy.num_steps, name="branch_levels")
         if cond is None and num_groups is None:
-            num_groups = self.contexts_per_batch
+            num_groups = self.groups_per_batch
         if num_groups is not None:
             num_groups = check_integer("num_groups", num_groups, minimum=1)
         num_groups = condition_batch_size(cond, num_groups)

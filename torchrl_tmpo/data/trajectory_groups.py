@@ -31,6 +31,7 @@ __all__ = [
     "independent_groups",
     "group_by_id",
     "check_layout",
+    "read_layout",  # for the losses; not in torchrl_tmpo.data.__all__
 ]
 
 
@@ -195,16 +196,36 @@ def check_layout(
         ...
         ValueError: ('trajectories', 'path_weight') has 1 negative value(s) (first at index (1, 2, 0): -0.5); ...
     """
-    *entries, checks = _read_layout(td, keys or TrajectoryGroupKeys())
+    *entries, checks = read_layout(td, keys or TrajectoryGroupKeys())
     raise_first_failure(checks)
     return tuple(entries)
 
 
-def _read_layout(
+def read_layout(
     td: TensorDictBase, keys: TrajectoryGroupKeys
 ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor, torch.Tensor, list[DeferredCheck]]:
-    """:func:`check_layout` without its value checks: they are returned, to be run
-    together with the caller's own in one host sync (:func:`_raise_first_failure`)."""
+    """:func:`check_layout` without running its value checks: they are returned.
+
+    The structural checks (missing entries, shapes, dtypes) raise here; the value checks
+    (index range, finite and non-negative weights, a positive weight on every path) are
+    returned as :data:`~torchrl_tmpo.checks.DeferredCheck` pairs, to be run together with
+    the caller's own in one host sync (:func:`~torchrl_tmpo.checks.raise_first_failure`).
+    The losses read their batches with it.
+
+    Args:
+        td: the trajectory-group TensorDict.
+        keys: where its entries are.
+
+    Returns:
+        ``(transitions, episode_reward, path_index, path_weight, checks)``, as
+        :func:`check_layout` plus the deferred checks.
+
+    Examples:
+        >>> td = independent_groups(TensorDict({}, [2, 3, 1]), torch.rand(2, 3))
+        >>> *entries, checks = read_layout(td, TrajectoryGroupKeys())
+        >>> raise_first_failure(checks)
+        []
+    """
     entries = {}
     for name in ("transitions", "episode_reward", "path_index"):
         key = getattr(keys, name)

@@ -1,31 +1,13 @@
-"""Environments and reward landscapes."""
+"""Simulator adapters with shared resets: groups of env slots that start from one reset
+(``grouped_env``, gymnasium PointMaze), natively batched gymnasium envs (``GymnasiumGroupEnv``),
+MetaWorld with bitwise state clones, and robosuite.
 
-from torchrl_tmpo.envs.digit_classifier import (
-    DigitClassifier,
-    DigitClassifierTraining,
-    load_or_train_digit_classifier,
-    train_digit_classifier,
-)
-from torchrl_tmpo.envs.digit_rewards import DigitCorrectnessReward, StrokeReward
-from torchrl_tmpo.envs.digits import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitsData, load_digits_images
-from torchrl_tmpo.envs.dual_target_fetch import (
-    TARGET_LEFT,
-    TARGET_NONE,
-    TARGET_RIGHT,
-    dual_target_fetch_demonstrations,
-    dual_target_fetch_env,
-    make_dual_target_fetch,
-    reached_target,
-    scripted_fetch_episode,
-)
-from torchrl_tmpo.envs.dual_target_robosuite import (
-    dual_target_robosuite_demonstrations,
-    dual_target_robosuite_env,
-    make_dual_target_robosuite,
-    scripted_robosuite_episode,
-)
-from torchrl_tmpo.envs.dual_target_task import DUAL_TARGET_TASKS, DualTargetTask, dual_target_task
-from torchrl_tmpo.envs.five_peaks import FivePeakReward
+Optional simulators (gymnasium-robotics, MetaWorld, MuJoCo, robosuite) are imported on first use,
+never by ``import torchrl_tmpo.envs``; ``HAS_*`` say whether they are installed. The reproduction
+tasks built on these adapters live in :mod:`torchrl_tmpo.tasks`, rewards in :mod:`torchrl_tmpo.rewards`.
+"""
+
+from torchrl_tmpo._deprecation import moved_names
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
 from torchrl_tmpo.envs.metaworld_env import (
     HAS_METAWORLD,
@@ -39,23 +21,15 @@ from torchrl_tmpo.envs.metaworld_env import (
     metaworld_observation,
     set_metaworld_state,
 )
-from torchrl_tmpo.envs.reward_mix import ScheduledRewardMix
 from torchrl_tmpo.envs.robosuite_env import HAS_ROBOSUITE, SUCCESS_KEY, robosuite_env, robosuite_group_env
-from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS, grouped_env, pointmaze_env
-from torchrl_tmpo.envs.wall_detour import ROUTE_LEFT, ROUTE_NONE, ROUTE_RIGHT, WallDetourEnv
-from torchrl_tmpo.envs.wall_detour_demos import scripted_rollout, wall_detour_demonstrations
-from torchrl_tmpo.envs.wall_detour_task import WALL_DETOUR_TASKS, WallDetourTask, wall_detour_task
+from torchrl_tmpo.envs.shared_reset import (
+    HAS_GYMNASIUM_ROBOTICS,
+    grouped_env,
+    pointmaze_env,
+    register_gymnasium_robotics,
+)
 
 __all__ = [
-    "DIGIT_IMAGE_SHAPE",
-    "DIGIT_NUM_CLASSES",
-    "DigitClassifier",
-    "DigitClassifierTraining",
-    "DigitCorrectnessReward",
-    "DigitsData",
-    "DUAL_TARGET_TASKS",
-    "DualTargetTask",
-    "FivePeakReward",
     "GymnasiumGroupEnv",
     "HAS_GYMNASIUM_ROBOTICS",
     "HAS_METAWORLD",
@@ -64,41 +38,32 @@ __all__ = [
     "MetaWorldExpertPolicy",
     "MetaWorldState",
     "MetaWorldTaskEnv",
-    "ROUTE_LEFT",
-    "ROUTE_NONE",
-    "ROUTE_RIGHT",
     "SUCCESS_KEY",
-    "TARGET_LEFT",
-    "TARGET_NONE",
-    "TARGET_RIGHT",
-    "ScheduledRewardMix",
-    "StrokeReward",
-    "WALL_DETOUR_TASKS",
-    "WallDetourEnv",
-    "WallDetourTask",
-    "dual_target_fetch_demonstrations",
-    "dual_target_fetch_env",
-    "dual_target_robosuite_demonstrations",
-    "dual_target_robosuite_env",
-    "dual_target_task",
     "get_metaworld_state",
     "grouped_env",
-    "load_digits_images",
-    "load_or_train_digit_classifier",
-    "make_dual_target_fetch",
-    "make_dual_target_robosuite",
     "metaworld_expert_policy",
     "metaworld_group_env",
     "metaworld_observation",
     "pointmaze_env",
-    "reached_target",
+    "register_gymnasium_robotics",
     "robosuite_env",
     "robosuite_group_env",
-    "scripted_fetch_episode",
-    "scripted_robosuite_episode",
-    "scripted_rollout",
     "set_metaworld_state",
-    "train_digit_classifier",
-    "wall_detour_demonstrations",
-    "wall_detour_task",
 ]
+
+# Moved in 0.8 (CHANGELOG "Changed"): rewards to torchrl_tmpo.rewards, the reproduction tasks to
+# torchrl_tmpo.tasks. Still importable from here for one release, with a DeprecationWarning.
+_MOVED = {
+    "torchrl_tmpo.rewards": (
+        "DIGIT_IMAGE_SHAPE", "DIGIT_NUM_CLASSES", "DigitClassifier", "DigitClassifierTraining",
+        "DigitCorrectnessReward", "DigitsData", "FivePeakReward", "ScheduledRewardMix", "StrokeReward",
+        "load_digits_images", "load_or_train_digit_classifier", "train_digit_classifier"),
+    "torchrl_tmpo.tasks": (
+        "DUAL_TARGET_TASKS", "DualTargetTask", "ROUTE_LEFT", "ROUTE_NONE", "ROUTE_RIGHT", "TARGET_LEFT",
+        "TARGET_NONE", "TARGET_RIGHT", "WALL_DETOUR_TASKS", "WallDetourEnv", "WallDetourTask",
+        "dual_target_fetch_demonstrations", "dual_target_fetch_env", "dual_target_robosuite_demonstrations",
+        "dual_target_robosuite_env", "dual_target_task", "make_dual_target_fetch", "make_dual_target_robosuite",
+        "reached_target", "scripted_fetch_episode", "scripted_robosuite_episode", "scripted_rollout",
+        "wall_detour_demonstrations", "wall_detour_task"),
+}
+__getattr__ = moved_names(__name__, {name: home for home, names in _MOVED.items() for name in names})

@@ -19,6 +19,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from torchrl_tmpo.torchrl_internals import PARTIAL_RESET_KEY, PARTIAL_STEP_KEY
+
 __all__ = ["GymnasiumGroupEnv", "SHARE_STRATEGIES"]
 
 # Entries this env reads and writes (TorchRL's conventions, plus the shared-reset request).
@@ -28,8 +30,8 @@ OBSERVATION_KEY = "observation"  # the entry of a Box observation space (GymEnv'
 REWARD_KEY = "reward"
 DONE_KEY, TERMINATED_KEY, TRUNCATED_KEY = "done", "terminated", "truncated"
 SUCCESS_KEY = "success"
-STEP_MASK_KEY = "_step"  # partial steps (TorchRL's EnvBase.step passes it to _step)
-RESET_MASK_KEY = "_reset"  # partial resets
+# TorchRL's partial-step and partial-reset masks (EnvBase.step / reset pass them on to _step / _reset).
+STEP_MASK_KEY, RESET_MASK_KEY = PARTIAL_STEP_KEY, PARTIAL_RESET_KEY
 # info entries that carry a per-step success flag: gymnasium-robotics Fetch / metaworld & PointMaze.
 SUCCESS_INFO_KEYS = ("is_success", "success")
 SHARE_SEED, SHARE_CLONE = "seed", "clone"  # the shared-reset strategies (see GymnasiumGroupEnv)

@@ -41,6 +41,7 @@ the next unseeded reset), the renderer, and objects (model, data, spaces).
 from __future__ import annotations
 
 import copy
+import importlib.util
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,14 +53,9 @@ from tensordict.nn import TensorDictModuleBase
 
 from torchrl_tmpo.envs.gymnasium_group_env import SHARE_CLONE, GymnasiumGroupEnv
 
-try:  # the robotics extra is optional
-    import metaworld
-    import mujoco
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-
-    HAS_METAWORLD = True
-except ImportError:
-    HAS_METAWORLD = False
+# The robotics extra is optional, and metaworld imports MuJoCo: both are imported on first use
+# (_metaworld, _mujoco), never when this module is imported.
+HAS_METAWORLD = importlib.util.find_spec("metaworld") is not None and importlib.util.find_spec("mujoco") is not None
 
 __all__ = [
     "HAS_METAWORLD",
@@ -85,6 +81,27 @@ def _require_metaworld() -> None:
         raise ImportError("the MetaWorld adapter needs metaworld: pip install 'torchrl-tmpo[robotics]'.")
 
 
+def _metaworld():
+    _require_metaworld()
+    import metaworld
+
+    return metaworld
+
+
+def _mujoco():
+    _require_metaworld()
+    import mujoco
+
+    return mujoco
+
+
+def _all_v3_environments() -> dict:
+    _require_metaworld()
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    return ALL_V3_ENVIRONMENTS
+
+
 def _is_plain(value: Any) -> bool:
     """Plain data (arrays, scalars, containers of those): episode state, safe to deep-copy."""
     if isinstance(value, _PLAIN_TYPES):
@@ -98,7 +115,7 @@ def _is_plain(value: Any) -> bool:
 
 def _physics_spec() -> int:
     # Everything mj_step reads: full physics, user inputs (ctrl, mocap, applied forces), warm start.
-    return int(mujoco.mjtState.mjSTATE_INTEGRATION)
+    return int(_mujoco().mjtState.mjSTATE_INTEGRATION)
 
 
 _ARRAY_FIELDS: dict[type, tuple[str, ...]] = {}  # MjData / MjModel -> names of its array fields
@@ -158,8 +175,8 @@ def _locate_view(value: np.ndarray, owners: dict[str, dict[str, np.ndarray]]) ->
 def get_metaworld_state(env: gymnasium.Env) -> MetaWorldState:
     """The state that defines a MetaWorld episode (see the module docstring), as copies."""
     base = env.unwrapped
-    physics = np.empty(mujoco.mj_stateSize(base.model, _physics_spec()), dtype=np.float64)
-    mujoco.mj_getState(base.model, base.data, physics, _physics_spec())
+    physics = np.empty(_mujoco().mj_stateSize(base.model, _physics_spec()), dtype=np.float64)
+    _mujoco().mj_getState(base.model, base.data, physics, _physics_spec())
     data_fields = _array_fields(base.data)
     attributes, views = {}, {}
     owners = None  # the simulator's arrays, listed only when an attribute is a view
@@ -189,8 +206,8 @@ def set_metaworld_state(env: gymnasium.Env, state: MetaWorldState) -> None:
         setattr(base, name, copy.deepcopy(value))
     for name, value in state.model.items():
         getattr(base.model, name)[:] = value
-    mujoco.mj_setState(base.model, base.data, state.physics, _physics_spec())
-    mujoco.mj_forward(base.model, base.data)  # contacts / constraints consistent with the state
+    _mujoco().mj_setState(base.model, base.data, state.physics, _physics_spec())
+    _mujoco().mj_forward(base.model, base.data)  # contacts / constraints consistent with the state
     # Then the source's arrays bitwise: the (possibly stale) poses the reset observation read,
     # and the warm start mj_forward rewrote (else the next mj_step drifts in the last bits).
     for name, array in _array_fields(base.data).items():
@@ -264,14 +281,14 @@ class MetaWorldEnvFactory:
         reward_function_version: str = "v2",
     ) -> None:
         _require_metaworld()
-        if task_name not in ALL_V3_ENVIRONMENTS:
-            raise ValueError(f"unknown MetaWorld task {task_name!r}; v3 tasks: {sorted(ALL_V3_ENVIRONMENTS)}.")
+        if task_name not in _all_v3_environments():
+            raise ValueError(f"unknown MetaWorld task {task_name!r}; v3 tasks: {sorted(_all_v3_environments())}.")
         self.task_name, self.max_episode_steps = task_name, max_episode_steps
         self.terminate_on_success, self.reward_function_version = terminate_on_success, reward_function_version
-        self.tasks = None if mt1_seed is None else list(metaworld.MT1(task_name, seed=mt1_seed).train_tasks)
+        self.tasks = None if mt1_seed is None else list(_metaworld().MT1(task_name, seed=mt1_seed).train_tasks)
 
     def __call__(self) -> gymnasium.Env:
-        env = ALL_V3_ENVIRONMENTS[self.task_name](reward_function_version=self.reward_function_version)
+        env = _all_v3_environments()[self.task_name](reward_function_version=self.reward_function_version)
         if self.tasks:
             env.set_task(self.tasks[0])  # goal observable (MT), frozen variant
         else:
@@ -286,7 +303,7 @@ class MetaWorldEnvFactory:
         if self.max_episode_steps is not None:
             env.max_path_length = self.max_episode_steps  # MetaWorld truncates at max_path_length
         if self.terminate_on_success:
-            env = metaworld.AutoTerminateOnSuccessWrapper(env)  # stateless
+            env = _metaworld().AutoTerminateOnSuccessWrapper(env)  # stateless
         return MetaWorldTaskEnv(env, self.tasks)
 
 

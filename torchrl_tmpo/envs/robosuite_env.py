@@ -60,6 +60,7 @@ __all__ = [
     "HAS_ROBOSUITE",
     "SUCCESS_KEY",
     "RobosuiteGymAdapter",
+    "import_robosuite",
     "reseed_robosuite",
     "robosuite_env",
     "robosuite_group_env",
@@ -75,8 +76,12 @@ _NO_RENDERING = {"has_renderer": False, "has_offscreen_renderer": False, "use_ca
 _BOX_CAST_WARNING = ".*precision lowered by casting to float32"
 
 
-def _import_robosuite():
-    """robosuite and its GymWrapper, or an ImportError saying how to install them."""
+def import_robosuite():
+    """robosuite and its GymWrapper, imported on first use (importing robosuite takes ~1 s and logs warnings).
+
+    Raises:
+        ImportError: without robosuite 1.5.2 and h5py, saying how to install them.
+    """
     try:
         import robosuite
         from robosuite.wrappers import GymWrapper as RobosuiteGymWrapper  # needs h5py
@@ -188,7 +193,7 @@ def robosuite_env(
         (torch.Size([60]), torch.Size([7]), tensor([False]))
         >>> env.close()
     """
-    robosuite, RobosuiteGymWrapper = _import_robosuite()
+    robosuite, RobosuiteGymWrapper = import_robosuite()
     clashing = sorted(set(kwargs) & set(_NO_RENDERING))
     if clashing:
         raise ValueError(f"robosuite_env runs without rendering or cameras; do not pass {clashing}.")
@@ -228,7 +233,7 @@ def robosuite_group_env(
             models), or a bad ``group_size`` / ``backend``.
         ImportError: robosuite or h5py is not installed.
     """
-    _import_robosuite()  # fail here, not in a worker
+    import_robosuite()  # fail here, not in a worker
     robosuite_kwargs.setdefault("seed", 0)
     if robosuite_kwargs["seed"] is None and not robosuite_kwargs.get("hard_reset", False):
         raise ValueError(

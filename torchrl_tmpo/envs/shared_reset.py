@@ -5,7 +5,7 @@ Shared resets per env type (what the GroupedCollector relies on):
 * gymnasium envs (classic control, gymnasium-robotics PointMaze and Fetch): the same reset
   seed gives a bitwise-identical reset, so ``SerialEnv`` / ``ParallelEnv`` of ``GymEnv``
   reset with ``list_of_kwargs=[{"seed": s_g}, ...]`` share the group's state;
-* natively batched envs (:class:`~torchrl_tmpo.envs.WallDetourEnv`,
+* natively batched envs (:class:`~torchrl_tmpo.tasks.WallDetourEnv`,
   :class:`~torchrl_tmpo.envs.GymnasiumGroupEnv`) take a ``group_seed`` reset entry instead;
 * MetaWorld: :func:`~torchrl_tmpo.envs.metaworld_group_env` clones the group's first slot;
 * robosuite: :func:`~torchrl_tmpo.envs.robosuite_group_env` (exact seeded resets, every slot
@@ -17,11 +17,13 @@ The table in ``docs/architecture.md`` lists them side by side.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import inspect
+import json
 import os
 import tempfile
-import traceback
 import uuid
+import warnings
 import weakref
 from collections.abc import Callable
 from typing import Any
@@ -29,17 +31,32 @@ from typing import Any
 from torchrl.envs import EnvBase, GymEnv, ParallelEnv, SerialEnv
 from torchrl.envs.batched_envs import BatchedEnvBase
 
-try:  # gymnasium-robotics registers its envs on import (module top level, so workers see them too)
+from torchrl_tmpo.torchrl_internals import wrap_step_and_reset
+from torchrl_tmpo.worker_errors import error_record
+
+# The robotics extra is optional, and importing gymnasium-robotics imports MuJoCo: it is imported
+# on first use (register_gymnasium_robotics), never when this module is imported.
+HAS_GYMNASIUM_ROBOTICS = importlib.util.find_spec("gymnasium_robotics") is not None
+
+
+def register_gymnasium_robotics() -> None:
+    """Imports gymnasium-robotics and registers its envs with gymnasium (once per process).
+
+    Every builder of a gymnasium-robotics env calls it first, in the process that builds the env
+    (a TorchRL worker included), so that importing :mod:`torchrl_tmpo.envs` costs no simulator.
+
+    Raises:
+        ImportError: without gymnasium-robotics (``pip install 'torchrl-tmpo[robotics]'``).
+    """
+    if not HAS_GYMNASIUM_ROBOTICS:
+        raise ImportError("this env needs gymnasium-robotics: pip install 'torchrl-tmpo[robotics]'.")
     import gymnasium
     import gymnasium_robotics
 
     gymnasium.register_envs(gymnasium_robotics)
-    HAS_GYMNASIUM_ROBOTICS = True
-except ImportError:  # the robotics extra is optional
-    HAS_GYMNASIUM_ROBOTICS = False
 
-__all__ = ["SlotEnvFactory", "grouped_env", "pointmaze_env", "pop_error_reports", "static_attribute",
-           "HAS_GYMNASIUM_ROBOTICS"]
+__all__ = ["SlotEnvFactory", "grouped_env", "pointmaze_env", "pop_error_records", "pop_error_reports",
+           "register_gymnasium_robotics", "static_attribute", "HAS_GYMNASIUM_ROBOTICS"]
 
 
 def _remove_report(path: str, owner_pid: int) -> None:
@@ -54,11 +71,12 @@ class SlotEnvFactory:
 
     Inside a worker process (one of a ``ParallelEnv``'s), TorchRL's parent only learns that
     the worker died (``"Cannot proceed, worker 2 dead."``): before the error leaves the
-    worker, its text and traceback are also written to :attr:`report_path`, which
-    :meth:`pop_error_report` reads back in the parent (the
-    :class:`~torchrl_tmpo.collectors.GroupedCollector` adds it to the error it raises).
-    Nothing is written in the process that built the factory (a ``SerialEnv`` raises the
-    slot's error directly); a report nobody read is deleted with the factory.
+    worker, its :func:`~torchrl_tmpo.worker_errors.error_record` (plain data, written as JSON)
+    is also written to :attr:`report_path`, which :meth:`pop_error_record` reads back in the
+    parent (the :class:`~torchrl_tmpo.collectors.GroupedCollector` raises it there as the
+    slot's own error: :mod:`torchrl_tmpo.worker_errors`). Nothing is written in the process
+    that built the factory (a ``SerialEnv`` raises the slot's error directly); a report nobody
+    read is deleted with the factory.
 
     Args:
         make_env: builds the slot's env (called with the batched env's ``create_env_kwargs``).
@@ -73,7 +91,7 @@ class SlotEnvFactory:
         ... except RuntimeError as error:
         ...     print(str(error)[:58])
         the env of slot 3 raised during a step: KeyError('key "act
-        >>> factory.pop_error_report() is None  # same process: no report
+        >>> factory.pop_error_record() is None  # same process: no report
         True
     """
 
@@ -85,10 +103,7 @@ class SlotEnvFactory:
         weakref.finalize(self, _remove_report, self.report_path, self.owner_pid)
 
     def __call__(self, **kwargs) -> EnvBase:
-        env = self.make_env(**kwargs)
-        env._step = self._tagged(env._step, "step")
-        env._reset = self._tagged(env._reset, "reset")
-        return env
+        return wrap_step_and_reset(self.make_env(**kwargs), self._tagged)
 
     def _tagged(self, method: Callable, what: str) -> Callable:
         slot = self.slot
@@ -106,35 +121,53 @@ class SlotEnvFactory:
         return tagged
 
     def _write_report(self, error: BaseException) -> None:
-        text = f"{error}\n\nTraceback in the env's worker process (pid {os.getpid()}):\n"
-        text += "".join(traceback.format_exception(error))
+        record = error_record(error, f"the ParallelEnv worker of slot {self.slot}")
         partial_path = f"{self.report_path}.{os.getpid()}.part"
         try:  # written then renamed: the parent never reads half a report
             with open(partial_path, "w") as file:
-                file.write(text)
+                json.dump(record, file)
             os.replace(partial_path, self.report_path)
-        except OSError:  # reporting must never hide the env's own error
-            pass
+        except (OSError, TypeError, ValueError):  # reporting must never hide the env's own error
+            with contextlib.suppress(OSError):
+                os.remove(partial_path)
 
-    def pop_error_report(self) -> str | None:
-        """The error a worker process reported for this slot (then deleted), or None."""
+    def pop_error_record(self) -> dict | None:
+        """The error record a worker process reported for this slot (then deleted), or None.
+
+        A :func:`~torchrl_tmpo.worker_errors.error_record`; raise it with
+        :func:`~torchrl_tmpo.worker_errors.rebuild_error`. A file that is not such a record is
+        deleted and ignored.
+        """
         try:
             with open(self.report_path) as file:
                 text = file.read()
         except OSError:
             return None
         _remove_report(self.report_path, os.getpid())
-        return text
+        try:
+            record = json.loads(text)
+        except ValueError:
+            return None
+        return record if isinstance(record, dict) else None
+
+    def pop_error_report(self) -> str | None:
+        """Deprecated (use :meth:`pop_error_record`): the reported error as text, or None."""
+        warnings.warn("SlotEnvFactory.pop_error_report is deprecated: use pop_error_record (an error record, "
+                      "raised by torchrl_tmpo.worker_errors.rebuild_error); the old name will be removed in the "
+                      "next release.", DeprecationWarning, stacklevel=2)
+        record = self.pop_error_record()
+        return None if record is None else _report_text(record)
 
 
-def pop_error_reports(env: EnvBase) -> list[str]:
-    """The errors the :class:`SlotEnvFactory` workers of a ``ParallelEnv`` reported (then deleted).
+def pop_error_records(env: EnvBase) -> list[dict]:
+    """The error records the :class:`SlotEnvFactory` workers of a ``ParallelEnv`` reported (then deleted).
 
     ``env`` may be the batched env or a ``TransformedEnv`` of it; the lookup never triggers
-    TorchRL's attribute dispatch to the workers. Envs built otherwise report nothing.
+    TorchRL's attribute dispatch to the workers. Envs built otherwise report nothing. Raise a
+    record with :func:`~torchrl_tmpo.worker_errors.rebuild_error`.
 
     Examples:
-        >>> pop_error_reports(grouped_env(lambda: GymEnv("Pendulum-v1"), num_groups=1, group_size=2))
+        >>> pop_error_records(grouped_env(lambda: GymEnv("Pendulum-v1"), num_groups=1, group_size=2))
         []
     """
     while not isinstance(env, BatchedEnvBase):
@@ -142,8 +175,22 @@ def pop_error_reports(env: EnvBase) -> list[str]:
         if env is None:
             return []
     factories = static_attribute(env, "create_env_fn") or ()
-    reports = [factory.pop_error_report() for factory in factories if isinstance(factory, SlotEnvFactory)]
-    return [report for report in reports if report is not None]
+    records = [factory.pop_error_record() for factory in factories if isinstance(factory, SlotEnvFactory)]
+    return [record for record in records if record is not None]
+
+
+def pop_error_reports(env: EnvBase) -> list[str]:
+    """Deprecated (use :func:`pop_error_records`): the reported errors as text."""
+    warnings.warn("pop_error_reports is deprecated: use pop_error_records (error records, raised by "
+                  "torchrl_tmpo.worker_errors.rebuild_error); the old name will be removed in the next release.",
+                  DeprecationWarning, stacklevel=2)
+    return [_report_text(record) for record in pop_error_records(env)]
+
+
+def _report_text(record: dict) -> str:
+    """The text the deprecated report readers returned: the error, then the worker's traceback."""
+    return (f"{record.get('message')}\n\nTraceback in the env's worker process (pid {record.get('pid')}):\n"
+            f"{record.get('traceback', '')}")
 
 
 def static_attribute(obj: Any, name: str) -> Any:
@@ -207,6 +254,5 @@ def pointmaze_env(env_id: str = "PointMaze_UMaze-v3", **kwargs) -> GymEnv:
 
     ``kwargs`` go to ``gymnasium.make`` (e.g. ``maze_map=...``, ``continuing_task=False``).
     """
-    if not HAS_GYMNASIUM_ROBOTICS:
-        raise ImportError("pointmaze_env needs gymnasium-robotics: pip install 'torchrl-tmpo[robotics]'.")
+    register_gymnasium_robotics()
     return GymEnv(env_id, **kwargs)

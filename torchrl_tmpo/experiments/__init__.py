@@ -10,13 +10,15 @@ from torchrl_tmpo.experiments.checkpointed_training import train_with_checkpoint
 from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint
 from torchrl_tmpo.experiments.method_grid import run_method_grid
 from torchrl_tmpo.experiments.method_loss import method_loss
-from torchrl_tmpo.experiments.script import script_config, seed_statistics, write_json
+from torchrl_tmpo.experiments.script import add_script_arguments, save_figure, script_config, seed_statistics, write_json
 
 __all__ = [
     "CHECKPOINT_ARGUMENTS",
     "ExperimentCheckpoint",
+    "add_script_arguments",
     "method_loss",
     "run_method_grid",
+    "save_figure",
     "script_config",
     "seed_statistics",
     "train_with_checkpoints",

@@ -68,7 +68,7 @@ def train_with_checkpoints(
         loss_module: the loss, e.g. from :func:`~torchrl_tmpo.experiments.method_loss`.
         optimizer: over ``loss_module.parameters()``.
         collector: yields the run's batches and stops after the last one (e.g. a
-            ``GroupedCollector`` with ``total_groups = iterations * num_groups``); it has
+            ``GroupedCollector`` with ``total_groups = iterations * groups_per_batch``); it has
             ``state_dict`` / ``load_state_dict``.
 
     Keyword Args:
@@ -93,8 +93,8 @@ def train_with_checkpoints(
         >>> from torchrl_tmpo.toys import GaussianStepActor
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = TrajectoryMatchingLoss(actor)
-        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=2, group_size=4,
-        ...                                       contexts=torch.zeros(2, 2), total_iterations=3,
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=2, group_size=4,
+        ...                                       contexts=torch.zeros(2, 2), total_groups=6,
         ...                                       sample_kwargs={"num_steps": 3})
         >>> checkpoint = ExperimentCheckpoint(Path(tempfile.mkdtemp()), every=2)
         >>> curve = train_with_checkpoints("tmpo/seed0", loss, torch.optim.Adam(loss.parameters()), collector,

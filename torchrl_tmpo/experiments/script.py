@@ -14,7 +14,31 @@ import torch
 from torchrl_tmpo.checks import atomic_file
 from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS
 
-__all__ = ["script_config", "seed_statistics", "write_json"]
+__all__ = ["add_script_arguments", "save_figure", "script_config", "seed_statistics", "write_json"]
+
+
+def add_script_arguments(parser: argparse.ArgumentParser, **arguments: Any) -> None:
+    """Adds ``--<name>`` for each keyword, in order; the type is the default's.
+
+    A value is the default (``int``, ``float``, ``str`` or ``Path``), or ``(default, help)``, or
+    ``(default, help, type)`` where the default alone does not tell the type (``None``).
+    Underscores become dashes (``group_size`` is ``--group-size``).
+
+    Examples:
+        >>> parser = argparse.ArgumentParser()
+        >>> add_script_arguments(parser, out=Path("runs/x"), groups=(8, "G, groups per batch"),
+        ...                      lr=3e-4, seeds=(None, "how many seeds", int))
+        >>> args = parser.parse_args(["--groups", "4", "--seeds", "2"])
+        >>> args.out, args.groups, args.lr, args.seeds
+        (PosixPath('runs/x'), 4, 0.0003, 2)
+    """
+    for name, value in arguments.items():
+        default, help_text, kind = (*value, None)[:3] if isinstance(value, tuple) else (value, None, None)
+        kind = kind or type(default)
+        if kind is type(None) or kind is bool:
+            raise TypeError(f"{name}: give (default, help, type) for a default of {default!r}.")
+        parser.add_argument(f"--{name.replace('_', '-')}", type=Path if issubclass(kind, Path) else kind,
+                            default=default, help=help_text)
 
 
 def script_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -68,3 +92,27 @@ def seed_statistics(values: Sequence[float | None]) -> dict[str, Any]:
         return {"mean": None, "std": None, "per_seed": list(values)}
     tensor = torch.tensor(values, dtype=torch.float64)
     return {"mean": tensor.mean().item(), "std": tensor.std(unbiased=False).item(), "per_seed": tensor.tolist()}
+
+
+def save_figure(figure, path: str | os.PathLike, *, dpi: int = 120) -> Path:
+    """Lays out a matplotlib figure, writes it atomically (format from the suffix) and closes it.
+
+    Examples:
+        >>> import tempfile
+        >>> import matplotlib
+        >>> matplotlib.use("Agg")
+        >>> import matplotlib.pyplot as plt
+        >>> figure, axis = plt.subplots()
+        >>> _ = axis.plot([0, 1], [1, 0])
+        >>> path = save_figure(figure, Path(tempfile.mkdtemp()) / "line.png")
+        >>> path.read_bytes()[:4], plt.fignum_exists(figure.number)
+        (b'\\x89PNG', False)
+    """
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    figure.tight_layout()
+    with atomic_file(path, "wb") as file:
+        figure.savefig(file, format=path.suffix.lstrip(".") or "png", dpi=dpi)
+    plt.close(figure)
+    return path

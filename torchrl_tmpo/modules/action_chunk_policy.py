@@ -10,6 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.data.vla.schema import ACTION_CHUNK_KEY
 
+from torchrl_tmpo.checks import check_integer
 from torchrl_tmpo.modules.flow_sampler import FlowSampler
 
 __all__ = ["ActionChunkPolicy", "GENERATOR_STATE_KEY"]
@@ -78,7 +79,8 @@ class ActionChunkPolicy(TensorDictModuleBase):
                 f"ActionChunkPolicy needs a sampler with event_shape (H, A), got {sampler.event_shape}."
             )
         horizon = sampler.event_shape[0]
-        if not 1 <= execute_horizon <= horizon:
+        execute_horizon = check_integer("execute_horizon", execute_horizon, minimum=1)
+        if execute_horizon > horizon:
             raise ValueError(
                 f"execute_horizon={execute_horizon} must lie in [1, H={horizon}]: the policy's chunk "
                 "cannot be shorter than the executed prefix."

@@ -14,6 +14,8 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import nn
 
+from torchrl_tmpo.checks import check_integer
+
 __all__ = ["ClassPromptEmbedding"]
 
 
@@ -57,10 +59,11 @@ class ClassPromptEmbedding(nn.Module):
                  prompt_embeds_key: NestedKey = "prompt_embeds",
                  pooled_prompt_embeds_key: NestedKey = "pooled_prompt_embeds", init_std: float = 1.0) -> None:
         super().__init__()
-        for name, value in (("num_classes", num_classes), ("joint_attention_dim", joint_attention_dim),
-                            ("pooled_projection_dim", pooled_projection_dim), ("sequence_length", sequence_length)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"ClassPromptEmbedding: {name} must be a positive int; got {value!r}.")
+        num_classes, joint_attention_dim, pooled_projection_dim, sequence_length = (
+            check_integer(name, value, minimum=1)
+            for name, value in (("num_classes", num_classes), ("joint_attention_dim", joint_attention_dim),
+                                ("pooled_projection_dim", pooled_projection_dim), ("sequence_length", sequence_length))
+        )
         self.num_classes, self.sequence_length = num_classes, sequence_length
         self.label_key = label_key
         self.prompt_embeds_key, self.pooled_prompt_embeds_key = prompt_embeds_key, pooled_prompt_embeds_key

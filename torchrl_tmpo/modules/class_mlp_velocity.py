@@ -9,6 +9,7 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_tmpo.checks import check_integer
 from torchrl_tmpo.modules.velocity_nets import sinusoidal_time_embedding
 
 __all__ = ["ClassConditionalMLPVelocity"]
@@ -31,7 +32,8 @@ class ClassConditionalMLPVelocity(nn.Module):
         label_key: where the labels are when the condition is a TensorDict.
 
     Raises:
-        ValueError: on a non-positive size; in ``forward``, on a batch or label of the wrong shape
+        TypeError: if a size is not an integer.
+        ValueError: on a size < 1; in ``forward``, on a batch or label of the wrong shape
             or range (the message names it).
 
     Examples:
@@ -44,11 +46,14 @@ class ClassConditionalMLPVelocity(nn.Module):
     def __init__(self, event_shape: Sequence[int], num_classes: int, *, hidden: int = 256, time_dim: int = 32,
                  class_dim: int = 16, label_key: NestedKey = "label") -> None:
         super().__init__()
-        self.event_shape = tuple(int(size) for size in event_shape)
-        for name, value in (("num_classes", num_classes), ("hidden", hidden), ("time_dim", time_dim),
-                            ("class_dim", class_dim), *(("event_shape", size) for size in self.event_shape)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"ClassConditionalMLPVelocity: {name} must hold positive ints; got {value!r}.")
+        self.event_shape = tuple(
+            check_integer(f"event_shape[{i}]", size, minimum=1) for i, size in enumerate(event_shape)
+        )
+        num_classes, hidden, time_dim, class_dim = (
+            check_integer(name, value, minimum=1)
+            for name, value in (("num_classes", num_classes), ("hidden", hidden), ("time_dim", time_dim),
+                                ("class_dim", class_dim))
+        )
         self.num_classes, self.time_dim, self.label_key = num_classes, time_dim, label_key
         event_dim = math.prod(self.event_shape)
         self.class_embedding = nn.Embedding(num_classes, class_dim)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import numbers
-
 import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torch.distributions import Distribution, Independent, Normal, TransformedDistribution, kl_divergence
 
+from torchrl_tmpo.checks import check_choice, check_integer
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob
 
 __all__ = ["DistributionActor"]
@@ -27,9 +26,7 @@ def _gaussian_root(distribution: Distribution) -> Normal | None:
 
 
 def _check_reduction(reduction: str) -> str:
-    if reduction not in LOG_PROB_REDUCTION_CODES:
-        raise ValueError(f"reduction must be one of {tuple(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
-    return reduction
+    return check_choice("reduction", reduction, tuple(LOG_PROB_REDUCTION_CODES))
 
 
 class DistributionActor(TensorDictModuleBase):
@@ -82,7 +79,7 @@ class DistributionActor(TensorDictModuleBase):
         kl_samples: draws of the Monte Carlo KL (used only where no closed form is registered).
 
     Raises:
-        TypeError: if ``actor`` has no ``get_dist``.
+        TypeError: if ``actor`` has no ``get_dist`` or ``kl_samples`` is not an integer.
         ValueError: for an unknown ``reduction`` or ``kl_samples < 1``.
 
     Examples:
@@ -120,8 +117,7 @@ class DistributionActor(TensorDictModuleBase):
                 f"(a ProbabilisticActor, ProbabilisticTensorDictModule or ProbabilisticTensorDictSequential); "
                 f"{type(actor).__name__} has none."
             )
-        if isinstance(kl_samples, bool) or not isinstance(kl_samples, numbers.Integral) or kl_samples < 1:
-            raise ValueError(f"kl_samples must be an integer >= 1, got {kl_samples!r}.")
+        kl_samples = check_integer("kl_samples", kl_samples, minimum=1)
         if action_key is None:
             sample_keys = list(getattr(actor, "dist_sample_keys", None) or [])
             action_key = sample_keys[0] if len(sample_keys) == 1 else "action"
@@ -130,7 +126,7 @@ class DistributionActor(TensorDictModuleBase):
         self.reduction = _check_reduction(reduction)
         self.transitions_key = transitions_key
         self.keys = keys or TransitionKeys()
-        self.kl_samples = int(kl_samples)
+        self.kl_samples = kl_samples
         self.in_keys = list(actor.in_keys)
         self.out_keys = [*actor.out_keys, transitions_key]
 

@@ -3,13 +3,14 @@ records the stochastic transitions."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from torchrl_tmpo.checks import check_integer
+from torchrl_tmpo.checks import check_choice, check_integer
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
@@ -201,11 +202,9 @@ def time_grid(num_steps: int, kind: str = "uniform", shift: float = 3.0) -> Tens
     """
     num_steps = check_integer("num_steps", num_steps, minimum=1)
     grid = torch.linspace(1.0, 0.0, num_steps + 1)
-    if kind == "uniform":
+    if check_choice("grid", kind, ("uniform", "shifted")) == "uniform":
         return grid
-    if kind == "shifted":
-        return shift * grid / (1 + (shift - 1) * grid)
-    raise ValueError(f"time grid kind must be 'uniform' or 'shifted', got {kind!r}.")
+    return shift * grid / (1 + (shift - 1) * grid)
 
 
 class FlowSampler(nn.Module):
@@ -267,7 +266,7 @@ class FlowSampler(nn.Module):
         >>> x, transitions = sampler.sample(batch_size=3, generator=torch.Generator().manual_seed(0))
         >>> x.shape, transitions.batch_size
         (torch.Size([3, 2]), torch.Size([3, 4]))
-        >>> torch.allclose(sampler.log_prob(transitions), transitions["log_prob"], atol=1e-5)
+        >>> torch.equal(sampler.log_prob(transitions), transitions["log_prob"])  # on-policy: bit for bit
         True
         >>> transitions["log_prob_reduction"][0].tolist()  # LOG_PROB_REDUCTION_CODES["sum"]
         [0, 0, 0, 0]
@@ -302,8 +301,7 @@ class FlowSampler(nn.Module):
         if self.solver.stochastic:
             raise ValueError(f"solver must be deterministic; {type(self.solver).__name__} is stochastic.")
         num_steps = check_integer("num_steps", num_steps, minimum=1)
-        if reduction not in LOG_PROB_REDUCTION_CODES:
-            raise ValueError(f"reduction must be one of {sorted(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
+        reduction = check_choice("reduction", reduction, tuple(LOG_PROB_REDUCTION_CODES))
         if isinstance(grid, Tensor):
             if not (grid.is_floating_point() or grid.dtype in (torch.int32, torch.int64)):
                 raise TypeError(f"grid must be a real tensor of times, got dtype {grid.dtype}.")
@@ -371,6 +369,30 @@ class FlowSampler(nn.Module):
         """Mean and std of one step from ``x`` at ``t`` to ``t_next`` (batch ``[N]``, times ``[N]``)."""
         kernel = self.kernel if stochastic else self.solver
         return kernel.moments(x, t, t_next, self.velocity_net(x, t, cond), cond)
+
+    def _shared_time_moments(
+        self,
+        kernel: TransitionKernel,
+        x: Tensor,
+        t: Tensor,
+        t_next: Tensor,
+        scalar_times: tuple[float, float] | None,
+        cond=None,
+    ) -> tuple[Tensor, Tensor]:
+        """Mean and std of a step whose times (0-dim ``t``, ``t_next``) every row of ``x`` shares.
+
+        The one evaluation of a step: :meth:`step` samples with it and :meth:`log_prob` /
+        :meth:`transition_moments` rescore each recorded step with it, on the same rows in the
+        same order, so that the recorded and recomputed log-densities are equal bit for bit.
+        ``scalar_times`` holds the same times as Python floats, for a kernel with
+        ``scalar_times`` (its coefficients are then computed on the host).
+        """
+        rows = x.shape[0]
+        # An expanded view, not a copy: velocity nets see that the time is shared and embed one row.
+        output = self.velocity_net(x, t.expand(rows), cond)
+        if scalar_times is not None:
+            return kernel.moments(x, scalar_times[0], scalar_times[1], output, cond)
+        return kernel.moments(x, t.expand(rows), t_next.expand(rows), output, cond)
 
     def _check_given_noise(self, name: str, value: Tensor, shape: tuple[int, ...]) -> None:
         """Given noise must match the shape, dtype and device the sampler would draw."""
@@ -448,13 +470,9 @@ class FlowSampler(nn.Module):
         kernel = self.kernel if stochastic else self.solver
         rows = x.shape[0]
         t, t_next = self.times[k], self.times[k + 1]
-        # An expanded view, not a copy: velocity nets see that the time is shared and embed one row.
-        output = self.velocity_net(x, t.expand(rows), cond)
-        if kernel.scalar_times:
-            grid = self._grid_values()
-            mean, std = kernel.moments(x, grid[k], grid[k + 1], output, cond)
-        else:
-            mean, std = kernel.moments(x, t.expand(rows), t_next.expand(rows), output, cond)
+        grid = self._grid_values() if kernel.scalar_times else None
+        scalar_times = (grid[k], grid[k + 1]) if kernel.scalar_times else None
+        mean, std = self._shared_time_moments(kernel, x, t, t_next, scalar_times, cond)
         checks = guard if guard is not None else MomentGuard()
         checks.observe(k, t, t_next, mean, std if stochastic else None, type(kernel).__name__)
         if not stochastic:
@@ -545,19 +563,110 @@ class FlowSampler(nn.Module):
             return x, TensorDict(batch_size=[size, 0])
         return x, torch.stack(records, dim=1)
 
-    def transition_moments(self, transitions: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """Mean and std of the recorded steps under the current parameters, ``[*batch, *event]``."""
+    def _rescored_steps(self, transitions: TensorDictBase) -> tuple[Tensor | None, list[tuple[Tensor, Tensor, Tensor]]]:
+        """The recorded transitions' moments, evaluated one recorded step at a time, as sampling did.
+
+        A BLAS may round a row of a matrix product differently for another number of rows (MKL
+        rounds the rows of a 6-row product apart from the same rows of a 640-row one), a
+        transcendental function differently in its vectorized body and in its scalar tail, and
+        FlowSDE's shared-time coefficients (computed on the host in float64) apart from its
+        per-row tensor ones. Evaluating all ``[B * n]`` transitions in one call with per-row
+        times, as this method once did, therefore differed from sampling (``n`` calls of ``B``
+        rows at a shared time) in the last bits. The rows are grouped by their recorded ``step``
+        instead, and each group whose times are shared (as :meth:`step` records them) goes
+        through :meth:`_shared_time_moments`, the function sampling used, on its rows in their
+        recorded order: for the rows of one sampler step these are the rows sampling evaluated.
+
+        Reads one summary of the steps and times back to the host (one sync). Rows without a
+        ``step`` entry, with a step outside ``[0, num_steps)`` or with times that differ within
+        their step are evaluated together with per-row times.
+
+        Returns:
+            ``(order, groups)``: ``groups`` holds ``(x_next, mean, std)`` of each group, its rows
+            the flat rows ``order[start:end]`` of consecutive groups (``order`` None: one group of
+            all rows, in order); ``std`` as the kernel returned it (broadcastable to ``mean``).
+        """
         flat, keys = transitions.reshape(-1), self.keys
-        mean, std = self.step_moments(flat.get(keys.x), flat.get(keys.t), flat.get(keys.t_next),
-                                      flat.get(keys.cond, None))
-        std = std.expand_as(mean)
-        return mean.reshape(*transitions.batch_size, *self.event_shape), std.reshape(
-            *transitions.batch_size, *self.event_shape
-        )
+        rows = flat.batch_size[0]
+        x, x_next, t, t_next = (flat.get(key) for key in (keys.x, keys.x_next, keys.t, keys.t_next))
+        cond = flat.get(keys.cond, None)
+        step = flat.get(keys.step, None)
+        if step is None or rows == 0:
+            mean, std = self.step_moments(x, t, t_next, cond)
+            return None, [(x_next, mean, std)]
+        num_buckets = self.num_steps + 1  # the last: rows whose step is not one of this grid
+        step = step.reshape(-1).long()
+        bucket = torch.where((step >= 0) & (step < self.num_steps), step, self.num_steps)
+        times = torch.stack([t.reshape(-1), t_next.reshape(-1)]).to(torch.float64)
+        index = bucket.expand(2, rows)
+        lowest = times.new_full((2, num_buckets), math.inf).scatter_reduce(1, index, times, "amin")
+        highest = times.new_full((2, num_buckets), -math.inf).scatter_reduce(1, index, times, "amax")
+        counts = torch.bincount(bucket, minlength=num_buckets).to(torch.float64)
+        summary = torch.cat([counts[None], lowest, highest]).tolist()  # the one host sync
+        present = [k for k in range(num_buckets) if summary[0][k] > 0]
+        order = None if len(present) == 1 else torch.argsort(bucket, stable=True)
+        groups, start = [], 0
+        for k in present:
+            count = int(summary[0][k])
+            lo_t, lo_next, hi_t, hi_next = (summary[row][k] for row in (1, 2, 3, 4))
+            if order is None:
+                sub_x, sub_next, sub_t, sub_t_next, sub_cond = x, x_next, t, t_next, cond
+            else:
+                picked = order[start : start + count]
+                sub_x, sub_next, sub_t, sub_t_next = (value.index_select(0, picked) for value in (x, x_next, t, t_next))
+                sub_cond = None if cond is None else cond[picked]
+            start += count
+            if k < self.num_steps and lo_t == hi_t and lo_next == hi_next:
+                shared = sub_t.new_full((), lo_t), sub_t_next.new_full((), lo_next)
+                scalar_times = (lo_t, lo_next) if self.kernel.scalar_times else None
+                mean, std = self._shared_time_moments(
+                    self.kernel, sub_x.contiguous(), *shared, scalar_times, sub_cond
+                )
+            else:
+                mean, std = self.step_moments(sub_x, sub_t, sub_t_next, sub_cond)
+            groups.append((sub_next, mean, std))
+        return order, groups
+
+    def _unsort(self, order: Tensor | None, pieces: list[Tensor]) -> Tensor:
+        """The groups' values back in the flat row order (differentiable)."""
+        if order is None:
+            return pieces[0]
+        values = torch.cat(pieces)
+        return values.new_empty(values.shape).index_copy(0, order, values)
+
+    def transition_moments(self, transitions: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """Mean and std of the recorded steps under the current parameters, ``[*batch, *event]``.
+
+        Evaluated one recorded step at a time, as sampling did (see :meth:`_rescored_steps`).
+        """
+        order, groups = self._rescored_steps(transitions)
+        mean = self._unsort(order, [group_mean for _, group_mean, _ in groups])
+        std = self._unsort(order, [group_std.expand_as(group_mean) for _, group_mean, group_std in groups])
+        shape = (*transitions.batch_size, *self.event_shape)
+        return mean.reshape(shape), std.reshape(shape)
 
     def log_prob(self, transitions: TensorDictBase, *, reduction: str | None = None) -> Tensor:
-        """Log-density of each recorded transition under the current parameters, ``[*batch]``."""
-        mean, std = self.transition_moments(transitions)
-        return gaussian_log_prob(
-            transitions.get(self.keys.x_next), mean, std, len(self.event_shape), reduction or self.reduction
-        )
+        """Log-density of each recorded transition under the current parameters, ``[*batch]``.
+
+        Rescores one recorded step at a time with the function sampling used (see
+        :meth:`_rescored_steps`). On-policy it equals the recorded ``log_prob`` bit for bit on
+        CPU, in float32 and float64, whenever the rows of each step are the rows one
+        ``sample()`` drew, in their order: the transitions as :meth:`sample`,
+        :class:`~torchrl_tmpo.modules.ActionChunkPolicy` and
+        :class:`~torchrl_tmpo.collectors.IndependentGroupCollector` emit them, any reshape or
+        transpose of them, or any interleaving of the steps that keeps each step's rows in
+        order. The on-policy importance ratio is then exactly 1.
+
+        Rows scored in other batches (a loss's ``micro_batch`` chunks or ``used`` subset, a
+        :class:`~torchrl_tmpo.collectors.TreeCollector`'s children, which share their parent's
+        network call) run the network on another number of rows and agree only to rounding: in
+        float64 to about 1e-13 (the ratio moves by less than 1e-12), in float32 by up to about
+        6e-6 with FlowSDE / FlowNoise and 3e-4 with DDIM (whose ``x0`` divides by
+        ``sqrt(alpha_bar(1))``, about 6.6e-3), measured on the shipped networks at random
+        initialization; ``tests/test_flow_policies.py`` checks these bounds.
+        """
+        reduction = reduction or self.reduction
+        order, groups = self._rescored_steps(transitions)
+        event_ndim = len(self.event_shape)
+        pieces = [gaussian_log_prob(x_next, mean, std, event_ndim, reduction) for x_next, mean, std in groups]
+        return self._unsort(order, pieces).reshape(transitions.batch_size)

@@ -24,6 +24,7 @@ from collections.abc import Iterator, Sequence
 
 from torch import nn
 
+from torchrl_tmpo.checks import check_integer
 from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity
 
 __all__ = ["DEFAULT_LORA_TARGET_MODULES", "AdapterDisabledReference", "adapters_disabled", "add_lora_adapters",
@@ -96,8 +97,8 @@ def add_lora_adapters(policy: nn.Module, *, rank: int, alpha: float | None = Non
 
     Raises:
         ImportError: if peft is not installed.
-        ValueError: if ``rank`` is not a positive int or ``policy`` does not hold exactly one
-            ``DiffusersVelocity``.
+        TypeError: if ``rank`` is not an integer.
+        ValueError: if ``rank < 1`` or ``policy`` does not hold exactly one ``DiffusersVelocity``.
 
     Examples:
         >>> import pytest
@@ -114,8 +115,7 @@ def add_lora_adapters(policy: nn.Module, *, rank: int, alpha: float | None = Non
         >>> sum(p.numel() for p in trainable) == sum(p.numel() for p in adapters) > 0
         True
     """
-    if isinstance(rank, bool) or not isinstance(rank, int) or rank < 1:
-        raise ValueError(f"rank must be a positive int; got {rank!r}.")
+    rank = check_integer("rank", rank, minimum=1)
     try:
         from peft import LoraConfig
     except ImportError as err:

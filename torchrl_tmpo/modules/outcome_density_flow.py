@@ -27,6 +27,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_tmpo.checks import check_choice
 from torchrl_tmpo.data.keys import TransitionKeys, record_log_prob, replace_keys
 from torchrl_tmpo.modules.flow_sampler import condition_batch_size, time_grid
 
@@ -141,10 +142,8 @@ class OutcomeDensityFlow(nn.Module):
         """``log pi(x_next | cond)`` of each recorded outcome; ``"mean"`` divides by D."""
         flat = transitions.reshape(-1)
         log_prob = self.outcome_log_prob(flat.get(self.keys.x_next), flat.get(self.keys.cond, None))
-        if reduction == "mean":
+        if check_choice("reduction", reduction, ("sum", "mean")) == "mean":
             log_prob = log_prob / self.event_dim
-        elif reduction != "sum":
-            raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}.")
         return log_prob.reshape(transitions.batch_size)
 
     @torch.no_grad()

@@ -29,6 +29,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from torchrl_tmpo.checks import check_choice, check_number
+
 __all__ = [
     "TransitionKernel",
     "FlowSDE",
@@ -69,9 +71,8 @@ def gaussian_log_prob(
     dims = tuple(range(elementwise.ndim - event_ndim, elementwise.ndim))
     if reduction == "sum":
         return elementwise.sum(dims)
-    if reduction == "mean":
-        return elementwise.mean(dims)
-    raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}.")
+    check_choice("reduction", reduction, ("sum", "mean"))
+    return elementwise.mean(dims)
 
 
 def _is_scalar_time(*times) -> bool:
@@ -145,9 +146,7 @@ class FlowSDE(TransitionKernel):
 
     def __init__(self, noise_level: float = 0.7) -> None:
         super().__init__()
-        if not noise_level > 0:
-            raise ValueError(f"FlowSDE needs noise_level > 0, got {noise_level!r}.")
-        self.noise_level = noise_level
+        self.noise_level = check_number("noise_level", noise_level, minimum=0, strict=True)
 
     def moments(self, x, t, t_next, model_output, cond=None):
         if _is_scalar_time(t, t_next):
@@ -217,8 +216,10 @@ class FlowNoise(TransitionKernel):
 
     def __init__(self, noise_head: nn.Module, sigma_min: float = 0.05, sigma_max: float = 0.5) -> None:
         super().__init__()
-        if not 0 < sigma_min < sigma_max:
-            raise ValueError(f"FlowNoise needs 0 < sigma_min < sigma_max, got {sigma_min}, {sigma_max}.")
+        sigma_min = check_number("sigma_min", sigma_min, minimum=0, strict=True)
+        sigma_max = check_number("sigma_max", sigma_max, minimum=0, strict=True)
+        if not sigma_min < sigma_max:
+            raise ValueError(f"FlowNoise needs sigma_min < sigma_max, got {sigma_min!r}, {sigma_max!r}.")
         self.noise_head = noise_head
         self.log_sigma_min, self.log_sigma_max = math.log(sigma_min), math.log(sigma_max)
 
@@ -269,9 +270,7 @@ class DDIM(TransitionKernel):
 
     def __init__(self, eta: float = 1.0, alpha_bar: Callable[[Tensor], Tensor] = vp_alpha_bar) -> None:
         super().__init__()
-        if not (math.isfinite(eta) and eta >= 0):
-            raise ValueError(f"DDIM needs a finite eta >= 0, got {eta!r}.")
-        self.eta = eta
+        self.eta = check_number("eta", eta, minimum=0)
         self.alpha_bar = alpha_bar
         self.stochastic = eta > 0
 

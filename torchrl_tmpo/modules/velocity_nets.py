@@ -14,6 +14,8 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_tmpo.checks import check_number
+
 __all__ = ["sinusoidal_time_embedding", "MLPVelocity", "ChunkVelocity"]
 
 
@@ -174,8 +176,7 @@ class ChunkVelocity(nn.Module):
             )
         if observations.shape[0] < 2:
             raise ValueError(f"set_observation_normalization needs at least 2 observations, got {observations.shape[0]}.")
-        if not min_scale > 0:
-            raise ValueError(f"min_scale must be positive, got {min_scale!r}.")
+        min_scale = check_number("min_scale", min_scale, minimum=0, strict=True)
         observations = observations.to(self.observation_loc)
         self.observation_loc.copy_(observations.mean(0))
         self.observation_scale.copy_(observations.std(0).clamp_min(min_scale))

@@ -1,36 +1,46 @@
-"""What both group losses share: keys, layout reading, actor scoring, reference KL."""
+"""The core of the group losses: keys, layout reading, actor scoring, reference KL, ``micro_batch``.
+
+A loss over trajectory groups subclasses :class:`TrajectoryGroupLoss` and writes its forward
+math, :meth:`TrajectoryGroupLoss.loss_terms`, once: the core reads and validates the batch,
+scores the transitions, adds the reference KL, and derives the two-pass (``micro_batch``)
+gradient from that same function with autograd.
+"""
 
 from __future__ import annotations
 
 import inspect
-import numbers
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
-from tensordict import NestedKey, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
 
-from torchrl_tmpo.checks import DeferredCheck
-from torchrl_tmpo.checks import non_finite_check as _non_finite_check
-from torchrl_tmpo.checks import raise_first_failure as _raise_first_failure
+from torchrl_tmpo.checks import (
+    DeferredCheck,
+    check_choice,
+    check_integer,
+    check_number,
+    non_finite_check,
+    raise_first_failure,
+)
 from torchrl_tmpo.data.keys import TORCHRL_SAMPLE_LOG_PROB_KEYS
 from torchrl_tmpo.data.trajectory_groups import (
     LOG_PROB_REDUCTION_CODES,
     MissingEntryError,
     TrajectoryGroupKeys,
-    _read_layout,
     group_by_id,
+    read_layout,
 )
 from torchrl_tmpo.objectives.functional import (
-    _check_eps,
-    _indistinguishable,
-    _scatter_to_transitions,
     gaussian_kl,
+    indistinguishable_groups,
     informative_groups,
+    path_scores,
+    used_transitions,
 )
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_two_pass_loss
 
@@ -48,7 +58,7 @@ _IDENTICAL_TRAJECTORIES = (
 
 
 class GroupBatch(NamedTuple):
-    """The validated entries of one trajectory-group batch (:meth:`TrajectoryGroupLoss._read_groups`).
+    """The validated entries of one trajectory-group batch, as :meth:`TrajectoryGroupLoss.loss_terms` gets them.
 
     Attributes:
         transitions: sub-TensorDict of batch ``[*groups, U]``.
@@ -63,6 +73,8 @@ class GroupBatch(NamedTuple):
         used_index: ``[num_used]`` long indices of the used transitions in
             ``transitions.reshape(-1)``, or None when every transition is used.
         num_used: how many transitions are used (a Python int, read in the validation sync).
+        reference_scores: ``[*groups, K]`` path scores of the reference actor's log-densities
+            (detached, checked finite), for the losses that read them; None otherwise.
     """
 
     transitions: TensorDictBase
@@ -74,14 +86,15 @@ class GroupBatch(NamedTuple):
     used: torch.Tensor
     used_index: torch.Tensor | None
     num_used: int
+    reference_scores: torch.Tensor | None = None
 
 
 def _check_and_read(checks: Sequence[DeferredCheck], values: Sequence[torch.Tensor]) -> list[int]:
     """Deferred checks plus integer scalars read back in one host sync.
 
-    As :func:`~torchrl_tmpo.data.trajectory_groups._raise_first_failure`, whose flags are
-    booleans; here the batch's count of used transitions rides along in the same readback,
-    so that skipping unused transitions costs no extra sync.
+    As :func:`~torchrl_tmpo.checks.raise_first_failure`, whose flags are booleans; here the
+    batch's count of used transitions rides along in the same readback, so that skipping
+    unused transitions costs no extra sync.
     """
     verdicts = [bad.any() for bad, _ in checks]
     scalars = [*verdicts, *(value.reshape(()) for value in values)]
@@ -111,22 +124,23 @@ def _wrap_hint(actor: nn.Module) -> str:
     )
 
 
-def _validated_micro_batch(micro_batch: object) -> int | None:
-    """Both losses' ``micro_batch`` rule: None or a positive integer, never a bool."""
-    if micro_batch is None:
-        return None
-    # bool is an int subclass: micro_batch=True would silently mean chunks of 1.
-    if isinstance(micro_batch, bool) or not isinstance(micro_batch, numbers.Integral):
-        raise TypeError(f"micro_batch must be a positive int (transitions per chunk) or None, got {micro_batch!r}.")
-    if micro_batch < 1:
-        raise ValueError(f"micro_batch must be a positive int or None, got {micro_batch!r}.")
-    return int(micro_batch)
-
-
 class TrajectoryGroupLoss(LossModule):
-    """Base of the losses that read the trajectory-group TensorDict.
+    """The core of the losses that read the trajectory-group TensorDict.
 
-    Subclasses implement :meth:`forward`. The actor is any ``nn.Module`` with
+    A loss is its forward math alone: a subclass sets :attr:`term_keys` and writes
+    :meth:`loss_terms`, which maps the per-transition log-densities (and the trajectory
+    scores built from them) to its ``loss_*`` values and detached diagnostics. The core's
+    :meth:`forward` reads and validates the batch, scores the used transitions, calls
+    :meth:`loss_terms` once, and adds the reference KL (``loss_kl_to_ref``, ``kl_to_ref``)
+    when ``kl_to_ref_coeff`` is set. With ``micro_batch`` it calls the same function on a
+    detached leaf of the log-densities and takes each ``loss_*`` value's gradient w.r.t. it
+    with autograd: those are the per-transition coefficients of the two-pass backward
+    (:func:`~torchrl_tmpo.objectives.two_pass.linear_two_pass_loss`), exact because a
+    ``loss_*`` value depends on the parameters only through the log-densities. So every
+    loss gets ``micro_batch`` for free. ``out_keys`` lists the outputs, and TorchRL's
+    ``select_out_keys`` / ``reset_out_keys`` keep some of them.
+
+    The actor is any ``nn.Module`` with
     ``log_prob(transitions[, reduction=...]) -> Tensor`` returning one
     log-density per transition, of shape ``transitions.batch_size``. A reference
     KL additionally needs either ``kl_to(reference_actor, transitions, *, reduction)
@@ -178,7 +192,30 @@ class TrajectoryGroupLoss(LossModule):
             reach only the actor's parameters (not tensors upstream of the input). As
             with an ordinary graph, a second ``backward()`` raises unless the first
             passed ``retain_graph=True``.
+
+    Examples:
+        A new loss (here: minus the mean score of each group's best trajectory):
+
+        >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+        >>> from torchrl_tmpo.toys import GaussianStepActor
+        >>> class BestOfGroupLoss(TrajectoryGroupLoss):
+        ...     term_keys = ("loss_best",)
+        ...
+        ...     def loss_terms(self, log_prob, scores, batch):
+        ...         best = batch.reward.argmax(-1, keepdim=True)
+        ...         return {"loss_best": -scores.gather(-1, best).mean()}
+        >>> actor = GaussianStepActor(event_dim=2)
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=2, group_size=4,
+        ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
+        >>> td = next(iter(collector))
+        >>> one_pass = BestOfGroupLoss(actor)(td)["loss_best"]
+        >>> two_pass = BestOfGroupLoss(actor, micro_batch=5)(td)["loss_best"]
+        >>> torch.allclose(one_pass, two_pass), two_pass.requires_grad
+        (True, True)
     """
+
+    term_keys: tuple[str, ...] = ()
+    """The keys :meth:`loss_terms` returns, in order; :attr:`out_keys` adds the reference KL's."""
 
     @dataclass
     class _AcceptedKeys(TrajectoryGroupKeys):
@@ -227,21 +264,21 @@ class TrajectoryGroupLoss(LossModule):
         micro_batch: int | None = None,
     ) -> None:
         super().__init__()
-        micro_batch = _validated_micro_batch(micro_batch)
+        # bool is an int subclass: micro_batch=True would silently mean chunks of 1 (refused).
+        micro_batch = check_integer("micro_batch", micro_batch, minimum=1, allow_none=True)
         if not callable(getattr(actor, "log_prob", None)):
             raise TypeError(
                 f"{type(self).__name__} needs an actor with a log_prob(transitions) method; "
                 f"{type(actor).__name__} has none."
             )
-        if score_reduction not in _SCORE_REDUCTIONS:
-            raise ValueError(f"score_reduction must be one of {_SCORE_REDUCTIONS}, got {score_reduction!r}.")
+        check_choice("score_reduction", score_reduction, _SCORE_REDUCTIONS)
         takes_reduction = "reduction" in inspect.signature(actor.log_prob).parameters
         if score_reduction != "sum" and not takes_reduction:
             raise ValueError(
                 f"score_reduction={score_reduction!r} needs actor.log_prob to accept reduction=; "
                 f"{type(actor).__name__}.log_prob does not.{_wrap_hint(actor)}"
             )
-        _check_eps(reward_eps, "reward_eps")
+        check_number("reward_eps", reward_eps, minimum=0)
         self.reward_eps = reward_eps
         self.micro_batch = micro_batch
         self.actor_network = actor
@@ -301,10 +338,161 @@ class TrajectoryGroupLoss(LossModule):
             if not name.startswith(prefix + ("." if prefix else "") + "reference_actor."):
                 yield name, param
 
+    # ------------------------------------------------------------------ the loss: forward math only
+
+    def loss_terms(self, log_prob: torch.Tensor, scores: torch.Tensor, batch: GroupBatch) -> dict[str, torch.Tensor]:
+        """The loss's forward math: its ``loss_*`` values and diagnostics (subclasses write it).
+
+        Called once per :meth:`forward`, on a validated batch. The ``loss_*`` values must
+        depend on the actor's parameters only through ``log_prob`` (and ``scores``, built
+        from it): that is what lets the core derive the ``micro_batch`` gradient from this
+        function with autograd. The other entries are diagnostics; the core detaches them.
+
+        Args:
+            log_prob: ``[*groups, U]`` log-densities of the transitions under the current
+                parameters (differentiable); transitions no path reads with a non-zero weight
+                are not scored and hold 0 (or :meth:`_unused_log_prob`).
+            scores: ``[*groups, K]`` trajectory scores,
+                :func:`~torchrl_tmpo.objectives.functional.path_scores` of ``log_prob``
+                (checked finite).
+            batch: the batch's validated entries (:class:`GroupBatch`).
+
+        Returns:
+            A dict of scalar tensors with the keys :attr:`term_keys`.
+        """
+        raise NotImplementedError(f"{type(self).__name__} must implement loss_terms(log_prob, scores, batch).")
+
+    @property
+    def _reads_sample_log_prob(self) -> bool:
+        """Whether this loss, as configured, reads the recorded (sampling-time) log-densities."""
+        return False
+
+    def _prepare_batch(self, batch: GroupBatch) -> GroupBatch:
+        """The batch :meth:`loss_terms` sees (called once per forward, before scoring the actor)."""
+        return batch
+
+    def _unused_log_prob(self, batch: GroupBatch) -> torch.Tensor | None:
+        """``[*groups, U]`` values held at the unused transitions of ``log_prob`` (None: 0)."""
+        return None
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Reads one batch and returns the loss terms, the reference KL terms and diagnostics.
+
+        Args:
+            tensordict: the trajectory-group TensorDict (or its flat layout with a group id).
+
+        Returns:
+            A TensorDict of scalars with the keys :attr:`out_keys`: ``loss_*`` entries are
+            differentiable, the others detached.
+        """
+        batch = self._read_groups(tensordict, read_sample_log_prob=self._reads_sample_log_prob)
+        if self._reads_reference_log_prob:
+            reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
+            batch = batch._replace(reference_scores=reference_scores)
+        batch = self._prepare_batch(batch)
+        if self.micro_batch is None or not torch.is_grad_enabled():
+            # Without micro_batch, or without a gradient to build (no_grad, inference_mode):
+            # one pass (chunked by micro_batch when set).
+            terms = self._checked_loss_terms(self._log_prob(batch), batch)
+            reference_kl = self._reference_kl_terms(batch)
+        else:
+            terms, reference_kl = self._two_pass_terms(batch)
+        # Losses first, then the reference KL, then the diagnostics.
+        out = {key: value for key, value in terms.items() if key.startswith("loss_")}
+        out.update(reference_kl)
+        out.update({key: value.detach() for key, value in terms.items() if not key.startswith("loss_")})
+        return TensorDict(out, batch_size=[])
+
+    def _log_prob(self, batch: GroupBatch) -> torch.Tensor:
+        """The actor's ``[*groups, U]`` log-densities, on the used transitions only."""
+        return self._per_transition(self._transition_log_prob, batch, fill=self._unused_log_prob(batch))
+
+    def _checked_loss_terms(self, log_prob: torch.Tensor, batch: GroupBatch) -> dict[str, torch.Tensor]:
+        """Scores, checks the scores (one host sync), then :meth:`loss_terms`."""
+        scores = path_scores(log_prob, batch.path_index, batch.path_weight)
+        self._check_scores(scores, batch.informative, batch.reference_scores)
+        return self.loss_terms(log_prob, scores, batch)
+
+    def _two_pass_terms(self, batch: GroupBatch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """:meth:`loss_terms` without a graph through the actor, each ``loss_*`` value wired to a
+        micro-batched backward; and the reference KL terms, wired to the same backward.
+
+        The per-transition coefficient of each ``loss_*`` value is its autograd gradient
+        w.r.t. a detached leaf of the log-densities: ``d loss / d log_prob_u``. Its gradient
+        w.r.t. the parameters is then ``sum_u coef_u grad log_prob_u``, which the backward
+        recomputes ``micro_batch`` transitions at a time.
+        """
+        with torch.no_grad():
+            log_prob = self._log_prob(batch)
+        leaf = log_prob.detach().requires_grad_(True)
+        with torch.enable_grad():
+            terms = self._checked_loss_terms(leaf, batch)
+        loss_keys = [key for key in terms if key.startswith("loss_")]
+        values, linear_terms = [], []
+        for key in loss_keys:
+            value = terms[key]
+            coefficient = None
+            if value.requires_grad:
+                (coefficient,) = torch.autograd.grad(value, leaf, retain_graph=True, allow_unused=True)
+            if coefficient is None:  # a value that does not depend on the log-densities
+                coefficient = torch.zeros_like(leaf)
+            values.append(value.detach())
+            linear_terms.append(LinearTerm(self._transition_log_prob, self._on_used(coefficient, batch)))
+        reference_kl = {}
+        if self.kl_to_ref_coeff is not None:
+            with torch.no_grad():
+                kl_to_ref, kl_term = self._reference_kl_linear_term(batch)
+            values.append(self.kl_to_ref_coeff * kl_to_ref)
+            linear_terms.append(kl_term)
+        losses = self._two_pass_outputs(values, linear_terms, batch)
+        terms = {key: losses[loss_keys.index(key)] if key in loss_keys else value for key, value in terms.items()}
+        if self.kl_to_ref_coeff is not None:
+            reference_kl = {"loss_kl_to_ref": losses[-1], "kl_to_ref": kl_to_ref}
+        return terms, reference_kl
+
+    # ------------------------------------------------------------------ keys
+
     @property
     def in_keys(self) -> list:
         keys = self.tensor_keys
-        return [keys.transitions, keys.episode_reward, keys.path_index, keys.path_weight]
+        in_keys = [keys.transitions, keys.episode_reward, keys.path_index, keys.path_weight]
+        if self._reads_sample_log_prob:
+            in_keys.append((keys.transitions, keys.sample_log_prob))
+        return in_keys
+
+    def _all_out_keys(self) -> list[str]:
+        """Every key :meth:`forward` returns: :attr:`term_keys`, then the reference KL's."""
+        keys = list(self.term_keys)
+        return keys + (["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else [])
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The keys :meth:`forward` returns: all of them, or those kept by ``select_out_keys``.
+
+        Examples:
+            >>> from torchrl_tmpo import TrajectoryMatchingLoss
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> loss = TrajectoryMatchingLoss(GaussianStepActor(event_dim=2))
+            >>> loss.out_keys[:3]
+            ['loss_tm', 'kl', 'frac_informative']
+            >>> loss.select_out_keys("loss_tm", "kl").out_keys
+            ['loss_tm', 'kl']
+            >>> len(loss.reset_out_keys().out_keys)
+            7
+        """
+        selected = self.__dict__.get("_selected_out_keys")
+        return list(selected) if selected is not None else self._all_out_keys()
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        # What TorchRL's select_out_keys / reset_out_keys assign; a forward hook then drops the others.
+        values = list(values)
+        self.__dict__["_selected_out_keys"] = None if values == self._all_out_keys() else values
+
+    @property
+    def _out_keys(self) -> list[str]:
+        # TorchRL's ``out_keys_source``: every key, whatever the selection.
+        return self._all_out_keys()
 
     def _read_groups(self, tensordict: TensorDictBase, *, read_sample_log_prob: bool = False) -> GroupBatch:
         """Reads and validates one batch; every value check, and the count of used
@@ -319,19 +507,19 @@ class TrajectoryGroupLoss(LossModule):
         keys = self.tensor_keys
         if self._is_flat_layout(tensordict):
             tensordict = group_by_id(tensordict, keys=keys)
-        transitions, reward, path_index, path_weight, checks = _read_layout(tensordict, keys)
+        transitions, reward, path_index, path_weight, checks = read_layout(tensordict, keys)
         reward_name = repr(keys.episode_reward)
         if reward.ndim == 0 or reward.shape[-1] < 2:
             raise ValueError(
                 f"{reward_name} has shape {tuple(reward.shape)}: a group needs K >= 2 "
                 "members along the last dimension."
             )
-        checks.append(_non_finite_check(reward, reward_name, "rewards and scores must be finite"))
+        checks.append(non_finite_check(reward, reward_name, "rewards and scores must be finite"))
         sample_log_prob = None
         if read_sample_log_prob:
             sample_log_prob = self._recorded_log_prob(transitions)
             checks.append(
-                _non_finite_check(
+                non_finite_check(
                     sample_log_prob,
                     f"{keys.sample_log_prob!r} inside {keys.transitions!r} (the sampling-time log-density)",
                     "recorded log-densities must be finite",
@@ -340,11 +528,9 @@ class TrajectoryGroupLoss(LossModule):
             checks.extend(self._reduction_checks(transitions))
         checks.extend(self._coefficient_checks())
         num_transitions = transitions.batch_size[-1]
-        # Used: total path weight > 0 (weights are >= 0, which the sync below checks). Indices
-        # clamped: they are not validated before the sync either, and an out-of-range scatter
-        # would fail (or assert on a GPU) before the check could name them.
-        total_weight = _scatter_to_transitions(path_weight, path_index.clamp(0, num_transitions - 1), num_transitions)
-        used = total_weight > 0
+        # Indices clamped: they are not validated before the sync either, and an out-of-range
+        # scatter would fail (or assert on a GPU) before the check could name them.
+        used = used_transitions(path_index.clamp(0, num_transitions - 1), path_weight, num_transitions)
         (num_used,) = _check_and_read(checks, [used.sum()])
         used_index = None
         if num_used < used.numel():
@@ -461,7 +647,7 @@ class TrajectoryGroupLoss(LossModule):
         actor_name = type(self.actor_network).__name__
         transitions_key = self.tensor_keys.transitions
         checks = [
-            _non_finite_check(
+            non_finite_check(
                 scores,
                 f"the trajectory scores (from {actor_name}.log_prob on {transitions_key!r})",
                 "rewards and scores must be finite",
@@ -469,7 +655,7 @@ class TrajectoryGroupLoss(LossModule):
         ]
         if reference_scores is not None:
             checks.append(
-                _non_finite_check(
+                non_finite_check(
                     reference_scores,
                     f"the reference scores (from {type(self.reference_actor).__name__}.log_prob on "
                     f"{transitions_key!r})",
@@ -477,9 +663,9 @@ class TrajectoryGroupLoss(LossModule):
                 )
             )
         flags = [] if self._warned_identical_trajectories else [
-            _indistinguishable(scores, informative).all()
+            indistinguishable_groups(scores, None, informative=informative).all()
         ]
-        if any(_raise_first_failure(checks, flags)):
+        if any(raise_first_failure(checks, flags)):
             self._warned_identical_trajectories = True
             warnings.warn(_IDENTICAL_TRAJECTORIES.format(loss=type(self).__name__), UserWarning, stacklevel=3)
 
@@ -568,7 +754,7 @@ class TrajectoryGroupLoss(LossModule):
             >>> from torchrl_tmpo.toys import GaussianStepActor
             >>> actor = GaussianStepActor(event_dim=2)
             >>> loss = TrajectoryMatchingLoss(actor, target="anchored", reference_actor=copy.deepcopy(actor))
-            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=2, group_size=4,
+            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=2, group_size=4,
             ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
             >>> batch = next(iter(collector))
             >>> td = loss.cache_reference_log_prob(batch)
@@ -671,20 +857,3 @@ class TrajectoryGroupLoss(LossModule):
         """The no-grad ``values``, differentiable through a micro-batched recomputation of ``terms``."""
         params = [p for p in self.actor_network.parameters() if p.requires_grad]
         return linear_two_pass_loss(values, terms, batch.transitions, params, self.micro_batch, batch.used_index)
-
-    def _two_pass_with_reference_kl(
-        self, loss_key: str, value: torch.Tensor, term: LinearTerm, batch: GroupBatch
-    ) -> dict[str, torch.Tensor]:
-        """``{loss_key: value}`` (+ ``loss_kl_to_ref`` and ``kl_to_ref``), wired to one two-pass
-        backward; the reference KL (when configured) is computed here, without a graph."""
-        values, terms = [value], [term]
-        if self.kl_to_ref_coeff is not None:
-            with torch.no_grad():
-                kl_to_ref, kl_term = self._reference_kl_linear_term(batch)
-            values.append(self.kl_to_ref_coeff * kl_to_ref)
-            terms.append(kl_term)
-        losses = self._two_pass_outputs(values, terms, batch)
-        out = {loss_key: losses[0]}
-        if self.kl_to_ref_coeff is not None:
-            out["loss_kl_to_ref"], out["kl_to_ref"] = losses[1], kl_to_ref
-        return out

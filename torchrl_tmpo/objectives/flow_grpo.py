@@ -3,22 +3,19 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from torchrl_tmpo.checks import check_number
 from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
-    _advantage,
-    _check_eps,
-    group_relative_policy_credit,
+    _statistics_dtype,
+    group_advantage,
     group_relative_policy_loss,
     informative_groups,
     kl_penalized_rewards,
     masked_mean,
     path_scores,
-    statistics_dtype,
 )
-from torchrl_tmpo.objectives.two_pass import LinearTerm
 
 __all__ = ["FlowGRPOLoss"]
 
@@ -69,9 +66,8 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         micro_batch: if set (a positive int), the two-pass exact gradient, as in
             :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The clipped surrogate
             is not linear in ``log_prob``, but after the no-grad pass its derivative w.r.t.
-            each transition's ``log_prob`` is known
-            (:func:`~torchrl_tmpo.objectives.functional.group_relative_policy_credit`:
-            ``-A r`` where the unclipped branch is active, 0 where the clip is), so the
+            each transition's ``log_prob`` is known (``-A r`` where the unclipped branch is
+            active, 0 where the clip is; the core takes it with autograd), so the
             micro-batched backward gives the one-pass gradient. Memory flat in K and U;
             gradients reach only the actor's parameters.
 
@@ -86,7 +82,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         >>> from torchrl_tmpo.toys import GaussianStepActor
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = FlowGRPOLoss(actor, clip_epsilon=0.2)
-        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=4, group_size=8,
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=4, group_size=8,
         ...                                       contexts=torch.zeros(4, 2), sample_kwargs={"num_steps": 3})
         >>> td = next(iter(collector))
         >>> out = loss(td)
@@ -96,6 +92,8 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
     """
 
     _schedulable_buffers = frozenset({"clip_epsilon", "kl_to_ref_coeff", "kl_in_reward_coeff"})
+    term_keys = ("loss_objective", "ratio_mean", "clip_fraction", "kl_approx", "advantage_abs_mean",
+                 "frac_informative")
 
     def __init__(
         self,
@@ -113,10 +111,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         if kl_in_reward_coeff is not None:
             if reference_actor is None:
                 raise ValueError("kl_in_reward_coeff was given but reference_actor is None.")
-            if isinstance(kl_in_reward_coeff, bool) or not (
-                isinstance(kl_in_reward_coeff, (int, float)) and 0 <= kl_in_reward_coeff < float("inf")
-            ):
-                raise ValueError(f"kl_in_reward_coeff must be a finite number >= 0, got {kl_in_reward_coeff!r}.")
+            check_number("kl_in_reward_coeff", kl_in_reward_coeff, minimum=0)
         elif reference_actor is not None and kl_to_ref_coeff is None:
             raise ValueError("reference_actor is unused: give kl_to_ref_coeff or kl_in_reward_coeff.")
         super().__init__(
@@ -127,9 +122,8 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             reward_eps=reward_eps,
             micro_batch=micro_batch,
         )
-        if not clip_epsilon > 0:
-            raise ValueError(f"clip_epsilon must be > 0, got {clip_epsilon!r}.")
-        _check_eps(advantage_eps, "advantage_eps")
+        check_number("clip_epsilon", clip_epsilon, minimum=0, strict=True)
+        check_number("advantage_eps", advantage_eps, minimum=0)
         self.register_coeff_buffer("clip_epsilon", clip_epsilon)
         self.advantage_eps = advantage_eps
         if kl_in_reward_coeff is None:
@@ -142,43 +136,40 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         return self.kl_in_reward_coeff is not None
 
     @property
-    def in_keys(self) -> list:
-        return super().in_keys + [(self.tensor_keys.transitions, self.tensor_keys.sample_log_prob)]
+    def _reads_sample_log_prob(self) -> bool:
+        return True
 
-    @property
-    def out_keys(self) -> list[str]:
-        keys = ["loss_objective", "ratio_mean", "clip_fraction", "kl_approx",
-                "advantage_abs_mean", "frac_informative"]
-        keys += ["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else []
-        return keys + (["kl_in_reward"] if self.kl_in_reward_coeff is not None else [])
+    def _all_out_keys(self) -> list[str]:
+        return super()._all_out_keys() + (["kl_in_reward"] if self.kl_in_reward_coeff is not None else [])
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        batch = self._read_groups(tensordict, read_sample_log_prob=True)
-        kl_in_reward = reference_scores = None
-        if self.kl_in_reward_coeff is not None:
-            batch, reference_scores, kl_in_reward = self._penalize_rewards(batch)
-        advantage = _advantage(batch.reward, self.advantage_eps, batch.informative)
-        if self.micro_batch is None:
-            log_prob = self._log_prob(batch)
-            self._check_scores(path_scores(log_prob.detach(), batch.path_index, batch.path_weight), batch.informative,
-                              reference_scores)
-            out = {"loss_objective": self._objective(log_prob, advantage, batch)}
-            out.update(self._reference_kl_terms(batch))
-        else:
-            with torch.no_grad():
-                log_prob = self._log_prob(batch)
-                self._check_scores(path_scores(log_prob, batch.path_index, batch.path_weight), batch.informative,
-                                  reference_scores)
-                value = self._objective(log_prob, advantage, batch)
-                credit = group_relative_policy_credit(
-                    log_prob, batch.sample_log_prob, advantage, batch.path_index, batch.path_weight,
-                    self.clip_epsilon.detach(),
-                )
-                term = LinearTerm(self._transition_log_prob, self._on_used(credit, batch))
-            out = self._two_pass_with_reference_kl("loss_objective", value, term, batch)
+    def _prepare_batch(self, batch: GroupBatch) -> GroupBatch:
+        """With ``kl_in_reward_coeff``: the KL-penalized rewards, and their informative mask."""
+        if self.kl_in_reward_coeff is None:
+            return batch
+        reward = kl_penalized_rewards(batch.reward, self._sample_scores(batch), batch.reference_scores,
+                                      self.kl_in_reward_coeff.detach())
+        return batch._replace(reward=reward, informative=informative_groups(reward, self.reward_eps))
+
+    @staticmethod
+    def _sample_scores(batch: GroupBatch) -> torch.Tensor:
+        return path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
+
+    def _unused_log_prob(self, batch: GroupBatch) -> torch.Tensor:
+        # Unused transitions hold the recorded value (ratio 1, weight 0): no ratio there can
+        # overflow into a NaN.
+        return batch.sample_log_prob
+
+    def loss_terms(self, log_prob: torch.Tensor, scores: torch.Tensor, batch: GroupBatch) -> dict[str, torch.Tensor]:
+        """``loss_objective``, the path-weighted clipped surrogate, and the ratio diagnostics."""
+        advantage = group_advantage(batch.reward, self.advantage_eps, informative=batch.informative)
+        out = {
+            "loss_objective": group_relative_policy_loss(
+                log_prob, batch.sample_log_prob, advantage, batch.path_index, batch.path_weight, self.clip_epsilon
+            )
+        }
         used = batch.used
         with torch.no_grad():
-            dtype = statistics_dtype(log_prob, batch.sample_log_prob)
+            dtype = _statistics_dtype(log_prob, batch.sample_log_prob)
             log_ratio = log_prob.detach().to(dtype) - batch.sample_log_prob.to(dtype)
             ratio = log_ratio.exp()
             # Means over the transitions some path uses, without a host sync.
@@ -187,31 +178,14 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             out["kl_approx"] = masked_mean((ratio - 1) - log_ratio, used)
             out["advantage_abs_mean"] = advantage.abs().mean()
             out["frac_informative"] = batch.informative.to(dtype).mean()
-            if kl_in_reward is not None:
-                out["kl_in_reward"] = kl_in_reward
-        return TensorDict(out, batch_size=[])
-
-    def _penalize_rewards(self, batch: GroupBatch) -> tuple[GroupBatch, torch.Tensor, torch.Tensor]:
-        """The batch with KL-penalized rewards (and their informative mask), the reference
-        scores (checked with the policy's) and the mean path KL."""
-        sample_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
-        reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
-        reward = kl_penalized_rewards(batch.reward, sample_scores, reference_scores, self.kl_in_reward_coeff.detach())
-        kl_in_reward = (sample_scores.to(reward.dtype) - reference_scores.to(reward.dtype)).mean()
-        batch = batch._replace(reward=reward, informative=informative_groups(reward, self.reward_eps))
-        return batch, reference_scores, kl_in_reward
-
-    def _log_prob(self, batch: GroupBatch) -> torch.Tensor:
-        """``log_prob`` on the used transitions; unused ones hold the recorded value (ratio 1,
-        weight 0), so no ratio there can overflow into a NaN."""
-        return self._per_transition(self._transition_log_prob, batch, fill=batch.sample_log_prob)
-
-    def _objective(self, log_prob: torch.Tensor, advantage: torch.Tensor, batch: GroupBatch) -> torch.Tensor:
-        return group_relative_policy_loss(
-            log_prob, batch.sample_log_prob, advantage, batch.path_index, batch.path_weight, self.clip_epsilon
-        )
+            if self.kl_in_reward_coeff is not None:
+                sample_scores = self._sample_scores(batch)
+                out["kl_in_reward"] = (sample_scores.to(batch.reward.dtype)
+                                       - batch.reference_scores.to(batch.reward.dtype)).mean()
+        return out
 
     def _coefficient_checks(self):
         # clip_epsilon is schedulable: checked with the batch, in the same host sync.
         clip = self.clip_epsilon.detach()
-        return [(~(clip > 0), lambda: f"clip_epsilon must be > 0, got {clip.item()}.")]
+        return [(~(torch.isfinite(clip) & (clip > 0)),
+                 lambda: f"clip_epsilon must be a finite number > 0, got {clip.item()}.")]

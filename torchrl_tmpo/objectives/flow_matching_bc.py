@@ -10,6 +10,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 from tqdm import tqdm
 
+from torchrl_tmpo.checks import check_choice
 from torchrl_tmpo.data.keys import DemonstrationKeys
 from torchrl_tmpo.data.trajectory_groups import MissingEntryError
 
@@ -58,8 +59,7 @@ class FlowMatchingBCLoss(LossModule):
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
-        if time_sampling not in ("uniform", "logit_normal"):
-            raise ValueError(f"time_sampling must be 'uniform' or 'logit_normal', got {time_sampling!r}.")
+        check_choice("time_sampling", time_sampling, ("uniform", "logit_normal"))
         self.velocity_net = velocity_net
         self.time_sampling = time_sampling
         self.generator = generator

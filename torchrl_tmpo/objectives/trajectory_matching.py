@@ -3,32 +3,81 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from torchrl_tmpo.checks import check_choice, check_number
 from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
-    MatchingTerms,
-    _check_beta,
-    _check_eps,
-    _log_target,
-    credit_from_terms,
-    diagnostics_from_terms,
+    _statistics_dtype,
+    boltzmann_log_target,
     masked_mean,
+    matching_diagnostics,
+    matching_kl,
     path_scores,
-    statistics_dtype,
-    terms_from_log_target,
-    transition_credit,
 )
-from torchrl_tmpo.objectives.two_pass import LinearTerm
 
-__all__ = ["RECOMMENDED_BETA", "TrajectoryMatchingLoss"]
-
-_TARGETS = ("paper", "anchored")
+__all__ = ["RECOMMENDED_BETA", "AnchoredTarget", "PaperTarget", "TrajectoryMatchingLoss"]
 
 #: Inverse temperature of :meth:`TrajectoryMatchingLoss.recommended` (raw rewards), chosen by
 #: ``examples/frontier.py`` on the tuning seeds (100-102) of WallDetour.
 RECOMMENDED_BETA = 1.0
+
+
+class PaperTarget:
+    """The paper's target: ``q = softmax(beta R~)`` against ``p = softmax(s)``.
+
+    A target maps the policy's trajectory scores to the scores matched against it and the
+    log-prior of the target (None: none); :class:`TrajectoryMatchingLoss` resolves its
+    ``target`` string to one of these once, in ``__init__``.
+
+    Examples:
+        >>> scores = torch.tensor([[-1.0, -2.0]])
+        >>> PaperTarget()(scores, None)
+        (tensor([[-1., -2.]]), None)
+    """
+
+    name = "paper"
+    reads_reference = False  # neither the reference nor the recorded log-densities
+
+    def check(self, reference_actor: nn.Module | None, kl_to_ref_coeff: float | None) -> None:
+        """Refuses a reference actor that nothing would read."""
+        if reference_actor is not None and kl_to_ref_coeff is None:
+            raise ValueError("reference_actor is unused: give kl_to_ref_coeff or target='anchored'.")
+
+    def __call__(self, scores: torch.Tensor, batch: GroupBatch | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        return scores, None
+
+
+class AnchoredTarget(PaperTarget):
+    """Matches ``pi_ref * exp(beta R~)`` through importance weights against the sampling policy.
+
+    ``log q = beta R~ + s_ref - s_old + c`` and ``log p = s - s_old + c``, with ``s_old`` the
+    path scores of the recorded log-densities and ``s_ref`` the reference's. Its fixed point
+    is the KL-regularized optimum ``pi ∝ pi_ref exp(beta R~)``.
+
+    Examples:
+        >>> from torchrl_tmpo.objectives.common import GroupBatch
+        >>> index, weight = torch.tensor([[[0], [1]]]), torch.ones(1, 2, 1)
+        >>> batch = GroupBatch(None, None, index, weight, torch.tensor([[-1.0, -3.0]]), None, None, None, 2,
+        ...                    reference_scores=torch.tensor([[-2.0, -2.0]]))
+        >>> AnchoredTarget()(torch.tensor([[-1.5, -2.5]]), batch)
+        (tensor([[-0.5000,  0.5000]]), tensor([[-1.,  1.]]))
+    """
+
+    name = "anchored"
+    reads_reference = True
+
+    def check(self, reference_actor: nn.Module | None, kl_to_ref_coeff: float | None) -> None:
+        """Needs a reference actor (the policy to anchor to)."""
+        if reference_actor is None:
+            raise ValueError("target='anchored' needs a reference_actor (the policy to anchor to).")
+
+    def __call__(self, scores: torch.Tensor, batch: GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        old_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
+        return scores - old_scores, batch.reference_scores - old_scores
+
+
+_TARGETS = {target.name: target for target in (PaperTarget(), AnchoredTarget())}
 
 
 class TrajectoryMatchingLoss(TrajectoryGroupLoss):
@@ -92,7 +141,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         >>> from torchrl_tmpo.toys import GaussianStepActor
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = TrajectoryMatchingLoss(actor, beta=1.0)
-        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=4, group_size=8,
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=4, group_size=8,
         ...                                       contexts=torch.zeros(4, 2), sample_kwargs={"num_steps": 3})
         >>> td = next(iter(collector))
         >>> out = loss(td)
@@ -105,6 +154,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
     """
 
     _schedulable_buffers = frozenset({"beta", "kl_to_ref_coeff"})
+    term_keys = ("loss_tm", "kl", "frac_informative", "target_entropy", "policy_entropy", "policy_max_prob",
+                 "score_std")
 
     def __init__(
         self,
@@ -128,16 +179,11 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             reward_eps=reward_eps,
             micro_batch=micro_batch,
         )
-        _check_beta(beta)
-        _check_eps(standardize_eps, "standardize_eps")
-        if target not in _TARGETS:
-            raise ValueError(f"target must be one of {_TARGETS}, got {target!r}.")
-        if target == "anchored" and reference_actor is None:
-            raise ValueError("target='anchored' needs a reference_actor (the policy to anchor to).")
-        if target == "paper" and reference_actor is not None and kl_to_ref_coeff is None:
-            raise ValueError("reference_actor is unused: give kl_to_ref_coeff or target='anchored'.")
+        check_number("beta", beta, minimum=0)
+        check_number("standardize_eps", standardize_eps, minimum=0)
+        self._target = _TARGETS[check_choice("target", target, tuple(_TARGETS))]
+        self._target.check(reference_actor, kl_to_ref_coeff)
         self.register_coeff_buffer("beta", beta)
-        self.target = target
         self.standardize_rewards = standardize_rewards
         self.standardize_eps = standardize_eps
 
@@ -186,69 +232,37 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
                    **kwargs)
 
     @property
+    def target(self) -> str:
+        """The target's name, ``"paper"`` or ``"anchored"`` (the constructor's ``target``)."""
+        return self._target.name
+
+    @property
     def _reads_reference_log_prob(self) -> bool:
-        return self.target == "anchored"
+        return self._target.reads_reference
 
     @property
-    def in_keys(self) -> list:
-        keys = super().in_keys
-        if self.target == "anchored":
-            keys.append((self.tensor_keys.transitions, self.tensor_keys.sample_log_prob))
-        return keys
-
-    @property
-    def out_keys(self) -> list[str]:
-        keys = ["loss_tm", "kl", "frac_informative", "target_entropy", "policy_entropy",
-                "policy_max_prob", "score_std"]
-        return keys + (["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else [])
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        batch = self._read_groups(tensordict, read_sample_log_prob=self.target == "anchored")
-        if self.micro_batch is None:
-            terms, scores = self._terms(self._per_transition(self._transition_log_prob, batch), batch)
-            out = {"loss_tm": masked_mean(terms.kl, terms.informative)}
-            out.update(self._reference_kl_terms(batch))
-        else:
-            out, terms, scores = self._two_pass_forward(batch)
-        out.update(diagnostics_from_terms(terms, scores))
-        return TensorDict(out, batch_size=[])
+    def _reads_sample_log_prob(self) -> bool:
+        return self._target.reads_reference
 
     def _coefficient_checks(self):
         # beta is schedulable (loss.beta = ...): checked with the batch, in the same host sync.
         beta = self.beta.detach()
-        return [(~torch.isfinite(beta) | (beta < 0), lambda: f"beta must be a finite scalar >= 0, got {beta.item()}.")]
+        return [(~torch.isfinite(beta) | (beta < 0), lambda: f"beta must be a finite number >= 0, got {beta.item()}.")]
 
-    def _terms(self, log_prob: torch.Tensor, batch: GroupBatch) -> tuple[MatchingTerms, torch.Tensor]:
-        """Scores, validates and anchors (if asked) ``log_prob``, and computes the matching terms.
+    def loss_terms(self, log_prob: torch.Tensor, scores: torch.Tensor, batch: GroupBatch) -> dict[str, torch.Tensor]:
+        """``loss_tm``, the mean KL(q || p) over informative groups, and the matching diagnostics.
 
-        The log-target is computed here once per forward and handed on as a tensor: the KL,
-        the credit (two-pass) and the diagnostics all read these terms.
-
-        Returns ``(terms, policy scores)``: unchanged scores for the paper's target. The
-        anchored target matches ``pi_ref * exp(beta R~)`` with importance weights against
-        the sampling policy: ``log q = beta R~ + s_ref - s_old + c`` and ``log p = s - s_old + c``.
+        The target (:class:`PaperTarget`, :class:`AnchoredTarget`) gives the matched scores and
+        the target's log-prior; the log-target is computed once per forward (in the wider of
+        float32 and the scores' and rewards' dtypes), with uniform reward logits on
+        uninformative groups.
         """
-        scores = path_scores(log_prob, batch.path_index, batch.path_weight)
-        prior, reference_scores = None, None
-        if self.target == "anchored":
-            reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
-        self._check_scores(scores, batch.informative, reference_scores)
-        if self.target == "anchored":
-            old_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
-            scores, prior = scores - old_scores, reference_scores - old_scores
-        log_target = _log_target(
-            batch.reward, self.beta.detach(), self.standardize_eps, prior, self.standardize_rewards,
-            batch.informative, statistics_dtype(scores, batch.reward, prior),
+        scores, prior = self._target(scores, batch)
+        dtype = _statistics_dtype(scores, batch.reward, prior)
+        log_target = boltzmann_log_target(
+            batch.reward.to(dtype), self.beta.detach(), self.standardize_eps, prior, self.standardize_rewards,
+            informative=batch.informative,
         )
-        return terms_from_log_target(scores, log_target, batch.informative), scores
-
-    def _two_pass_forward(self, batch: GroupBatch):
-        with torch.no_grad():
-            terms, scores = self._terms(self._per_transition(self._transition_log_prob, batch), batch)
-            loss_value = masked_mean(terms.kl, terms.informative)
-            credit = transition_credit(
-                credit_from_terms(terms), batch.path_index, batch.path_weight, batch.transitions.batch_size[-1]
-            )
-            term = LinearTerm(self._transition_log_prob, self._on_used(credit, batch))
-        out = self._two_pass_with_reference_kl("loss_tm", loss_value, term, batch)
-        return out, terms, scores
+        out = {"loss_tm": masked_mean(matching_kl(scores, log_target), batch.informative)}
+        out.update(matching_diagnostics(scores, log_target, batch.informative))
+        return out

@@ -1,18 +1,19 @@
 """The two-pass exact gradient: forward without a graph, backward in micro-batches.
 
-Because ``dL / d l(u)`` is a known coefficient per transition (``transition_credit``),
-the gradient of a loss that is linear in the per-transition terms equals the
-gradient of ``sum_u coef_u * term_u`` evaluated chunk by chunk. :func:`two_pass_loss`
-packages that as an ordinary differentiable tensor: its value comes from a
-no-grad pass, and calling ``.backward()`` on it recomputes the transitions in
+Once the per-transition terms ``l(u)`` are known, ``dL / d l(u)`` is a known coefficient per
+transition (the losses take it with autograd, w.r.t. a detached leaf of the terms:
+:class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`), so the gradient of the loss w.r.t.
+the parameters equals the gradient of ``sum_u coef_u * term_u``, evaluated chunk by chunk.
+:func:`two_pass_loss` packages that as an ordinary differentiable tensor: its value comes
+from a no-grad pass, and calling ``.backward()`` on it recomputes the transitions in
 micro-batches, so peak memory is that of one micro-batch whatever K and U are.
 
 :func:`linear_two_pass_loss` is the generic form both group losses use: given, for each
 loss value, a per-transition term function (``actor.log_prob``, a per-transition KL) and
 the coefficient of each transition's term (``d value / d term_u``, known after the no-grad
 pass), it returns the values wired to :func:`linear_terms_gradient`. The loss need not be
-linear in the terms, only its gradient must be expressible by such coefficients (exact for
-the matching KL and for PPO's clipped surrogate once the ratios are known).
+linear in the terms: by the chain rule its gradient is always expressible by such
+coefficients, as long as it depends on the parameters only through the terms.
 """
 
 from __future__ import annotations

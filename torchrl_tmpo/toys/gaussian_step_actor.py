@@ -9,8 +9,8 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_tmpo.checks import check_choice, check_integer, check_number
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
-from torchrl_tmpo.checks import check_integer
 from torchrl_tmpo.modules.flow_sampler import condition_batch_size
 
 __all__ = ["GaussianStepActor"]
@@ -21,9 +21,8 @@ _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 def _reduce_event(value: Tensor, reduction: str) -> Tensor:
     if reduction == "sum":
         return value.sum(-1)
-    if reduction == "mean":
-        return value.mean(-1)
-    raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}.")
+    check_choice("reduction", reduction, ("sum", "mean"))
+    return value.mean(-1)
 
 
 class GaussianStepActor(nn.Module):
@@ -74,12 +73,13 @@ class GaussianStepActor(nn.Module):
         keys: TransitionKeys | None = None,
     ) -> None:
         super().__init__()
-        if reduction not in LOG_PROB_REDUCTION_CODES:
-            raise ValueError(f"reduction must be one of {tuple(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
+        self.reduction = check_choice("reduction", reduction, tuple(LOG_PROB_REDUCTION_CODES))
+        event_dim = check_integer("event_dim", event_dim, minimum=1)
+        hidden = check_integer("hidden", hidden, minimum=1)
+        std = check_number("std", std, minimum=0, strict=True)
         self.event_dim = event_dim
         self.event_shape = (event_dim,)
         self.num_steps = check_integer("num_steps", num_steps, minimum=1)
-        self.reduction = reduction
         self.net = nn.Sequential(nn.Linear(event_dim + 1, hidden), nn.Tanh(), nn.Linear(hidden, event_dim))
         log_std = torch.full((event_dim,), math.log(std))
         self.log_std = nn.Parameter(log_std) if learn_std else nn.Buffer(log_std)

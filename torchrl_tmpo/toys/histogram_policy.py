@@ -9,6 +9,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torch import Tensor, nn
 
+from torchrl_tmpo.checks import check_choice, check_integer, check_number
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
 
 __all__ = ["HistogramPolicy"]
@@ -64,10 +65,11 @@ class HistogramPolicy(nn.Module):
         keys: TransitionKeys | None = None,
     ) -> None:
         super().__init__()
+        num_bins = check_integer("num_bins", num_bins, minimum=1)
+        low, high = check_number("low", low), check_number("high", high)
         if not high > low:
             raise ValueError(f"HistogramPolicy needs high > low, got low={low}, high={high}.")
-        if reduction not in LOG_PROB_REDUCTION_CODES:
-            raise ValueError(f"reduction must be one of {tuple(LOG_PROB_REDUCTION_CODES)}, got {reduction!r}.")
+        reduction = check_choice("reduction", reduction, tuple(LOG_PROB_REDUCTION_CODES))
         self.logits = nn.Parameter(torch.zeros(num_bins))
         self.low, self.high, self.num_bins = low, high, num_bins
         self.width = (high - low) / num_bins

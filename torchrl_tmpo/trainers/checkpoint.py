@@ -45,7 +45,8 @@ def save_checkpoint(state: Mapping[str, Any], path: str | os.PathLike) -> None:
         path: the checkpoint file; its folder is created if needed.
 
     Examples:
-        >>>         >>> path = Path(tempfile.mkdtemp()) / "run.pt"
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "run.pt"
         >>> save_checkpoint({"iteration": 3, "weight": torch.ones(2)}, path)
         >>> load_checkpoint(path)["iteration"]
         3
@@ -63,7 +64,8 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
             and plain data (it is then never unpickled).
 
     Examples:
-        >>>         >>> path = Path(tempfile.mkdtemp()) / "bad.pt"
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "bad.pt"
         >>> _ = path.write_bytes(b"not a checkpoint")
         >>> load_checkpoint(path)
         Traceback (most recent call last):

@@ -60,7 +60,7 @@ def train_step(
         >>> from torchrl_tmpo.toys import GaussianStepActor
         >>> actor = GaussianStepActor(event_dim=2)
         >>> loss = TrajectoryMatchingLoss(actor)
-        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], num_groups=2, group_size=4,
+        >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=2, group_size=4,
         ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
         >>> batch = next(iter(collector))
         >>> out = train_step(loss, torch.optim.Adam(loss.parameters()), batch, num_epochs=2)

@@ -9,7 +9,7 @@ the robot (``+y`` is its left)::
 
 The LEFT goal is closer to the block's start (0.15 m against 0.25 m, about two Fetch steps of
 at most 5 cm), so reaching it scores slightly more under ``0.9 * success + 0.1 * efficiency``
-(:class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward`, computed by the collector from
+(:class:`~torchrl_tmpo.rewards.SuccessEfficiencyReward`, computed by the collector from
 the recorded ``"success"``). Success: the block rests on the table (its centre at most 1 cm
 above its resting height) with its centre within ``distance_threshold`` (5 cm, Fetch's own)
 of either goal in the table plane; the episode then ends (``terminated``). ``block_left=True``
@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS
+from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS, register_gymnasium_robotics
 
 __all__ = [
     "DUAL_TARGET_FETCH_ID",
@@ -71,7 +71,7 @@ GRIP_POSITION, BLOCK_POSITION, FINGERS = slice(0, 3), slice(3, 6), slice(9, 11)
 
 if HAS_GYMNASIUM_ROBOTICS:  # registered at import (module top level: TorchRL's workers see it too)
     if DUAL_TARGET_FETCH_ID not in gymnasium.registry:
-        gymnasium.register(DUAL_TARGET_FETCH_ID, entry_point="torchrl_tmpo.envs.dual_target_fetch:_make_fetch_core",
+        gymnasium.register(DUAL_TARGET_FETCH_ID, entry_point="torchrl_tmpo.tasks.dual_target.fetch:_make_fetch_core",
                            order_enforce=False, disable_env_checker=True)
 
 
@@ -249,8 +249,7 @@ def make_dual_target_fetch(block_left: bool = False, max_episode_steps: int = 24
         ((25,), (4,), True)
         >>> env.close()
     """
-    if not HAS_GYMNASIUM_ROBOTICS:
-        raise ImportError("the dual-target Fetch task needs gymnasium-robotics: pip install 'torchrl-tmpo[robotics]'.")
+    register_gymnasium_robotics()  # the Fetch core is built from gymnasium-robotics' MujocoFetchEnv
     # No gymnasium TimeLimit / order enforcing / checker: the wrapper counts steps itself.
     return gymnasium.make(DUAL_TARGET_FETCH_ID, block_left=block_left, start_range=start_range,
                           action_repeat=action_repeat, episode_steps=max_episode_steps)
@@ -399,7 +398,7 @@ def dual_target_fetch_demonstrations(
 ) -> TensorDict:
     """Chunked BC data from scripted LEFT and RIGHT pick-and-place episodes (equal numbers).
 
-    The layout of :func:`~torchrl_tmpo.envs.wall_detour_demonstrations`: ``"x"`` ``[M, H, 4]``
+    The layout of :func:`~torchrl_tmpo.tasks.wall_detour_demonstrations`: ``"x"`` ``[M, H, 4]``
     (the next H actions, zeros past the end), ``("cond", "observation")`` ``[M, 25]``,
     ``"target"`` and ``"episode"`` ``[M]`` (for checks; the BC loss reads neither); only
     successful episodes are kept.

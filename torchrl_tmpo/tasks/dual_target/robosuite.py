@@ -7,14 +7,14 @@ env ``"DualTargetLift"``. Seen from the robot (``+y`` is its left)::
         LEFT region           cube start           RIGHT region
      y = start + 0.15           (0, 0)           y = start - 0.25
 
-Same design as the Fetch task (:mod:`torchrl_tmpo.envs.dual_target_fetch`): LEFT is closer,
+Same design as the Fetch task (:mod:`torchrl_tmpo.tasks.dual_target.fetch`): LEFT is closer,
 success is the cube resting on the table (its centre at most 1 cm above its resting height)
 within ``distance_threshold`` (5 cm) of either region's centre in the table plane, the episode
 then ends (``terminated``), the episode reward is computed by the collector
-(:class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward`), and ``block_left=True`` puts a
+(:class:`~torchrl_tmpo.rewards.SuccessEfficiencyReward`), and ``block_left=True`` puts a
 fixed 10 x 10 x 6 cm box on the LEFT region so that the cube cannot be placed there. The
 reached region is recomputed for evaluation from the recorded cube position
-(:func:`~torchrl_tmpo.envs.dual_target_fetch.reached_target` with :func:`robosuite_goal_positions`).
+(:func:`~torchrl_tmpo.tasks.dual_target.fetch.reached_target` with :func:`robosuite_goal_positions`).
 
 Observation (16 values): cube position ``[0:3]``, end-effector position ``[3:6]``, finger
 positions ``[6:8]``, cube and end-effector quaternions. Action: robosuite's ``[-1, 1]^7``
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_tmpo.envs.dual_target_fetch import (
+from torchrl_tmpo.tasks.dual_target.fetch import (
     TARGET_LEFT,
     TARGET_NONE,
     TARGET_RIGHT,
@@ -84,9 +84,9 @@ def register_dual_target_lift() -> type:
     """
     if DUAL_TARGET_LIFT in _registered:
         return _registered[DUAL_TARGET_LIFT]
-    from torchrl_tmpo.envs.robosuite_env import _import_robosuite
+    from torchrl_tmpo.envs.robosuite_env import import_robosuite
 
-    _import_robosuite()
+    import_robosuite()
     from robosuite.environments.manipulation.lift import Lift
     from robosuite.models.objects import BoxObject
     from robosuite.models.tasks import ManipulationTask

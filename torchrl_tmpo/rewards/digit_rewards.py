@@ -18,8 +18,8 @@ import torch
 from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from torchrl_tmpo.envs.digit_classifier import DigitClassifier
-from torchrl_tmpo.envs.digits import DIGIT_IMAGE_SHAPE
+from torchrl_tmpo.rewards.digit_classifier import DigitClassifier
+from torchrl_tmpo.rewards.digits import DIGIT_IMAGE_SHAPE
 
 __all__ = ["DigitCorrectnessReward", "StrokeReward"]
 
@@ -43,8 +43,8 @@ class DigitCorrectnessReward(TensorDictModuleBase):
     """``softmax(classifier(image))[label]``: the probability of the prompted digit (GenEval's role).
 
     Args:
-        classifier: a trained :class:`~torchrl_tmpo.envs.DigitClassifier` (e.g. from
-            :func:`~torchrl_tmpo.envs.load_or_train_digit_classifier`); it is put in eval mode
+        classifier: a trained :class:`~torchrl_tmpo.rewards.DigitClassifier` (e.g. from
+            :func:`~torchrl_tmpo.rewards.load_or_train_digit_classifier`); it is put in eval mode
             and frozen.
         sample_key: the images ``[*B, 1, 8, 8]`` (pixels clipped to ``[-1, 1]`` by the classifier).
         label_key: the prompted digits ``[*B]``, integers in ``0 ... num_classes - 1``.

@@ -4,14 +4,16 @@ A :class:`DualTargetTask` bundles what a dual-target experiment needs from one s
 batched env with shared resets (in distribution or with LEFT blocked), scripted
 demonstrations of both targets, the observation the policy reads, what the collector records
 and how it scores an episode (``0.9 * success + 0.1 * efficiency``,
-:class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward`), which target each episode reached
+:class:`~torchrl_tmpo.rewards.SuccessEfficiencyReward`), which target each episode reached
 (evaluation only), the end-effector paths seen from above, and how the table is drawn. Two
 simulators:
 
-* ``"fetch"``: gymnasium-robotics Fetch (:mod:`torchrl_tmpo.envs.dual_target_fetch`), a
+* ``"fetch"``: gymnasium-robotics Fetch (:mod:`torchrl_tmpo.tasks.dual_target.fetch`), a
   :class:`~torchrl_tmpo.envs.GymnasiumGroupEnv`; ~1k steps/s, episodes of 15-20 steps;
-* ``"robosuite"``: robosuite Panda (:mod:`torchrl_tmpo.envs.dual_target_robosuite`), a
+* ``"robosuite"``: robosuite Panda (:mod:`torchrl_tmpo.tasks.dual_target.robosuite`), a
   ``SerialEnv`` of robosuite envs; ~100-150 steps/s, episodes of 50-60 steps.
+
+Both follow :class:`~torchrl_tmpo.tasks.StrategyTask` (the strategies are the goals).
 
 Examples:
     >>> task = dual_target_task("fetch")
@@ -30,37 +32,41 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
-from torchrl_tmpo.envs import dual_target_fetch as fetch
-from torchrl_tmpo.envs import dual_target_robosuite as robosuite
-from torchrl_tmpo.envs.dual_target_fetch import TARGET_LEFT, TARGET_RIGHT, reached_target
+from torchrl_tmpo.tasks.dual_target import fetch
+from torchrl_tmpo.tasks.dual_target import robosuite
+from torchrl_tmpo.rewards.success_efficiency import SuccessEfficiencyReward
+from torchrl_tmpo.tasks.dual_target.fetch import TARGET_LEFT, TARGET_RIGHT, reached_target
+from torchrl_tmpo.tasks.protocol import StrategyNames, TaskBudget
 
 __all__ = ["DUAL_TARGET_TASKS", "DualTargetTask", "dual_target_task"]
 
 
 @dataclass(frozen=True)
-class DualTargetTask:
+class DualTargetTask(TaskBudget):
     """One dual-target simulator: env, demonstrations, recording, target labels, paths, drawing.
 
+    ``name`` is ``"fetch"`` or ``"robosuite"``; the budget (``max_steps``,
+    ``horizon``, ``execute``) is :class:`~torchrl_tmpo.tasks.TaskBudget`'s.
+
     Attributes:
-        name: ``"fetch"`` or ``"robosuite"``.
-        max_steps, horizon, execute: default step budget L, chunk length H and executed prefix H'.
         action_dim, observation_dim: the policy's action and observation sizes.
         observation_key: the entry the policy reads.
         record_keys: entries the collector records per step.
         block_position, effector_position: ``(start, stop)`` of the block and the end-effector position in
             the observation.
+        normalize_observations: True: world-frame positions that vary by centimetres (standardized, the
+            SFT policy's ID success on Fetch goes from 0.30 to 0.80 on tuning seed 100).
+        names: targets, their share; figures ``paths.png`` and ``target_choice.png``.
     """
 
-    name: str
-    max_steps: int
-    horizon: int
-    execute: int
     action_dim: int
     observation_dim: int
     observation_key: NestedKey = "observation"
     record_keys: tuple = ("observation", "success")
     block_position: tuple[int, int] = (3, 6)
     effector_position: tuple[int, int] = (0, 3)
+    normalize_observations: bool = True
+    names: StrategyNames = StrategyNames("target", "share", "paths.png", "target_choice.png")
 
     def make_env(self, num_envs: int, *, block_left: bool = False, max_steps: int | None = None,
                  group_size: int = 8) -> EnvBase:
@@ -96,15 +102,13 @@ class DualTargetTask:
 
     def episode_reward(self):
         """What ``GroupedCollector(episode_reward=...)`` uses: ``0.9 * success + 0.1 * efficiency``."""
-        from torchrl_tmpo.collectors.episode_rewards import SuccessEfficiencyReward
-
         return SuccessEfficiencyReward()
 
     def goal_positions(self) -> dict[int, np.ndarray]:
         """The LEFT and RIGHT goals' world ``(x, y)``."""
         return robosuite.robosuite_goal_positions() if self.name == "robosuite" else fetch.goal_positions()
 
-    def targets_and_success(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    def strategies_and_success(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-trajectory reached target (evaluation only; 0 = none) and success of a collected batch."""
         valid = batch["steps", "valid"]
         length = valid.shape[-1]
@@ -121,6 +125,13 @@ class DualTargetTask:
         length = valid.shape[-1]
         observation = batch["steps", "observation"].reshape(-1, length, self.observation_dim)
         return observation[..., slice(*self.effector_position)][..., :2].float(), valid.reshape(-1, length)
+
+    targets_and_success = strategies_and_success  # the name before the StrategyTask protocol
+
+    def drawn_paths(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """End-effector paths as :meth:`draw` shows them (``(y, x)``: seen from behind the robot) and valid steps."""
+        paths, valid = self.effector_paths(batch)
+        return paths.flip(-1), valid
 
     def draw(self, axis, *, block_left: bool = False) -> None:
         """Draws the table from above: the two goals (green) and, blocked, the obstacle (grey)."""

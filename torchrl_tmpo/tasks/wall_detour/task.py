@@ -5,12 +5,14 @@ env: how to build it (in distribution or with LEFT blocked), its scripted demons
 observation the policy reads, what the collector records and how it scores an episode, how
 routes are labelled (for evaluation only) and how its geometry is drawn. Two variants:
 
-* ``"torch"``: :class:`~torchrl_tmpo.envs.WallDetourEnv` (pure torch, batched), which pays
+* ``"torch"``: :class:`~torchrl_tmpo.tasks.WallDetourEnv` (pure torch, batched), which pays
   ``0.9 * success + 0.1 * path efficiency`` itself and labels routes;
 * ``"pointmaze"``: the gymnasium-robotics PointMaze variant
-  (:mod:`torchrl_tmpo.envs.wall_detour_maze`), which reports success only: the episode reward is
-  :class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward` and routes are labelled from the
+  (:mod:`torchrl_tmpo.tasks.wall_detour.maze`), which reports success only: the episode reward is
+  :class:`~torchrl_tmpo.rewards.SuccessEfficiencyReward` and routes are labelled from the
   recorded positions with :func:`~torchrl_tmpo.metrics.label_routes`.
+
+Both follow :class:`~torchrl_tmpo.tasks.StrategyTask` (the strategies are the routes).
 
 Examples:
     >>> task = wall_detour_task("torch")
@@ -28,9 +30,9 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
-from torchrl_tmpo.envs.wall_detour import WallDetourEnv
-from torchrl_tmpo.envs.wall_detour_demos import wall_detour_demonstrations
-from torchrl_tmpo.envs.wall_detour_maze import (
+from torchrl_tmpo.tasks.wall_detour.env import WallDetourEnv
+from torchrl_tmpo.tasks.wall_detour.demonstrations import wall_detour_demonstrations
+from torchrl_tmpo.tasks.wall_detour.maze import (
     MAZE_ROUTE_BOUNDARY,
     POLICY_OBSERVATION_KEY,
     wall_detour_maze_demonstrations,
@@ -38,30 +40,38 @@ from torchrl_tmpo.envs.wall_detour_maze import (
     wall_detour_maze_map,
 )
 from torchrl_tmpo.metrics.route_coverage import label_routes
+from torchrl_tmpo.rewards.success_efficiency import SuccessEfficiencyReward
+from torchrl_tmpo.tasks.protocol import StrategyNames, TaskBudget
 
 __all__ = ["WALL_DETOUR_TASKS", "WallDetourTask", "wall_detour_task"]
 
 
 @dataclass(frozen=True)
-class WallDetourTask:
-    """One WallDetour variant: env, demonstrations, observation, recording, route labels, drawing.
+class WallDetourTask(TaskBudget):
+    """One WallDetour variant (``"torch"`` or ``"pointmaze"``, with its default budget: see
+    :class:`~torchrl_tmpo.tasks.TaskBudget`): env, demonstrations, recording, route labels, drawing.
 
     Attributes:
-        name: ``"torch"`` or ``"pointmaze"``.
-        max_steps, horizon, execute: default step budget L, chunk length H and executed prefix H'.
         observation_key: the entry the policy reads.
         record_keys: entries the collector records per step (positions come first).
+        action_dim: a 2-D velocity.
+        normalize_observations: False (positions and velocities are already of order one).
+        names: routes, their mass; figures ``rollouts.png`` and ``route_mass.png``.
     """
 
-    name: str
-    max_steps: int
-    horizon: int
-    execute: int
     observation_key: NestedKey
     record_keys: tuple
+    action_dim: int = 2
+    normalize_observations: bool = False
+    names: StrategyNames = StrategyNames("route", "mass", "rollouts.png", "route_mass.png")
 
-    def make_env(self, num_envs: int, *, block_left: bool = False, max_steps: int | None = None) -> EnvBase:
-        """The batched env of ``num_envs`` slots (LEFT blocked if asked)."""
+    def make_env(self, num_envs: int, *, block_left: bool = False, max_steps: int | None = None,
+                 group_size: int = 8) -> EnvBase:
+        """The batched env of ``num_envs`` slots (LEFT blocked if asked).
+
+        ``group_size`` is accepted for :class:`~torchrl_tmpo.tasks.StrategyTask`; both variants reset
+        each slot on request, so a group is any ``group_size`` slots the collector resets alike.
+        """
         max_steps = max_steps or self.max_steps
         if self.name == "pointmaze":
             return wall_detour_maze_env(num_envs, block_left=block_left, max_episode_steps=max_steps)
@@ -79,12 +89,10 @@ class WallDetourTask:
     def episode_reward(self) -> str | Callable:
         """What ``GroupedCollector(episode_reward=...)`` should use for this variant."""
         if self.name == "pointmaze":
-            from torchrl_tmpo.collectors.episode_rewards import SuccessEfficiencyReward
-
             return SuccessEfficiencyReward()
         return "sum"  # WallDetourEnv pays 0.9 * success + 0.1 * efficiency itself
 
-    def routes_and_success(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    def strategies_and_success(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-trajectory route labels (evaluation only) and success flags of a collected batch."""
         success = batch["trajectories", "success"].reshape(-1)
         if self.name == "pointmaze":
@@ -93,6 +101,14 @@ class WallDetourTask:
             valid = batch["steps", "valid"].reshape(-1, length)
             return label_routes(positions, valid, **MAZE_ROUTE_BOUNDARY), success
         return batch["trajectories", "route"].reshape(-1), success
+
+    routes_and_success = strategies_and_success  # the name before the StrategyTask protocol
+
+    def drawn_paths(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The agent's ``(x, y)`` paths ``[N, L, 2]`` (world coordinates, as drawn) and their valid steps ``[N, L]``."""
+        valid = batch["steps", "valid"]
+        length = valid.shape[-1]
+        return batch["steps", "observation"][..., :2].reshape(-1, length, 2).float(), valid.reshape(-1, length)
 
     def draw(self, axis, *, block_left: bool = False) -> None:
         """Draws the walls and the target on a matplotlib axis (world coordinates)."""

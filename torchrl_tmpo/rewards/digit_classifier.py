@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from torchrl_tmpo.checks import atomic_file
-from torchrl_tmpo.envs.digits import (
+from torchrl_tmpo.rewards.digits import (
     DIGIT_IMAGE_SHAPE,
     DIGIT_NUM_CLASSES,
     load_digits_images,

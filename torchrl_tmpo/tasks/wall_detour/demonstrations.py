@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from torchrl_tmpo.envs.wall_detour import ROUTE_LEFT, ROUTE_RIGHT, TARGET, WallDetourEnv
+from torchrl_tmpo.tasks.wall_detour.env import ROUTE_LEFT, ROUTE_RIGHT, TARGET, WallDetourEnv
 
 __all__ = ["scripted_rollout", "wall_detour_demonstrations"]
 

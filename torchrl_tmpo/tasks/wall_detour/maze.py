@@ -14,7 +14,7 @@ scripted controller needs ~140 steps, RIGHT ~180). The point mass is driven by a
 shared reset seed fixes both). The env is a :class:`GymnasiumGroupEnv` (seeded shared resets)
 with ``"policy_observation"`` = position, velocity and goal (6 values) for the policy.
 Success is the maze's ``info["success"]``; the episode reward is computed by the collector
-(e.g. :class:`~torchrl_tmpo.collectors.SuccessEfficiencyReward`), and the route is labelled
+(e.g. :class:`~torchrl_tmpo.rewards.SuccessEfficiencyReward`), and the route is labelled
 from the recorded positions by :func:`~torchrl_tmpo.metrics.label_routes` with
 :data:`MAZE_ROUTE_BOUNDARY`, for evaluation only.
 """
@@ -28,7 +28,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import CatTensors, TransformedEnv
 
-from torchrl_tmpo.envs.wall_detour import ROUTE_LEFT, ROUTE_RIGHT
+from torchrl_tmpo.tasks.wall_detour.env import ROUTE_LEFT, ROUTE_RIGHT
 
 __all__ = [
     "MAZE_ROUTE_BOUNDARY",
@@ -59,11 +59,11 @@ def wall_detour_maze_map(block_left: bool = False) -> list[list]:
 
 def make_wall_detour_maze(block_left: bool = False, max_episode_steps: int = 250):
     """One gymnasium PointMaze with the WallDetour map (ends on reaching the goal)."""
-    from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS
-
-    if not HAS_GYMNASIUM_ROBOTICS:
-        raise ImportError("the WallDetour maze needs gymnasium-robotics: pip install 'torchrl-tmpo[robotics]'.")
     import gymnasium
+
+    from torchrl_tmpo.envs.shared_reset import register_gymnasium_robotics
+
+    register_gymnasium_robotics()  # PointMaze is a gymnasium-robotics env
 
     return gymnasium.make("PointMaze_UMaze-v3", maze_map=wall_detour_maze_map(block_left), continuing_task=False,
                           max_episode_steps=max_episode_steps)
@@ -139,7 +139,7 @@ def wall_detour_maze_demonstrations(
 ) -> TensorDict:
     """Chunked BC data from a scripted PD controller driving LEFT and RIGHT through the maze.
 
-    Same layout as :func:`~torchrl_tmpo.envs.wall_detour_demonstrations`: ``"x"`` ``[M, H, 2]``,
+    Same layout as :func:`~torchrl_tmpo.tasks.wall_detour_demonstrations`: ``"x"`` ``[M, H, 2]``,
     ``("cond", "observation")`` ``[M, 6]`` (the policy observation), ``"route"`` ``[M]``; only
     successful episodes are kept.
     """

@@ -1,0 +1,349 @@
+"""The strategy-coverage experiment: does RL post-training keep both strategies of an SFT policy?
+
+One experiment for every :class:`~torchrl_tmpo.tasks.StrategyTask` (WallDetour's routes,
+dual-target placement's goals): an action-chunk flow policy is SFT-trained by flow-matching BC on
+scripted demonstrations of both strategies, post-trained under each method with the
+``GroupedCollector`` (same budget, same seeds, no strategy labels), then evaluated in distribution
+and with LEFT blocked. ``examples/wall_detour.py`` and ``examples/dual_target.py`` are this module
+with their task's command-line defaults.
+
+What ``args`` (the example's parsed command line) must hold: ``out``, ``methods``,
+``method_settings``, ``seeds``, ``first_seed``, ``iterations``, ``groups``, ``group_size``,
+``horizon``, ``execute``, ``max_steps``, ``flow_steps``, ``noise_level``, ``lr``, ``demos``,
+``sft_updates``, ``eval_batches``, ``workers`` (1: collect in this process) and the checkpoint
+arguments of :meth:`~torchrl_tmpo.experiments.ExperimentCheckpoint.add_arguments`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import functools
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from torchrl.record.loggers.csv import CSVLogger
+
+from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
+from torchrl_tmpo.experiments.checkpointed_training import train_with_checkpoints
+from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
+from torchrl_tmpo.experiments.method_grid import run_method_grid
+from torchrl_tmpo.experiments.method_loss import method_loss
+from torchrl_tmpo.experiments.script import save_figure, script_config, seed_statistics, write_json
+from torchrl_tmpo.metrics import route_coverage
+from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowNoise, FlowSampler, FlowSDE, NoiseHead
+from torchrl_tmpo.objectives import fit_flow_matching
+from torchrl_tmpo.tasks.protocol import StrategyTask
+
+__all__ = [
+    "REWARD_MAX_KL_COEFF",
+    "REWARD_MAX_KL_EPOCHS",
+    "SCRIPT_SETTING_KEYS",
+    "add_coverage_arguments",
+    "evaluate_splits",
+    "fit_sft_velocity",
+    "make_chunk_policy",
+    "resolve_coverage_arguments",
+    "run_strategy_coverage",
+]
+
+# Reward-max with a KL anchor as examples/frontier.py chose it on WallDetour's tuning seeds 100-102: Flow-GRPO's
+# KL term to the SFT policy at coefficient 10, 4 optimizer epochs per batch (not re-tuned for other tasks).
+REWARD_MAX_KL_COEFF = 10.0
+REWARD_MAX_KL_EPOCHS = 4
+# The setting keys the experiment reads itself; method_loss reads (and checks) the others.
+SCRIPT_SETTING_KEYS = ("kernel", "num_epochs", "group_size")
+EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes never reuse a training seed
+PATHS_DRAWN = 24  # rollouts per panel of the paths figure
+
+
+def add_coverage_arguments(parser: argparse.ArgumentParser, *, methods: Sequence[str], defaults: Mapping[str, Any],
+                           checkpoint_every: int) -> None:
+    """Adds the experiment's arguments; ``defaults`` sets the task's (a ``None`` default: from the task).
+
+    Keys of ``defaults``: ``methods``, ``seeds``, ``iterations``, ``groups``, ``group_size``, ``demos``,
+    ``eval_batches``.
+    """
+    parser.add_argument("--methods", nargs="+", default=list(defaults["methods"]),
+                        help=f"methods to run (known: {', '.join(methods)}, plus any given by --settings)")
+    parser.add_argument("--settings", type=str, default=None,
+                        help="extra methods as JSON (keys: those of torchrl_tmpo.experiments.method_loss, plus "
+                             "kernel, num_epochs, group_size), e.g. '{\"tmpo_b3\": {\"loss\": \"tmpo\", \"beta\": 3, "
+                             "\"standardize\": true}}'")
+    parser.add_argument("--seeds", type=int, default=defaults["seeds"],
+                        help="how many seeds (--first-seed, --first-seed + 1, ...)")
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--iterations", type=int, default=defaults["iterations"],
+                        help="RL updates (one collected batch each)")
+    parser.add_argument("--groups", type=int, default=defaults["groups"], help="G, groups per batch")
+    parser.add_argument("--group-size", type=int, default=defaults["group_size"], help="K, slots per group")
+    parser.add_argument("--horizon", type=int, default=None, help="H, actions per chunk (default: the task's)")
+    parser.add_argument("--execute", type=int, default=None, help="H', executed actions (default: the task's)")
+    parser.add_argument("--max-steps", type=int, default=None, help="L, the step budget (default: the task's)")
+    parser.add_argument("--flow-steps", type=int, default=4, help="denoising steps per chunk (all stochastic)")
+    parser.add_argument("--noise-level", type=float, default=0.5, help="Flow-SDE a")
+    parser.add_argument("--lr", type=float, default=3e-4)
+    parser.add_argument("--demos", type=int, default=defaults["demos"], help="scripted episodes per strategy")
+    parser.add_argument("--sft-updates", type=int, default=1500)
+    parser.add_argument("--eval-batches", type=int, default=defaults["eval_batches"],
+                        help="evaluation batches of G x K episodes")
+    parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates")
+    ExperimentCheckpoint.add_arguments(parser, every=checkpoint_every)
+
+
+def resolve_coverage_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace, task: StrategyTask,
+                               methods: Mapping[str, Mapping[str, Any]]) -> argparse.Namespace:
+    """Merges ``--settings`` into ``args.method_settings``, refuses unknown methods, fills the task's defaults."""
+    args.method_settings = {**methods, **(json.loads(args.settings) if args.settings else {})}
+    unknown = [name for name in args.methods if name not in args.method_settings]
+    if unknown:
+        parser.error(f"unknown methods {unknown}; known: {list(args.method_settings)}")
+    for name in ("max_steps", "horizon", "execute"):
+        if getattr(args, name) is None:
+            setattr(args, name, getattr(task, name))
+    return args
+
+
+def fit_sft_velocity(task: StrategyTask, args: argparse.Namespace, seed: int,
+                     checkpoint: ExperimentCheckpoint) -> ChunkVelocity:
+    """Flow-matching BC on scripted LEFT and RIGHT demonstrations (once per seed, then from the checkpoint)."""
+    def fit() -> dict:
+        torch.manual_seed(seed)
+        # The demonstrations get at least the task's step budget (a --quick run's may be too short to place).
+        data = task.demonstrations(args.demos, horizon=args.horizon, seed=seed,
+                                   max_steps=max(args.max_steps, task.max_steps))
+        observation_dim = data["cond", "observation"].shape[-1]
+        net = ChunkVelocity(args.horizon, task.action_dim, observation_dim=observation_dim, hidden=128)
+        if task.normalize_observations:
+            net.set_observation_normalization(data["cond", "observation"])
+        generator = torch.Generator().manual_seed(seed)
+
+        def batch(size: int):
+            return data[torch.randint(len(data), (size,), generator=generator)]
+
+        fit_flow_matching(net, batch, updates=args.sft_updates, batch_size=512, lr=2e-3, progress=True)
+        return {"observation_dim": observation_dim, "weights": net.state_dict()}
+
+    fitted = checkpoint.cache(f"sft/seed{seed}", fit)
+    # Checkpoints of 0.7 dual-target runs cached the weights alone: the task knows the size.
+    observation_dim = fitted.get("observation_dim", getattr(task, "observation_dim", None))
+    net = ChunkVelocity(args.horizon, task.action_dim, observation_dim=observation_dim, hidden=128)
+    net.load_state_dict(fitted["weights"])
+    return net
+
+
+def make_chunk_policy(task: StrategyTask, args: argparse.Namespace, net: ChunkVelocity, seed: int,
+                      kernel: str = "flow_sde") -> ActionChunkPolicy:
+    """A copy of ``net`` sampled with the Flow-SDE (``"flow_sde"``) or Flow-Noise (``"flow_noise"``) kernel."""
+    event_shape = (args.horizon, task.action_dim)
+    if kernel == "flow_sde":
+        transition = FlowSDE(args.noise_level)
+    elif kernel == "flow_noise":
+        transition = FlowNoise(NoiseHead(event_shape, hidden=64), sigma_min=0.02, sigma_max=0.3)
+    else:
+        raise ValueError(f"kernel must be one of ('flow_sde', 'flow_noise'), got {kernel!r}.")
+    sampler = FlowSampler(copy.deepcopy(net), transition, event_shape=event_shape, num_steps=args.flow_steps)
+    return ActionChunkPolicy(sampler, execute_horizon=args.execute, observation_key=task.observation_key,
+                             generator=torch.Generator().manual_seed(seed))
+
+
+def _collector_arguments(task: StrategyTask, args: argparse.Namespace, group_size: int | None) -> dict:
+    """G x K = groups x group-size episodes per batch; another ``group_size`` keeps G x K (fewer, larger groups)."""
+    group_size = group_size or args.group_size
+    return {"groups_per_batch": args.groups * args.group_size // group_size, "group_size": group_size,
+            "max_steps": args.max_steps, "record_keys": list(task.record_keys),
+            "episode_reward": task.episode_reward()}
+
+
+def _make_env(task: StrategyTask, args: argparse.Namespace, block_left: bool = False):
+    return task.make_env(args.groups * args.group_size, block_left=block_left, max_steps=args.max_steps,
+                         group_size=args.group_size)
+
+
+def _training_collector(task: StrategyTask, args: argparse.Namespace, policy, seed: int, group_size: int | None):
+    """The training batches: in this process, or from ``args.workers`` MultiSyncCollector workers."""
+    settings = _collector_arguments(task, args, group_size)
+    total_groups = args.iterations * settings["groups_per_batch"]
+    if args.workers == 1:
+        return GroupedCollector(_make_env(task, args), policy, total_groups=total_groups, seed=seed, **settings)
+    if settings["groups_per_batch"] % args.workers:
+        raise ValueError(f"workers ({args.workers}) must divide the groups per batch ({settings['groups_per_batch']}).")
+    worker_env = functools.partial(task.make_env, settings["groups_per_batch"] // args.workers * settings["group_size"],
+                                   max_steps=args.max_steps, group_size=settings["group_size"])
+    return MultiSyncGroupedCollector(worker_env, policy, num_workers=args.workers, total_groups=total_groups,
+                                     seed=seed, **settings)
+
+
+@torch.no_grad()
+def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, block_left: bool) -> dict:
+    names = task.names
+    env = _make_env(task, args, block_left)
+    settings = _collector_arguments(task, args, None)
+    batches = list(GroupedCollector(env, policy, total_groups=args.eval_batches * settings["groups_per_batch"], seed=seed,
+                                    **settings))
+    env.close(raise_if_closed=False)  # the collector may have closed it
+    labelled = [task.strategies_and_success(batch) for batch in batches]
+    coverage = route_coverage(torch.cat([label for label, _ in labelled]), torch.cat([s for _, s in labelled]))
+    paths, valid = task.drawn_paths(batches[0])
+    return {"success": coverage["success"], names.coverage: coverage["route_mass"],
+            names.entropy: coverage["route_entropy"],
+            "mean_reward": torch.cat([b["trajectories", "episode_reward"].reshape(-1) for b in batches]).mean().item(),
+            "paths": paths[:PATHS_DRAWN].tolist(), "path_valid": valid[:PATHS_DRAWN].tolist(),
+            "path_strategy": labelled[0][0][:PATHS_DRAWN].tolist()}
+
+
+def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: int) -> dict:
+    """In distribution, then with LEFT blocked, on the seed's evaluation episodes."""
+    return {"id": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, False),
+            "block_left": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, True)}
+
+
+def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
+           logger: CSVLogger, checkpoint: ExperimentCheckpoint) -> tuple:
+    names = task.names
+    torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
+    policy = make_chunk_policy(task, args, net, seed, setting.get("kernel", "flow_sde"))
+    loss_module = method_loss(setting, policy, script_keys=SCRIPT_SETTING_KEYS)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
+    data = _training_collector(task, args, policy, 1000 * seed + 17, setting.get("group_size"))
+
+    def batch_metrics(batch, losses) -> dict:
+        coverage = route_coverage(*task.strategies_and_success(batch))
+        return {"reward": batch["trajectories", "episode_reward"].float().mean().item(),
+                "success": coverage["success"], names.left: coverage["route_mass"][0], "loss": losses["loss"].item()}
+
+    def postfix(row: dict, seconds: float) -> dict:
+        return {"success": f"{row['success']:.2f}", "left": f"{row[names.left]:.2f}", "update_s": f"{seconds:.2f}"}
+
+    curve = train_with_checkpoints(f"{name}/seed{seed}", loss_module, optimizer, data, iterations=args.iterations,
+                                   checkpoint=checkpoint, batch_metrics=batch_metrics,
+                                   num_epochs=setting.get("num_epochs", 1), logger=logger,
+                                   description=f"{name} seed {seed}", progress_postfix=postfix)
+    data.shutdown()
+    return policy, curve
+
+
+def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
+    """Mean and spread (std over seeds) of each scalar metric."""
+    names = task.names
+    return {
+        "id_success": seed_statistics([r["id"]["success"] for r in runs]),
+        names.left: seed_statistics([r["id"][names.coverage][0] for r in runs]),
+        names.right: seed_statistics([r["id"][names.coverage][1] for r in runs]),
+        names.entropy: seed_statistics([r["id"][names.entropy] for r in runs]),
+        "block_left_success": seed_statistics([r["block_left"]["success"] for r in runs]),
+    }
+
+
+def _plot(task: StrategyTask, out: Path, results: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names, methods = task.names, list(results)
+    colors = {0: "0.6", 1: "tab:blue", 2: "tab:orange"}  # none, LEFT, RIGHT
+    fig, axes = plt.subplots(2, len(methods), figsize=(3.1 * len(methods), 6.0), squeeze=False)
+    for column, method in enumerate(methods):
+        first_seed = results[method]["runs"][0]
+        for row, split in enumerate(("id", "block_left")):
+            axis = axes[row, column]
+            task.draw(axis, block_left=split == "block_left")
+            record = first_seed[split]
+            strategies = record.get("path_strategy", [0] * len(record["paths"]))
+            for path, valid, strategy in zip(record["paths"], record["path_valid"], strategies):
+                points = torch.tensor(path)[torch.tensor(valid)]
+                axis.plot(points[:, 0], points[:, 1], lw=0.8, alpha=0.7, color=colors[int(strategy)])
+            stats = results[method]["summary"]
+            title = f"{method}\nID success {stats['id_success']['mean']:.2f}" if row == 0 else \
+                f"Block-Left success {stats['block_left_success']['mean']:.2f}"
+            axis.set_title(title, fontsize=8)
+    fig.suptitle(f"paths ({task.name}; blue LEFT, orange RIGHT, grey failed)", fontsize=9)
+    save_figure(fig, out / names.paths_figure, dpi=120)
+
+    fig, axis = plt.subplots(figsize=(1.6 * len(methods) + 2, 3.2))
+    left = [results[m]["summary"][names.left]["mean"] for m in methods]
+    right = [results[m]["summary"][names.right]["mean"] for m in methods]
+    spread = [results[m]["summary"][names.left]["std"] for m in methods]
+    axis.bar(methods, left, yerr=spread, label="LEFT", color="tab:blue")
+    axis.bar(methods, right, bottom=left, label="RIGHT", color="tab:orange")
+    axis.set_ylabel(f"{names.strategy} {names.share} (successful ID episodes)")
+    axis.legend(), axis.tick_params(axis="x", labelsize=7)
+    save_figure(fig, out / names.share_figure, dpi=120)
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for method in (m for m in methods if results[m]["runs"][0]["curve"]):  # the start has no training curve
+        shares = torch.tensor([[row[names.left] for row in run["curve"]] for run in results[method]["runs"]])
+        rewards = torch.tensor([[row["reward"] for row in run["curve"]] for run in results[method]["runs"]])
+        axes[0].plot(rewards.mean(0), label=method), axes[1].plot(shares.mean(0), label=method)
+    axes[0].set_title("episode reward (training batches)"), axes[1].set_title(f"LEFT {names.share} (training batches)")
+    axes[0].set_xlabel("update"), axes[1].set_xlabel("update"), axes[1].legend(fontsize=7)
+    save_figure(fig, out / "training_curves.png", dpi=120)
+
+
+def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, experiment: str, title: str,
+                          start_setting: Mapping[str, Any], table_width: int = 18) -> dict:
+    """Runs every method on every seed (resumable), writes ``metrics.json`` and plots, prints the table.
+
+    Args:
+        task: the strategy task.
+        args: the parsed command line (see the module docstring).
+        experiment: the CSV logger's experiment name.
+        title: the first line of the printed summary, formatted with ``seeds``, ``iterations`` and ``seconds``.
+        table_width: the width of the table's method column.
+        start_setting: what ``metrics.json`` records as the SFT policy's setting.
+
+    Returns:
+        The metrics written to ``args.out / "metrics.json"``.
+    """
+    torch.set_num_threads(1)  # small networks: one thread beats two fighting the simulator for two cores
+    args.out.mkdir(parents=True, exist_ok=True)
+    logger = CSVLogger(exp_name=experiment, log_dir=str(args.out))
+    checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
+    started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
+
+    def start_results(seed: int, net: ChunkVelocity) -> dict:
+        return {**evaluate_splits(task, args, make_chunk_policy(task, args, net, seed), seed), "curve": []}
+
+    def method_results(name: str, seed: int, net: ChunkVelocity) -> dict:
+        train_started = time.perf_counter()
+        policy, curve = _train(task, args, name, args.method_settings[name], net, seed, logger, checkpoint)
+        seconds_per_update = (time.perf_counter() - train_started) / args.iterations
+        return {**evaluate_splits(task, args, policy, seed), "curve": curve, "seconds_per_update": seconds_per_update}
+
+    runs = run_method_grid(checkpoint, range(args.first_seed, args.first_seed + args.seeds), args.methods,
+                           prepare_seed=lambda seed: fit_sft_velocity(task, args, seed, checkpoint),
+                           evaluate_start=start_results, train_and_evaluate=method_results)
+    results = {name: {"setting": args.method_settings.get(name), "runs": seed_runs}
+               for name, seed_runs in runs.items()}
+    results["sft"]["setting"] = dict(start_setting)
+    for result in results.values():
+        result["summary"] = _summarize(task, result["runs"])
+    _plot(task, args.out, results)
+    metrics = {
+        "config": script_config(args),
+        "seconds": time.perf_counter() - started,
+        "seconds_per_run": {name: [run.get("seconds") for run in r["runs"]] for name, r in results.items()},
+        "seconds_per_update": {name: [run.get("seconds_per_update") for run in r["runs"]]
+                               for name, r in results.items() if name != "sft"},
+        "methods": {name: {"setting": r["setting"], **r["summary"]} for name, r in results.items()},
+    }
+    write_json(args.out / "metrics.json", metrics, indent=2)
+    _print_table(task, title.format(seeds=args.seeds, iterations=args.iterations, seconds=metrics["seconds"]),
+                 metrics["methods"], table_width)
+    print(f"wrote {args.out / 'metrics.json'} and plots")
+    return metrics
+
+
+def _print_table(task: StrategyTask, title: str, methods: Mapping[str, Mapping[str, Any]], width: int) -> None:
+    names = task.names
+    print(title)
+    print(f"{'method':{width}s} {'ID success':>11s} {'LEFT/RIGHT':>11s} {'entropy':>8s} {'Block-Left':>11s}")
+    for name, summary in methods.items():
+        print(f"{name:{width}s} {summary['id_success']['mean']:11.2f} "
+              f"{summary[names.left]['mean']:5.2f}/{summary[names.right]['mean']:.2f} "
+              f"{summary[names.entropy]['mean']:8.2f} {summary['block_left_success']['mean']:11.2f}")
