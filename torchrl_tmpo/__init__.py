@@ -2,6 +2,6 @@
 
 from torchrl_tmpo.objectives import FlowGRPOLoss, TrajectoryMatchingLoss
 
-__version__ = "0.7.0"
+__version__ = "0.8.0"
 
 __all__ = ["FlowGRPOLoss", "TrajectoryMatchingLoss", "__version__"]
