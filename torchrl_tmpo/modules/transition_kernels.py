@@ -128,10 +128,18 @@ class FlowSDE(TransitionKernel):
     is then replaced by ``1 - t_next`` (the next grid point). As ``a -> 0`` the mean
     tends to the Euler ODE mean ``x + v dt``.
 
+    Memoryless level: at ``a = sqrt(2)`` (``s_t^2 = 2 t / (1 - t)``, :attr:`MEMORYLESS_NOISE_LEVEL`,
+    :meth:`memoryless`) the final sample of the reference is independent of its initial noise
+    (Adjoint Matching, Domingo-Enrich et al., ICLR 2025). Only then is the KL-regularized optimum over
+    paths from a fixed initial-noise distribution the tilted marginal ``p_ref(x) exp(beta R(x)) / Z``;
+    at lower levels (Flow-GRPO's 0.7) it tilts each initial noise's completions separately.
+
     Args:
         noise_level: ``a`` (Flow-GRPO uses 0.7 for SD3).
 
     Examples:
+        >>> FlowSDE.memoryless().noise_level == FlowSDE.MEMORYLESS_NOISE_LEVEL == math.sqrt(2)
+        True
         >>> kernel = FlowSDE(noise_level=0.7)
         >>> x, v = torch.zeros(1, 2), torch.ones(1, 2)
         >>> mean, std = kernel.moments(x, torch.tensor([0.5]), torch.tensor([0.4]), v)
@@ -143,10 +151,16 @@ class FlowSDE(TransitionKernel):
     """
 
     scalar_times = True
+    MEMORYLESS_NOISE_LEVEL = math.sqrt(2.0)
 
     def __init__(self, noise_level: float = 0.7) -> None:
         super().__init__()
         self.noise_level = check_number("noise_level", noise_level, minimum=0, strict=True)
+
+    @classmethod
+    def memoryless(cls) -> FlowSDE:
+        """The memoryless Flow-SDE, ``a = sqrt(2)``: its final sample forgets the initial noise."""
+        return cls(cls.MEMORYLESS_NOISE_LEVEL)
 
     def moments(self, x, t, t_next, model_output, cond=None):
         if _is_scalar_time(t, t_next):
@@ -256,6 +270,9 @@ class DDIM(TransitionKernel):
     evaluating the variance). In float32, ``alpha_bar(t)`` rounds to 1 for ``t`` below about
     ``1e-7`` (with :func:`vp_alpha_bar`), so a stochastic step there has a NaN std;
     :class:`~torchrl_tmpo.modules.FlowSampler` refuses it (sample in float64 instead).
+
+    ``eta = 1`` (the default, DDPM's posterior variance) is the memoryless level: the final sample
+    of the reference is independent of its initial noise (see :class:`FlowSDE`).
 
     Args:
         eta: stochasticity (DDPO uses 1.0).

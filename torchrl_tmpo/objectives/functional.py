@@ -31,13 +31,14 @@ import math
 import torch
 from torch import Tensor
 
-from torchrl_tmpo.checks import check_number, non_finite_check, raise_first_failure
+from torchrl_tmpo.checks import check_integer, check_number, non_finite_check, raise_first_failure
 
 __all__ = [
     "group_standardize",
     "group_advantage",
     "informative_groups",
     "indistinguishable_groups",
+    "kl_budget_temperature",
     "kl_penalized_rewards",
     "boltzmann_log_target",
     "gather_path",
@@ -636,3 +637,68 @@ def standardized_target_fixed_point(
         mean = (weights * reward_values).sum()
         sigma = float(torch.sqrt((weights * (reward_values - mean) ** 2).sum()))
     return weights, sigma
+
+
+def kl_budget_temperature(
+    rewards: Tensor,
+    log_reference_weights: Tensor,
+    kl_budget: float,
+    *,
+    iterations: int = 64,
+    max_beta_range: float = 1e4,
+) -> tuple[Tensor, Tensor]:
+    """The inverse temperature whose tilted reference is ``kl_budget`` nats from the reference.
+
+    On a group's K samples the reference is ``r = softmax(log_reference_weights)`` (e.g. the
+    self-normalized importance weights ``s_ref - s_old``) and the tilted target is
+    ``q(beta) ∝ r exp(beta R)``. ``KL(q(beta) || r) = beta E_q[R] - log E_r[exp(beta R)]`` is 0 at
+    ``beta = 0`` and increasing (its derivative is ``beta Var_q(R)``), so ``KL = kl_budget`` has one
+    root per group (REPS's dual). It is found by bisection on ``log beta`` in float64, a fixed
+    number of vectorized steps with no host synchronization, in units of each group's reward range
+    (so multiplying the rewards by ``c`` divides ``beta`` by ``c`` and leaves ``q`` unchanged).
+    Where the budget reaches the supremum ``-log r(argmax R)`` (the target would be the best
+    samples alone), ``beta`` stops at ``max_beta_range / range(R)`` and the KL reported is what
+    that reaches; groups whose rewards are all equal get ``beta = 0`` and KL 0.
+
+    Args:
+        rewards: ``[*groups, K]``.
+        log_reference_weights: ``[*groups, K]``, the reference's unnormalized log-weights on the samples.
+        kl_budget: the budget in nats (> 0).
+        iterations: bisection steps (64 resolve ``log beta`` to far below float64's precision).
+        max_beta_range: the largest ``beta * range(R)`` searched.
+
+    Returns:
+        ``(beta, kl)``, both ``[*groups]`` in float64: the temperature in the rewards' units and the
+        KL of its target to the reference.
+
+    Examples:
+        >>> rewards = torch.tensor([[0.0, 1.0, 2.0], [0.0, 10.0, 20.0]])
+        >>> beta, kl = kl_budget_temperature(rewards, torch.zeros(2, 3), 0.1)
+        >>> [round(v, 6) for v in kl.tolist()], round((beta[0] / beta[1]).item(), 6)
+        ([0.1, 0.1], 10.0)
+    """
+    check_number("kl_budget", kl_budget, minimum=0, strict=True)
+    check_integer("iterations", iterations, minimum=1)
+    check_number("max_beta_range", max_beta_range, minimum=0, strict=True)
+    if rewards.shape != log_reference_weights.shape or rewards.dim() == 0:
+        raise ValueError(f"rewards {tuple(rewards.shape)} and log_reference_weights "
+                         f"{tuple(log_reference_weights.shape)} must both be [*groups, K].")
+    rewards = rewards.detach().to(torch.float64)
+    log_r = torch.log_softmax(log_reference_weights.detach().to(torch.float64), dim=-1)
+    spread = rewards.amax(-1) - rewards.amin(-1)
+    informative = spread > 0
+    # Range units: u in [0, 1] with the best sample at 1, so exp(beta u) never overflows.
+    units = (rewards - rewards.amin(-1, keepdim=True)) / torch.where(informative, spread, 1.0).unsqueeze(-1)
+
+    def kl_of(beta_units: Tensor) -> Tensor:
+        log_q = torch.log_softmax(log_r + beta_units.unsqueeze(-1) * units, dim=-1)
+        return (log_q.exp() * (log_q - log_r)).sum(-1)
+
+    low = torch.full_like(spread, math.log(1e-8))
+    high = torch.full_like(spread, math.log(max_beta_range))
+    for _ in range(iterations):
+        middle = (low + high) / 2
+        below = kl_of(middle.exp()) < kl_budget
+        low, high = torch.where(below, middle, low), torch.where(below, high, middle)
+    beta_units = torch.where(informative, ((low + high) / 2).exp(), torch.zeros_like(spread))
+    return beta_units / torch.where(informative, spread, 1.0), kl_of(beta_units)

@@ -1,0 +1,115 @@
+"""Issue 21, first pieces: the KL-budget temperature (REPS's dual on a group's samples) and the
+memoryless noise levels, against independent truth (brute-force search, closed forms, the exact
+velocity of Gaussian data)."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchrl_tmpo.modules import DDIM, FlowSampler, FlowSDE
+from torchrl_tmpo.objectives.functional import kl_budget_temperature
+
+
+def _kl(beta: torch.Tensor, rewards: torch.Tensor, log_weights: torch.Tensor) -> torch.Tensor:
+    """KL(q || r) with r = softmax(log_weights), q ∝ r exp(beta R), straight from the definition."""
+    r = torch.softmax(log_weights.double(), -1)
+    q = r * torch.exp(beta.unsqueeze(-1) * rewards.double())
+    q = q / q.sum(-1, keepdim=True)
+    return (q * (q.log() - r.log())).sum(-1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), budget=st.floats(1e-3, 0.5), scale=st.sampled_from([1e-2, 1.0, 1e2]))
+def test_the_solved_temperature_meets_the_budget(seed, budget, scale):
+    generator = torch.Generator().manual_seed(seed)
+    rewards = scale * torch.rand(3, 8, generator=generator, dtype=torch.float64)
+    log_weights = torch.randn(3, 8, generator=generator, dtype=torch.float64)
+    supremum = -torch.log_softmax(log_weights, -1).gather(-1, rewards.argmax(-1, keepdim=True)).squeeze(-1)
+    beta, kl = kl_budget_temperature(rewards, log_weights, budget)
+    reachable = budget < supremum - 1e-3
+    torch.testing.assert_close(kl[reachable], torch.full_like(kl[reachable], budget), atol=1e-6, rtol=0)
+    # The definition, evaluated naively (it overflows where an unreachable budget caps beta).
+    torch.testing.assert_close(_kl(beta, rewards, log_weights)[reachable], kl[reachable], atol=1e-10, rtol=1e-8)
+
+
+def test_the_temperature_equals_a_brute_force_grid_search():
+    generator = torch.Generator().manual_seed(3)
+    rewards = torch.rand(4, 6, generator=generator, dtype=torch.float64)
+    log_weights = 0.5 * torch.randn(4, 6, generator=generator, dtype=torch.float64)
+    grid = torch.logspace(-3, 2, 200_001, dtype=torch.float64)
+    for group in range(4):
+        kls = _kl(grid, rewards[group].expand(len(grid), -1), log_weights[group].expand(len(grid), -1))
+        best = grid[(kls - 0.05).abs().argmin()]
+        beta, _ = kl_budget_temperature(rewards[group:group + 1], log_weights[group:group + 1], 0.05)
+        assert abs(beta.item() - best.item()) <= 1e-4 * best.item()
+
+
+def test_scaling_the_rewards_scales_the_temperature_inversely_and_keeps_the_target():
+    rewards = torch.tensor([[0.1, 0.7, 0.3, 0.9]], dtype=torch.float64)
+    log_weights = torch.tensor([[0.0, -0.5, 0.3, 0.1]], dtype=torch.float64)
+    betas = {c: kl_budget_temperature(c * rewards, log_weights, 0.2)[0] for c in (0.01, 1.0, 100.0)}
+    for c, beta in betas.items():
+        torch.testing.assert_close(beta * c, betas[1.0], rtol=1e-9, atol=0)
+
+
+def test_two_equally_weighted_samples_match_the_closed_form():
+    """K = 2, R = (0, 1), r uniform: KL(beta) = beta sigmoid(beta) - log((1 + e^beta) / 2)."""
+    beta, kl = kl_budget_temperature(torch.tensor([[0.0, 1.0]]), torch.zeros(1, 2), 0.1)
+    b = beta.item()
+    assert b * (1 / (1 + math.exp(-b))) - math.log((1 + math.exp(b)) / 2) == pytest.approx(0.1, abs=1e-9)
+
+
+def test_an_unreachable_budget_stops_at_the_best_samples_and_equal_rewards_give_zero():
+    rewards = torch.tensor([[0.0, 1.0], [2.0, 2.0]])
+    beta, kl = kl_budget_temperature(rewards, torch.zeros(2, 2), 5.0)  # the supremum is log 2 for row 0
+    assert kl[0].item() == pytest.approx(math.log(2), abs=1e-6) and torch.isfinite(beta).all()
+    assert beta[1].item() == 0.0 and kl[1].item() == 0.0
+
+
+@pytest.mark.parametrize(("arguments", "error", "message"), [
+    ({"kl_budget": 0.0}, ValueError, r"kl_budget must be a finite number > 0, got 0.0"),
+    ({"kl_budget": float("inf")}, ValueError, r"kl_budget must be a finite number > 0"),
+    ({"kl_budget": 0.1, "iterations": 0}, ValueError, r"iterations must be an integer >= 1, got 0"),
+])
+def test_bad_budgets_are_refused_by_name(arguments, error, message):
+    with pytest.raises(error, match=message):
+        kl_budget_temperature(torch.zeros(1, 2), torch.zeros(1, 2), **arguments)
+
+
+def test_mismatched_shapes_are_refused_with_both_shapes():
+    with pytest.raises(ValueError, match=r"rewards \(1, 2\) and log_reference_weights \(1, 3\)"):
+        kl_budget_temperature(torch.zeros(1, 2), torch.zeros(1, 3), 0.1)
+
+
+class _ExactGaussianVelocity(torch.nn.Module):
+    """The exact flow velocity ``E[noise - x0 | x_t]`` of data ``N(mean, std^2)``, ``x_t = (1 - t) x0 + t noise``."""
+
+    def __init__(self, mean: float, std: float) -> None:
+        super().__init__()
+        self.mean, self.std = mean, std
+
+    def forward(self, x, t, cond=None):
+        t = torch.as_tensor(t, dtype=x.dtype).reshape(-1, *([1] * (x.dim() - 1))) if torch.is_tensor(t) else t
+        centred = x - (1 - t) * self.mean
+        variance = (1 - t) ** 2 * self.std**2 + t**2
+        return t / variance * centred - (self.mean + (1 - t) * self.std**2 / variance * centred)
+
+
+@pytest.mark.parametrize(("noise_level", "memoryless"), [(FlowSDE.MEMORYLESS_NOISE_LEVEL, True), (0.3, False)])
+def test_the_memoryless_flow_sde_forgets_its_initial_noise(noise_level, memoryless):
+    sampler = FlowSampler(_ExactGaussianVelocity(1.5, 0.4), FlowSDE(noise_level), event_shape=(1,), num_steps=200)
+    generator = torch.Generator().manual_seed(0)
+    initial = torch.randn(20_000, 1, generator=generator)
+    with torch.no_grad():
+        final, _ = sampler.sample(batch_size=len(initial), noise=initial, generator=generator)
+    correlation = torch.corrcoef(torch.stack([initial.squeeze(-1), final.squeeze(-1)]))[0, 1].item()
+    assert final.mean().item() == pytest.approx(1.5, abs=0.02) and final.std().item() == pytest.approx(0.4, abs=0.02)
+    assert (abs(correlation) < 0.03) if memoryless else (correlation > 0.5)
+
+
+def test_the_memoryless_constructors():
+    assert FlowSDE.memoryless().noise_level == math.sqrt(2)
+    assert DDIM().eta == 1.0  # DDPM's posterior variance: the memoryless DDIM level is the default
