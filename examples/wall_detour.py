@@ -9,19 +9,24 @@ under each method, same budget, same seeds, no route labels and no diversity bon
 
 * ``tmpo``: Uni-TMPO as in the paper (``TrajectoryMatchingLoss``, Flow-SDE, beta=1 on
   group-standardized rewards);
-* ``tmpo_anchored_raw``: the best principled setting found for flow policies (see
-  docs/findings.md): the target anchored at the frozen SFT policy,
-  ``q ∝ p_ref(tau) exp(beta R)`` on raw rewards with beta=10, whose fixed point is the
+* ``tmpo_recommended``: ``TrajectoryMatchingLoss.recommended``, the target anchored at the frozen
+  SFT policy, ``q ∝ p_ref(tau) exp(beta R)`` on raw rewards, whose fixed point is the
   KL-regularized optimum ``pi ∝ pi_SFT exp(beta R)``;
+* ``reward_max_kl``: Flow-GRPO with its KL term to the SFT policy (coefficient 10, 4 epochs per
+  batch, as ``examples/frontier.py`` tuned it on the tuning seeds);
 * ``reward_max_flow_sde`` and ``reward_max_flow_noise``: reward maximization
   (``FlowGRPOLoss``) with the Flow-SDE and the Flow-Noise (pi_RL) kernels;
-* not run by default (``--methods``): the ablations ``tmpo_raw`` (paper target, raw
-  rewards, beta=10) and ``tmpo_anchored`` (anchored target, standardized, beta=1).
+* not run by default (``--methods``): the ablations ``tmpo_raw`` (paper target, raw rewards,
+  beta=10), ``tmpo_anchored`` (anchored target, standardized, beta=1) and ``tmpo_anchored_raw``
+  (anchored, raw rewards, beta=10).
+
+The experiment itself is :mod:`torchrl_tmpo.experiments.strategy_coverage` (shared with
+``examples/dual_target.py``); this script sets the task and its defaults.
 
 After training, each policy is evaluated in distribution (ID) and with LEFT blocked
 (zero adaptation). The route label is read only for evaluation and the training curves.
 
-    python examples/wall_detour.py --out runs/wall_detour            # 3 seeds x 4 methods, ~8 min
+    python examples/wall_detour.py --out runs/wall_detour            # 3 seeds x 5 methods, ~14 min
     python examples/wall_detour.py --quick --out runs/wall_detour_quick
     python examples/wall_detour.py --env pointmaze --out runs/wall_detour_pointmaze
 
