@@ -113,3 +113,84 @@ def test_the_memoryless_flow_sde_forgets_its_initial_noise(noise_level, memoryle
 def test_the_memoryless_constructors():
     assert FlowSDE.memoryless().noise_level == math.sqrt(2)
     assert DDIM().eta == 1.0  # DDPM's posterior variance: the memoryless DDIM level is the default
+
+
+def _budget_run(reward_scale: float, updates: int = 20):
+    """20 Adam updates of a KL-budget matching loss with rewards multiplied by ``reward_scale``."""
+    import copy
+
+    from torchrl_tmpo.collectors import IndependentGroupCollector
+    from torchrl_tmpo.objectives import TrajectoryMatchingLoss
+    from torchrl_tmpo.toys import GaussianStepActor
+
+    torch.manual_seed(0)
+    actor = GaussianStepActor(event_dim=2, hidden=16).double()
+    loss = TrajectoryMatchingLoss.recommended(actor, copy.deepcopy(actor), kl_budget=0.1)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    collector = IndependentGroupCollector(actor, lambda x: reward_scale * x[..., 0], groups_per_batch=4, group_size=8,
+                                          contexts=torch.zeros(4, 2, dtype=torch.float64),
+                                          total_groups=4 * updates, generator=torch.Generator().manual_seed(1),
+                                          sample_kwargs={"num_steps": 3})
+    outputs = []
+    for batch in collector:
+        out = loss(batch)
+        optimizer.zero_grad()
+        out["loss_tm"].backward()
+        optimizer.step()
+        outputs.append(out)
+    return torch.cat([p.detach().flatten() for p in actor.parameters()]), outputs
+
+
+def test_the_kl_budget_loss_trains_the_same_whatever_the_reward_scale():
+    parameters = {scale: _budget_run(scale)[0] for scale in (0.01, 1.0, 100.0)}
+    for scale in (0.01, 100.0):
+        torch.testing.assert_close(parameters[scale], parameters[1.0], atol=1e-5, rtol=0)
+
+
+def test_the_kl_budget_loss_reports_a_target_at_the_budget():
+    _, outputs = _budget_run(1.0, updates=3)
+    for out in outputs:
+        assert out["target_kl_to_reference"].item() == pytest.approx(0.1, abs=1e-6)
+        assert 1.0 <= out["target_effective_sample_size"].item() <= 8.0 and out["beta_solved"].item() > 0
+
+
+@pytest.mark.parametrize(("arguments", "message"), [
+    ({"kl_budget": 0.1, "beta": 1.0, "target": "anchored"}, "give beta or kl_budget, not both"),
+    ({"kl_budget": 0.1}, "kl_budget needs target='anchored'"),
+    ({"kl_budget": -1.0, "target": "anchored"}, r"kl_budget must be a finite number > 0, got -1.0"),
+])
+def test_a_kl_budget_loss_is_refused_with_a_reason(arguments, message):
+    import copy
+
+    from torchrl_tmpo.objectives import TrajectoryMatchingLoss
+    from torchrl_tmpo.toys import GaussianStepActor
+
+    actor = GaussianStepActor(event_dim=2)
+    with pytest.raises(ValueError, match=message):
+        TrajectoryMatchingLoss(actor, reference_actor=copy.deepcopy(actor), **arguments)
+
+
+def test_the_kl_budget_loss_gets_micro_batch_from_the_core():
+    import copy
+
+    from torchrl_tmpo.collectors import IndependentGroupCollector
+    from torchrl_tmpo.objectives import TrajectoryMatchingLoss
+    from torchrl_tmpo.toys import GaussianStepActor
+
+    torch.manual_seed(0)
+    actor = GaussianStepActor(event_dim=2, hidden=16).double()
+    reference = copy.deepcopy(actor)
+    with torch.no_grad():
+        for parameter in actor.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))  # off the reference: a non-trivial prior
+    batch = next(iter(IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=3, group_size=6,
+                                                contexts=torch.zeros(3, 2, dtype=torch.float64),
+                                                generator=torch.Generator().manual_seed(2),
+                                                sample_kwargs={"num_steps": 3})))
+    gradients = []
+    for micro_batch in (None, 4):
+        actor.zero_grad()
+        TrajectoryMatchingLoss(actor, reference_actor=reference, target="anchored", kl_budget=0.2,
+                               micro_batch=micro_batch)(batch)["loss_tm"].backward()
+        gradients.append(torch.cat([p.grad.flatten() for p in actor.parameters()]))
+    torch.testing.assert_close(gradients[1], gradients[0], rtol=1e-10, atol=1e-12)

@@ -10,17 +10,21 @@ from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
 from torchrl_tmpo.objectives.functional import (
     _statistics_dtype,
     boltzmann_log_target,
+    kl_budget_temperature,
     masked_mean,
     matching_diagnostics,
     matching_kl,
     path_scores,
 )
 
-__all__ = ["RECOMMENDED_BETA", "AnchoredTarget", "PaperTarget", "TrajectoryMatchingLoss"]
+__all__ = ["BUDGET_DIAGNOSTICS", "RECOMMENDED_BETA", "AnchoredTarget", "PaperTarget", "TrajectoryMatchingLoss"]
 
 #: Inverse temperature of :meth:`TrajectoryMatchingLoss.recommended` (raw rewards), chosen by
 #: ``examples/frontier.py`` on the tuning seeds (100-102) of WallDetour.
 RECOMMENDED_BETA = 1.0
+BUDGET_DIAGNOSTICS = ("beta_solved", "target_kl_to_reference", "target_effective_sample_size")
+"""The diagnostics a loss with ``kl_budget`` adds: the solved temperature, the target's KL to the
+reference and its effective sample size ``1 / sum q^2``, each averaged over informative groups."""
 
 
 class PaperTarget:
@@ -102,7 +106,14 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
 
     Keyword Args:
         beta: inverse temperature of the target, a schedulable buffer
-            (``loss.beta = 0.5`` updates it in place).
+            (``loss.beta = 0.5`` updates it in place); default 1.
+        kl_budget: instead of ``beta`` (exclusive), with ``target="anchored"``: how far the target
+            may be from the reference, in nats. Each group's temperature is solved so that the
+            tilted reference ``r exp(beta R)`` on its samples (``r`` the self-normalized weights
+            ``s_ref - s_old``) is ``kl_budget`` nats from ``r``
+            (:func:`~torchrl_tmpo.objectives.functional.kl_budget_temperature`), so the target, and
+            training, do not depend on the reward's scale. Adds the diagnostics ``beta_solved``,
+            ``target_kl_to_reference`` and ``target_effective_sample_size``.
         reward_eps: informative-group threshold epsilon_R.
         standardize_eps: added to each group's reward std when standardizing
             (``(R - mean) / (std + standardize_eps)``).
@@ -161,7 +172,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         self,
         actor: nn.Module,
         *,
-        beta: float = 1.0,
+        beta: float | None = None,
+        kl_budget: float | None = None,
         reward_eps: float = 1e-6,
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
@@ -179,10 +191,21 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             reward_eps=reward_eps,
             micro_batch=micro_batch,
         )
+        if kl_budget is not None:
+            check_number("kl_budget", kl_budget, minimum=0, strict=True)
+            if beta is not None:
+                raise ValueError("give beta or kl_budget, not both: kl_budget solves beta per group.")
+            if target != "anchored":
+                raise ValueError(f"kl_budget needs target='anchored' (a budget on the distance to the reference), "
+                                 f"got target={target!r}.")
+            # The budget's temperature is its own: the solved one is a diagnostic (beta_solved).
+            self.term_keys = (*type(self).term_keys, *BUDGET_DIAGNOSTICS)
+        beta = 1.0 if beta is None else beta
         check_number("beta", beta, minimum=0)
         check_number("standardize_eps", standardize_eps, minimum=0)
         self._target = _TARGETS[check_choice("target", target, tuple(_TARGETS))]
         self._target.check(reference_actor, kl_to_ref_coeff)
+        self.kl_budget = kl_budget
         self.register_coeff_buffer("beta", beta)
         self.standardize_rewards = standardize_rewards
         self.standardize_eps = standardize_eps
@@ -228,6 +251,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         for name in ("target", "standardize_rewards", "reference_actor"):
             if name in kwargs:
                 raise TypeError(f"TrajectoryMatchingLoss.recommended fixes {name}; use the constructor to change it.")
+        if kwargs.get("kl_budget") is not None:
+            beta = None  # the budget sets the temperature
         return cls(actor, beta=beta, target="anchored", standardize_rewards=False, reference_actor=reference_actor,
                    **kwargs)
 
@@ -259,10 +284,33 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         """
         scores, prior = self._target(scores, batch)
         dtype = _statistics_dtype(scores, batch.reward, prior)
+        if self.kl_budget is None:
+            beta, budget_diagnostics, standardize = self.beta.detach(), {}, self.standardize_rewards
+        else:
+            beta, budget_diagnostics = self._budget_temperature(batch.reward, prior, batch.informative)
+            standardize = False  # the solved beta is in the raw rewards' units
+            dtype = torch.float64  # the solved temperature times the rewards: kept in the solve's precision
         log_target = boltzmann_log_target(
-            batch.reward.to(dtype), self.beta.detach(), self.standardize_eps, prior, self.standardize_rewards,
-            informative=batch.informative,
+            batch.reward.to(dtype), beta, self.standardize_eps, prior, standardize, informative=batch.informative,
         )
         out = {"loss_tm": masked_mean(matching_kl(scores, log_target), batch.informative)}
         out.update(matching_diagnostics(scores, log_target, batch.informative))
+        out.update(budget_diagnostics)
         return out
+
+    def _budget_temperature(self, reward: torch.Tensor, prior: torch.Tensor,
+                            informative: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Per group, the beta whose target ``r exp(beta R)`` is ``kl_budget`` nats from the reference ``r``.
+
+        One root per group (per context): every context's target is then the same distance from the
+        reference, whatever its reward spread. Raw rewards: the solve is invariant to each group's
+        shift and scale, so standardizing would give the same target.
+        """
+        beta, kl = kl_budget_temperature(reward, prior, self.kl_budget)
+        log_target = torch.log_softmax(prior.detach().to(torch.float64) + beta.unsqueeze(-1) * reward.detach().double(),
+                                       dim=-1)
+        effective_sample_size = 1.0 / log_target.mul(2).exp().sum(-1)
+        diagnostics = {"beta_solved": masked_mean(beta, informative).detach(),
+                       "target_kl_to_reference": masked_mean(kl, informative).detach(),
+                       "target_effective_sample_size": masked_mean(effective_sample_size, informative).detach()}
+        return beta.unsqueeze(-1), diagnostics
