@@ -284,33 +284,20 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         """
         scores, prior = self._target(scores, batch)
         dtype = _statistics_dtype(scores, batch.reward, prior)
-        if self.kl_budget is None:
-            beta, budget_diagnostics, standardize = self.beta.detach(), {}, self.standardize_rewards
-        else:
-            beta, budget_diagnostics = self._budget_temperature(batch.reward, prior, batch.informative)
-            standardize = False  # the solved beta is in the raw rewards' units
-            dtype = torch.float64  # the solved temperature times the rewards: kept in the solve's precision
+        beta, standardize = self.beta.detach(), self.standardize_rewards
+        if self.kl_budget is not None:
+            # One root per group (per context): every context's target is then kl_budget nats from the
+            # reference, whatever its reward spread. The solve is invariant to each group's shift and
+            # scale, so the raw rewards give the standardized ones' target; beta is in their units.
+            solved, target_kl = kl_budget_temperature(batch.reward, prior, self.kl_budget)
+            beta, standardize, dtype = solved.unsqueeze(-1), False, torch.float64  # kept in the solve's precision
         log_target = boltzmann_log_target(
             batch.reward.to(dtype), beta, self.standardize_eps, prior, standardize, informative=batch.informative,
         )
         out = {"loss_tm": masked_mean(matching_kl(scores, log_target), batch.informative)}
         out.update(matching_diagnostics(scores, log_target, batch.informative))
-        out.update(budget_diagnostics)
+        if self.kl_budget is not None:
+            effective_sample_size = 1.0 / log_target.mul(2).exp().sum(-1)
+            out.update({name: masked_mean(value, batch.informative).detach() for name, value in
+                        zip(BUDGET_DIAGNOSTICS, (solved, target_kl, effective_sample_size))})
         return out
-
-    def _budget_temperature(self, reward: torch.Tensor, prior: torch.Tensor,
-                            informative: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Per group, the beta whose target ``r exp(beta R)`` is ``kl_budget`` nats from the reference ``r``.
-
-        One root per group (per context): every context's target is then the same distance from the
-        reference, whatever its reward spread. Raw rewards: the solve is invariant to each group's
-        shift and scale, so standardizing would give the same target.
-        """
-        beta, kl = kl_budget_temperature(reward, prior, self.kl_budget)
-        log_target = torch.log_softmax(prior.detach().to(torch.float64) + beta.unsqueeze(-1) * reward.detach().double(),
-                                       dim=-1)
-        effective_sample_size = 1.0 / log_target.mul(2).exp().sum(-1)
-        diagnostics = {"beta_solved": masked_mean(beta, informative).detach(),
-                       "target_kl_to_reference": masked_mean(kl, informative).detach(),
-                       "target_effective_sample_size": masked_mean(effective_sample_size, informative).detach()}
-        return beta.unsqueeze(-1), diagnostics
