@@ -10,9 +10,33 @@ Gaussian, then post-trained on a five-peak reward (peaks on a circle, heights
   ``examples/frontier.py`` chose for this toy on its tuning seeds;
 * ``reward_max``: ``FlowGRPOLoss`` (group-standardized advantage, clipped ratio);
 * ``reward_max_kl``: ``FlowGRPOLoss`` with its KL term to the starting policy, at the coefficient
-  the frontier chose.
+  the frontier chose;
+
+and, with ``--methods``, the scale-free methods at the library's one default (``DEFAULT_KL_BUDGET``
+nats, ``DEFAULT_TRUST_REGION``; not tuned on this toy):
+
+* ``tmpo_kl_budget``: ``TrajectoryMatchingLoss.recommended(..., kl_budget=...)``, one step per batch;
+* ``tmpo_kl_budget_trust_region``: the same with the trust region and 4 epochs per batch;
+* ``trajectory_balance``: ``TrajectoryBalanceLoss(..., kl_budget=...)`` on fresh groups;
+* ``trajectory_balance_replay``: the same, each update adding 8 groups replayed from the last 64;
+* ``reward_max_adaptive_kl``: ``FlowGRPOLoss`` with the KL in the reward, its coefficient adapted so
+  that the KL to the start stays at the budget (PPO's rule).
+
+``--kernels flow_sde memoryless`` runs every method once per transition kernel: ``flow_sde``
+(Flow-SDE at ``--noise-level``, run names as above) and ``memoryless`` (``FlowSDE.memoryless()``,
+run names such as ``tmpo_recommended@memoryless``).
+
+Every anchored raw-reward setting (``tmpo_recommended``, anchored ``tmpo`` with ``standardize``
+false, the KL-in-reward form) is scored against two predicted fixed points, both estimated from
+``--reference-noises`` initial noises x ``--completions-per-noise`` completions of the starting
+policy with the run's kernel (``torchrl_tmpo.metrics.predicted_fixed_point``): the marginal tilt
+``pi_ref(x) exp(beta R(x)) / Z`` and the per-noise tilt (each initial noise's completions tilted
+separately: the KL-regularized optimum over paths from a fixed initial-noise distribution). They
+agree for a memoryless kernel; ``tv_to_marginal_tilt`` / ``tv_to_per_noise_tilt`` give the trained
+mode mass's total-variation distance to each.
 
     python examples/five_modes_flow.py --out runs/five_modes            # the comparison
+    python examples/five_modes_flow.py --kernels flow_sde memoryless --out runs/five_modes_kernels
     python examples/five_modes_flow.py --sweep --out runs/five_modes_sweep
     python examples/five_modes_flow.py --settings '[{"loss": "reward_max", "kernel": "outcome_density"}]'
 
@@ -37,18 +61,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.rewards import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import MODE_KEPT_THRESHOLD, mode_mass, modes_kept, normalized_entropy  # noqa: E402
+from torchrl_tmpo.metrics import mode_mass_total_variation, predicted_fixed_point  # noqa: E402
 from torchrl_tmpo.modules import FlowNoise, FlowSampler, FlowSDE, MLPVelocity, NoiseHead  # noqa: E402
 from torchrl_tmpo.modules import OutcomeDensityFlow  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
-from torchrl_tmpo.objectives.functional import boltzmann_log_target  # noqa: E402
+from torchrl_tmpo.objectives.functional import kl_budget_temperature  # noqa: E402
 from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA  # noqa: E402
-from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, method_loss, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import method_replay_buffer  # noqa: E402
+from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION  # noqa: E402
 from torchrl_tmpo.experiments import script_config, write_json  # noqa: E402
-from torchrl_tmpo.trainers import train_step  # noqa: E402
+from torchrl_tmpo.trainers import replay_train_step, train_step  # noqa: E402
 
 MODE_RADIUS = 0.35
 # Chosen by examples/frontier.py on the tuning seeds 100-102 of this toy (docs/findings.md, section 7), both with
@@ -64,7 +90,24 @@ METHODS = {
                          "num_epochs": TOY_EPOCHS},
     "reward_max": {"loss": "reward_max"},
     "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": TOY_REWARD_MAX_KL_COEFF, "num_epochs": TOY_EPOCHS},
+    # The scale-free methods at the library's one default (not tuned on this toy).
+    "tmpo_kl_budget": {"loss": "tmpo_recommended", "kl_budget": DEFAULT_KL_BUDGET},
+    "tmpo_kl_budget_trust_region": {"loss": "tmpo_recommended", "kl_budget": DEFAULT_KL_BUDGET,
+                                    "trust_region": DEFAULT_TRUST_REGION, "num_epochs": TOY_EPOCHS},
+    "trajectory_balance": {"loss": "trajectory_balance", "kl_budget": DEFAULT_KL_BUDGET},
+    "trajectory_balance_replay": {"loss": "trajectory_balance", "kl_budget": DEFAULT_KL_BUDGET,
+                                  "replay": {"capacity": 64, "groups": 8}},
+    "reward_max_adaptive_kl": {"loss": "reward_max", "kl_target": DEFAULT_KL_BUDGET},
 }
+DEFAULT_METHODS = ("tmpo", "tmpo_anchored", "tmpo_recommended", "reward_max", "reward_max_kl")
+# The setting keys this script reads itself (the rest go to torchrl_tmpo.experiments.method_loss).
+SCRIPT_KEYS = ("kernel", "score_reduction", "num_epochs", "group_size", "replay")
+KERNELS = ("flow_sde", "memoryless")  # --kernels: the main comparison's transition kernels
+DEFAULT_KERNEL = "flow_sde"  # its runs keep the bare method names
+REFERENCE_CHUNK = 50_000  # reference samples per sampler call of the predicted fixed points
+# Below this many effective completions per initial noise the per-noise estimate is flagged: it is
+# then nearer the best-of-M distribution than the per-noise tilt.
+MIN_EFFECTIVE_COMPLETIONS = 5.0
 
 
 def parse_args() -> argparse.Namespace:
@@ -74,6 +117,16 @@ def parse_args() -> argparse.Namespace:
                          lr=(3e-3, "Adam learning rate (the frontier's; 1e-3 before 0.6)"), pretrain_updates=1500,
                          broad_std=(0.8, "std of the pre-training Gaussian"), eval_samples=4000, eval_every=25,
                          seed=0)
+    parser.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(DEFAULT_METHODS),
+                        help="the compared methods (default: the README's five)")
+    parser.add_argument("--kernels", nargs="+", choices=KERNELS, default=[DEFAULT_KERNEL],
+                        help="run every method once per kernel: flow_sde (Flow-SDE at --noise-level), memoryless "
+                             "(FlowSDE.memoryless(), a = sqrt(2)); runs other than flow_sde are named method@kernel")
+    # At beta 20 the per-noise estimate needs thousands of completions per noise: with M = 50 it is
+    # close to the best-of-50 distribution (TV 0.37 from the marginal tilt with the memoryless kernel,
+    # where the two are equal); M = 5000 leaves about 0.01-0.02.
+    add_script_arguments(parser, reference_noises=(40, "N, initial noises of the predicted fixed points"),
+                         completions_per_noise=(5000, "M, reference completions of each initial noise"))
     parser.add_argument("--sweep", action="store_true", help="run the setting sweep instead")
     parser.add_argument("--settings", type=str, default=None,
                         help='run these settings instead, a JSON list such as \'[{"loss": "tmpo", '
@@ -96,31 +149,38 @@ def make_sampler(net: MLPVelocity, kernel: str, args, reduction: str):
         return OutcomeDensityFlow(copy.deepcopy(net), event_dim=2, num_steps=args.steps)
     if kernel == "flow_sde":
         transition = FlowSDE(args.noise_level)
-    else:
+    elif kernel == "memoryless":  # a = sqrt(2): the reference's final sample forgets its initial noise
+        transition = FlowSDE.memoryless()
+    elif kernel == "flow_noise":
         transition = FlowNoise(NoiseHead((2,), hidden=32), sigma_min=0.02, sigma_max=0.3)
+    else:
+        raise ValueError(f"unknown kernel {kernel!r}; known: flow_sde, memoryless, flow_noise, outcome_density.")
     return FlowSampler(copy.deepcopy(net), transition, event_shape=(2,), num_steps=args.steps, reduction=reduction)
 
 
+def loss_setting(setting: dict, args) -> dict:
+    """The setting in ``method_loss``'s keys: the script's defaults filled in, its own keys translated.
+
+    ``tmpo`` takes ``beta`` from ``--beta`` and ``standardize`` true unless given; a zero or None
+    ``kl_to_ref_coeff`` means no term (so no anchoring); ``score_reduction`` (read by the sampler
+    too) becomes the loss's ``loss_kwargs["score_reduction"]``, ``sum`` unless given.
+    """
+    translated = {key: value for key, value in setting.items() if key != "score_reduction"}
+    if not translated.get("kl_to_ref_coeff"):
+        translated.pop("kl_to_ref_coeff", None)
+    if setting["loss"] == "tmpo":
+        translated.setdefault("beta", args.beta)
+        translated.setdefault("standardize", True)
+    loss_kwargs = dict(setting.get("loss_kwargs") or {})
+    if "score_reduction" in loss_kwargs:
+        raise ValueError("give score_reduction as the setting's own key, not in loss_kwargs: the sampler reads it too.")
+    translated["loss_kwargs"] = {**loss_kwargs, "score_reduction": setting.get("score_reduction", "sum")}
+    return translated
+
+
 def make_loss(setting: dict, sampler: FlowSampler, args):
-    reduction = setting.get("score_reduction", "sum")
-    reference = copy.deepcopy(sampler)
-    kl_to_ref_coeff = setting.get("kl_to_ref_coeff") or None
-    kl_in_reward_coeff = setting.get("kl_in_reward_coeff")
-    if setting["loss"] == "tmpo_recommended":
-        return TrajectoryMatchingLoss.recommended(sampler, reference, score_reduction=reduction,
-                                                  **setting.get("loss_kwargs", {}))
-    if setting["loss"] == "reward_max":
-        anchored = kl_to_ref_coeff is not None or kl_in_reward_coeff is not None
-        return FlowGRPOLoss(sampler, clip_epsilon=0.2, score_reduction=reduction,
-                            reference_actor=reference if anchored else None, kl_to_ref_coeff=kl_to_ref_coeff,
-                            kl_in_reward_coeff=kl_in_reward_coeff)
-    target = setting.get("target", "paper")
-    use_reference = kl_to_ref_coeff is not None or target == "anchored"
-    return TrajectoryMatchingLoss(
-        sampler, beta=setting.get("beta", args.beta), score_reduction=reduction, target=target,
-        standardize_rewards=setting.get("standardize", True),
-        reference_actor=reference if use_reference else None, kl_to_ref_coeff=kl_to_ref_coeff,
-    )
+    """The setting's loss on ``sampler``, anchored (where it anchors) at a frozen copy of it."""
+    return method_loss(loss_setting(setting, args), sampler, copy.deepcopy(sampler), script_keys=SCRIPT_KEYS)
 
 
 @torch.no_grad()
@@ -142,6 +202,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
     sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, setting.get("score_reduction", "sum"))
     loss = make_loss(setting, sampler, args)
     optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
+    replay_buffer = method_replay_buffer(setting, seed=args.seed + 5)
     generator = torch.Generator().manual_seed(args.seed + 2)
     eval_generator = torch.Generator().manual_seed(args.seed + 3)
     group_size = setting.get("group_size", args.group_size)
@@ -153,6 +214,8 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
         loss.load_state_dict(state["loss"]), optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"]), eval_generator.set_state(state["eval_generator"])
         history, snapshots, seconds, result = state["history"], state["snapshots"], state["seconds"], state["result"]
+        if replay_buffer is not None:
+            replay_buffer.load_state_dict(state["replay_buffer"])
         checkpoint.restore_random_state(run)
     # The collector draws from `generator` (saved with the run), so a resumed run continues its stream.
     batches = iter(IndependentGroupCollector(sampler, reward, num_groups, group_size, generator=generator,
@@ -169,8 +232,12 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
         if update == args.updates:
             break
         batch = next(batches)
-        train_step(loss, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
+        if replay_buffer is None:
+            train_step(loss, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
+        else:  # the fresh groups and groups replayed from past batches
+            replay_train_step(loss, optimizer, batch, replay_buffer, num_epochs=setting.get("num_epochs", 1))
         checkpoint.save_progress(run, update + 1, {
+            **({} if replay_buffer is None else {"replay_buffer": replay_buffer.state_dict()}),
             "loss": loss.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
             "eval_generator": eval_generator.get_state(), "history": history, "snapshots": snapshots,
             "seconds": time.perf_counter() - start, "result": result})
@@ -234,40 +301,124 @@ def sweep_settings() -> list[dict]:
     return settings
 
 
-@torch.no_grad()
-def predicted_fixed_point(setting: dict, reference_samples: dict, net: MLPVelocity, reward: FivePeakReward,
-                          args) -> dict | None:
-    """The population fixed point ``pi_ref exp(beta R)`` of an anchored raw-reward setting.
+def fixed_point_beta(setting: dict) -> float | None:
+    """The beta of the fixed point ``pi_ref exp(beta R)`` an anchored raw-reward setting aims at, else None.
 
-    Estimated by self-normalized importance weights ``softmax(beta R)`` over 20000 samples of the
-    starting (reference) policy: the K -> infinity limit of the group-normalized target. For the
-    KL-in-reward form the optimum is the same with ``beta = 1 / coefficient``. None for other settings.
-    ``reference_samples`` caches the samples (and their rewards and modes) per kernel: every setting
-    of a sweep is scored against the same draw.
+    ``tmpo_recommended`` (its ``beta``, ``RECOMMENDED_BETA`` by default), anchored ``tmpo`` with
+    raw rewards, and the KL-in-reward form (``beta = 1 / coefficient``). None for the rest, and for
+    a setting whose temperature is solved per batch (``kl_budget``) or adapted (``kl_target``).
     """
-    if setting.get("kl_in_reward_coeff"):
-        beta = 1.0 / setting["kl_in_reward_coeff"]
-    elif setting.get("target") == "anchored" and not setting.get("standardize", True):
-        beta = setting["beta"]
-    elif setting["loss"] == "tmpo_recommended":
-        beta = setting.get("loss_kwargs", {}).get("beta", RECOMMENDED_BETA)
-    else:
+    if setting.get("kl_budget") is not None or setting.get("kl_target") is not None:
         return None
-    kernel = setting.get("kernel", "flow_sde")
-    if kernel not in reference_samples:
-        sampler = make_sampler(net, kernel, args, "sum")
-        samples, _ = sampler.sample(batch_size=20_000, generator=torch.Generator().manual_seed(args.seed + 4))
-        reference_samples[kernel] = (reward(samples), reward.mode_of(samples, MODE_RADIUS))
-    rewards, modes = reference_samples[kernel]
-    weights = boltzmann_log_target(rewards, beta, standardize=False).exp()
-    mass = torch.stack([weights[modes == m].sum() for m in range(reward.num_modes)])
-    return {"beta": beta, "mode_mass": mass.tolist(), "reward": (weights * rewards).sum().item(),
-            "modes_kept": modes_kept(mass), "mode_entropy": normalized_entropy(mass).item()}
+    if setting.get("kl_in_reward_coeff"):
+        return 1.0 / setting["kl_in_reward_coeff"]
+    if setting["loss"] == "tmpo" and setting.get("target") == "anchored" and not setting.get("standardize", True):
+        return setting["beta"]
+    if setting["loss"] == "tmpo_recommended":
+        return setting.get("beta", (setting.get("loss_kwargs") or {}).get("beta", RECOMMENDED_BETA))
+    return None
+
+
+@torch.no_grad()
+def reference_draw(kernel: str, net: MLPVelocity, reward: FivePeakReward, args) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rewards and modes ``[N, M]`` of the starting policy: ``M`` completions of each of ``N`` initial noises."""
+    sampler = make_sampler(net, kernel, args, "sum")
+    generator = torch.Generator().manual_seed(args.seed + 4)
+    num_noises, completions = args.reference_noises, args.completions_per_noise
+    initial = torch.randn(num_noises, 2, generator=generator, dtype=sampler.times.dtype)  # the toy's 2-D event
+    rewards, modes = [], []
+    for noise in initial.repeat_interleave(completions, dim=0).split(REFERENCE_CHUNK):  # row n * M + m: noise n
+        samples, _ = sampler.sample(batch_size=len(noise), noise=noise, generator=generator)
+        rewards.append(reward(samples))
+        modes.append(reward.mode_of(samples, MODE_RADIUS))
+    return torch.cat(rewards).reshape(num_noises, completions), torch.cat(modes).reshape(num_noises, completions)
+
+
+def predicted_fixed_points(setting: dict, reference_draws: dict, net: MLPVelocity, reward: FivePeakReward,
+                           args) -> dict | None:
+    """Both predicted fixed points of an anchored raw-reward setting (None for other settings).
+
+    ``marginal_tilt``: ``pi_ref(x) exp(beta R(x)) / Z``, one softmax over all ``N x M`` reference
+    samples; ``per_noise_tilt``: each initial noise's ``M`` completions tilted among themselves,
+    ``1 / N`` per noise (the optimum over paths from a fixed initial-noise distribution). For the
+    KL-in-reward form the optimum is the same with ``beta = 1 / coefficient``. The top-level
+    ``mode_mass``, ``reward``, ``modes_kept`` and ``mode_entropy`` repeat the marginal tilt's (the
+    single prediction of earlier versions, which ``examples/frontier.py`` reads).
+    ``reference_draws`` caches the draw per kernel: every setting is scored against the same one.
+    """
+    budget = setting.get("kl_budget", setting.get("kl_target"))
+    beta = fixed_point_beta(setting)
+    if beta is None and budget is None:
+        return None
+    kernel = setting.get("kernel", DEFAULT_KERNEL)
+    if kernel not in reference_draws:
+        reference_draws[kernel] = reference_draw(kernel, net, reward, args)
+    rewards, modes = reference_draws[kernel]
+    if beta is None:  # a KL budget (or the adaptive KL's target): the population tilt that far from the start
+        flat = rewards.reshape(1, -1).double()
+        beta = kl_budget_temperature(flat, torch.zeros_like(flat), budget)[0].item()
+    out = {"beta": beta, "reference_noises": args.reference_noises,
+           "completions_per_noise": args.completions_per_noise}
+    for name, per_noise in (("marginal_tilt", False), ("per_noise_tilt", True)):
+        point = predicted_fixed_point(rewards, modes, beta, reward.num_modes, per_noise=per_noise)
+        out[name] = {"mode_mass": point["mode_mass"].tolist(), "reward": point["reward"].item(),
+                     "modes_kept": modes_kept(point["mode_mass"]),
+                     "mode_entropy": normalized_entropy(point["mode_mass"]).item(),
+                     "kl_to_reference": point["kl_to_reference"].item(),
+                     "effective_sample_size": point["effective_sample_size"].item(),
+                     "effective_completions_per_noise": point["effective_completions_per_noise"].item()}
+    out.update({key: out["marginal_tilt"][key] for key in ("mode_mass", "reward", "modes_kept", "mode_entropy")})
+    return out
+
+
+def score_against_predictions(result: dict, predicted: dict | None) -> dict:
+    """``result`` with its predictions and the TV distance of its final mode mass to each (None without)."""
+    result["predicted_fixed_point"] = predicted
+    for name in ("marginal_tilt", "per_noise_tilt"):
+        result[f"tv_to_{name}"] = (None if predicted is None else
+                                   mode_mass_total_variation(result["mode_mass"], predicted[name]["mode_mass"]))
+    return result
 
 
 def describe(setting: dict) -> str:
     """A compact label of a setting."""
     return ",".join(f"{k}={v}" for k, v in setting.items() if k != "loss") or setting["loss"]
+
+
+SUMMARY_KEYS = ("modes_kept", "reward", "mode_entropy", "mode_mass", "tv_to_marginal_tilt", "tv_to_per_noise_tilt")
+
+
+def comparison_runs(methods: list[str], kernels: list[str]) -> dict[str, tuple[str, str, dict]]:
+    """Run name -> (method, kernel, setting): every method once per kernel.
+
+    The default kernel's runs keep the method's name and setting (so earlier checkpoints and
+    tables stay valid); the others are ``method@kernel`` with ``kernel`` in the setting.
+    """
+    runs = {}
+    for kernel in dict.fromkeys(kernels):
+        for method, setting in ((name, METHODS[name]) for name in methods):
+            if kernel == DEFAULT_KERNEL:
+                runs[method] = (method, kernel, setting)
+            else:
+                runs[f"{method}@{kernel}"] = (method, kernel, {**setting, "kernel": kernel})
+    return runs
+
+
+def describe_distances(result: dict) -> str:
+    if result.get("predicted_fixed_point") is None:
+        return ""
+    return (f"  TV to marginal tilt {result['tv_to_marginal_tilt']:.3f}, "
+            f"to per-noise tilt {result['tv_to_per_noise_tilt']:.3f}")
+
+
+def print_kernel_table(results: dict) -> None:
+    """Method, kernel, modes kept, reward and the TV distance to each predicted fixed point."""
+    print(f"  {'method':<18} {'kernel':<11} {'kept':>4} {'reward':>7} {'TV marginal':>12} {'TV per-noise':>13}")
+    for result in results.values():
+        tv = [f"{result[key]:.3f}" if result[key] is not None else "-"
+              for key in ("tv_to_marginal_tilt", "tv_to_per_noise_tilt")]
+        print(f"  {result['method']:<18} {result['kernel']:<11} {result['modes_kept']:>4} {result['reward']:>7.3f} "
+              f"{tv[0]:>12} {tv[1]:>13}")
 
 
 def main() -> None:
@@ -280,14 +431,15 @@ def main() -> None:
     config = script_config(args)
     if args.sweep or args.settings:
         settings = json.loads(args.settings) if args.settings else sweep_settings()
-        rows, reference_samples = [], {}
+        rows, reference_draws = [], {}
         for index, setting in enumerate(settings):
             result = run_once(checkpoint, f"sweep {index}", setting, net, reward, args)
             result.pop("snapshots")
-            result["predicted_fixed_point"] = predicted_fixed_point(setting, reference_samples, net, reward, args)
+            score_against_predictions(result, predicted_fixed_points(setting, reference_draws, net, reward, args))
             rows.append(result)
             print(f"{setting['loss']:<10} {describe(setting):<90} kept {result['modes_kept']}  "
-                  f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}", flush=True)
+                  f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}"
+                  f"{describe_distances(result)}", flush=True)
         # "Within 10% of reward-max": against reward-max with the same kernel (the kernel's
         # noise sets how tightly samples sit on a peak, so rewards differ across kernels).
         best_reward_max = {r["setting"].get("kernel", "flow_sde"): r["reward"]
@@ -304,19 +456,43 @@ def main() -> None:
             print("  ", winner)
         return
 
-    results = {name: run_once(checkpoint, name, setting, net, reward, args) for name, setting in METHODS.items()}
+    runs = comparison_runs(args.methods, args.kernels)
+    results, reference_draws = {}, {}
+    for run, (method, kernel, setting) in runs.items():
+        results[run] = run_once(checkpoint, run, setting, net, reward, args)
+        results[run].update(method=method, kernel=kernel)
+        score_against_predictions(results[run], predicted_fixed_points(setting, reference_draws, net, reward, args))
     plot_comparison(results, reward, args.out)
-    plot_reward_vs_entropy(list(results.values()), args.out, lambda row: row["setting"].get("target", row["setting"]["loss"]))
+    plot_reward_vs_entropy([{**result, "run": run} for run, result in results.items()], args.out,
+                           lambda row: row["run"])
     metrics = {"config": config, "peak_heights": reward.heights.tolist(), "mode_radius": MODE_RADIUS}
-    for name, result in results.items():
-        metrics[name] = {k: v for k, v in result.items() if k != "snapshots"}
+    for run, result in results.items():
+        metrics[run] = {k: v for k, v in result.items() if k != "snapshots"}
+    metrics["kernels"] = {kernel: {
+        "transition": "FlowSDE",
+        "noise_level": args.noise_level if kernel == "flow_sde" else FlowSDE.MEMORYLESS_NOISE_LEVEL,
+        "methods": {method: {"run": run, **{key: results[run][key] for key in SUMMARY_KEYS}}
+                    for run, (method, run_kernel, _) in runs.items() if run_kernel == kernel},
+    } for kernel in args.kernels}
     write_json(args.out / "metrics.json", metrics)
     print(f"five modes on a ring, heights {[round(h, 2) for h in reward.heights.tolist()]}, {args.updates} updates, "
           f"groups {args.groups} x {args.group_size}")
-    for name, result in results.items():
-        print(f"  {name:<14} mode mass {[round(m, 3) for m in result['mode_mass']]}  kept {result['modes_kept']}/5  "
+    for run, result in results.items():
+        print(f"  {run:<28} mode mass {[round(m, 3) for m in result['mode_mass']]}  kept {result['modes_kept']}/5  "
               f"entropy {result['mode_entropy']:.2f}  reward {result['reward']:.3f}  ({result['seconds']:.0f} s)")
+        if (predicted := result["predicted_fixed_point"]) is not None:
+            for name in ("marginal_tilt", "per_noise_tilt"):
+                point = predicted[name]
+                print(f"  {'':<28}   predicted {name:<15} {[round(m, 3) for m in point['mode_mass']]}  "
+                      f"kept {point['modes_kept']}/5  reward {point['reward']:.3f}  (beta {predicted['beta']:g}, "
+                      f"effective samples {point['effective_sample_size']:.0f})")
+            effective = predicted["per_noise_tilt"]["effective_completions_per_noise"]
+            if effective < MIN_EFFECTIVE_COMPLETIONS:
+                print(f"  {'':<28}   (only {effective:.1f} effective completions per noise: the per-noise estimate "
+                      f"is biased towards the reference; raise --completions-per-noise)")
+    print_kernel_table(results)
     print(f"  wrote {args.out}/metrics.json, samples.png, mode_mass.png, reward_vs_entropy.png")
+
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo.experiments import save_figure, script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.objectives import DEFAULT_TRUST_REGION  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent
 TUNING_SEEDS, REPORT_SEEDS = (100, 101, 102), (0, 1, 2)
@@ -59,6 +60,10 @@ SELECTION_RULE = (
     "- 0.01; five modes: 0.9 x reward); if none qualifies, the family's highest-reward setting. Ties: higher reward."
 )
 
+# The nats swept by the scale-free families (the same values on every task).
+KL_BUDGETS = [0.01, 0.03, 0.1, 0.3]
+BUDGET_BASE = {"loss": "tmpo_recommended", "trust_region": DEFAULT_TRUST_REGION, "loss_kwargs": {"kl_budget_scope": "batch"}}
+BALANCE_BASE = {"loss": "trajectory_balance", "loss_kwargs": {"kl_budget_scope": "batch"}}
 # family -> (swept parameter, values, base setting). Settings are the example scripts' JSON settings.
 TASKS = {
     "wall_detour": {
@@ -73,6 +78,10 @@ TASKS = {
             "reward_max_kl": ("kl_to_ref_coeff", [0.3, 1.0, 3.0, 10.0], {"loss": "reward_max", "kernel": "flow_sde"}),
             "reward_max_kl_reward": ("kl_in_reward_coeff", [1.0, 0.3, 0.1, 0.03],
                                      {"loss": "reward_max", "kernel": "flow_sde"}),
+            # The scale-free knobs, in nats (one temperature per batch; the trust region acts with 4 epochs).
+            "matching_kl_budget": ("kl_budget", KL_BUDGETS, {**BUDGET_BASE, "kernel": "flow_sde"}),
+            "reward_max_adaptive_kl": ("kl_target", KL_BUDGETS, {"loss": "reward_max", "kernel": "flow_sde"}),
+            "trajectory_balance": ("kl_budget", KL_BUDGETS, {**BALANCE_BASE, "kernel": "flow_sde"}),
         },
         "group_size": 8, "other_group_sizes": (32, 64),
     },
@@ -88,6 +97,9 @@ TASKS = {
                                   {"loss": "tmpo", "standardize": False, "target": "anchored"}),
             "reward_max_kl": ("kl_to_ref_coeff", [0.1, 0.3, 1.0, 3.0], {"loss": "reward_max"}),
             "reward_max_kl_reward": ("kl_in_reward_coeff", [0.1, 0.067, 0.05, 0.033], {"loss": "reward_max"}),
+            "matching_kl_budget": ("kl_budget", KL_BUDGETS, BUDGET_BASE),
+            "reward_max_adaptive_kl": ("kl_target", KL_BUDGETS, {"loss": "reward_max"}),
+            "trajectory_balance": ("kl_budget", KL_BUDGETS, BALANCE_BASE),
         },
         "group_size": 16, "other_group_sizes": (64, 128),
     },
@@ -98,6 +110,8 @@ def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/frontier"))
     parser.add_argument("--task", choices=[*TASKS, "all"], default="all")
+    parser.add_argument("--families", nargs="+", default=None,
+                        help="run these families only (default: all; the group-size check needs matching_anchored)")
     parser.add_argument("--workers", type=int, default=2, help="child runs at a time (one thread each)")
     parser.add_argument("--resume", action="store_true", help="continue from the children's checkpoints")
     parser.add_argument("--quick", action="store_true", help="smoke run: one seed per split, two values per family")
@@ -110,10 +124,12 @@ def parse_args() -> argparse.Namespace:
     return args
 
 
-def grid(task: str, quick: bool) -> dict[str, dict]:
+def grid(task: str, quick: bool, families: list[str] | None = None) -> dict[str, dict]:
     """Setting name -> {family, parameter, value, num_epochs, setting} for one task."""
     settings = {}
     for family, (parameter, values, base) in TASKS[task]["families"].items():
+        if families is not None and family not in families:
+            continue
         for value in values[:2] if quick else values:
             for epochs in EPOCHS:
                 setting = {**base, "num_epochs": epochs, **({parameter: value} if parameter else {})}
@@ -302,7 +318,7 @@ def group_size_settings(task: str, chosen_setting: dict) -> dict[str, dict]:
 
 def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
     task_dir = args.out / task
-    settings = grid(task, args.quick)
+    settings = grid(task, args.quick, args.families)
     jobs = {(split, seed): pool.submit(run_child, child_command(args, task, seed, settings, task_dir / f"seed{seed}"),
                                        task_dir / f"seed{seed}.log")
             for split, seeds in (("tuning", args.tuning_seeds), ("report", args.report_seeds)) for seed in seeds}
@@ -328,6 +344,12 @@ def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
     plot_frontier(task, report, settings, start, chosen, args.out / f"frontier_{task}.png")
 
     # The finite-K check, after the choice: the chosen matching setting at larger groups (reported seeds).
+    if "matching_anchored" not in chosen:  # a --families run without it
+        for record in records:
+            record.pop("history", None)
+        return {"settings": settings, "records": records, "tuning": tuning, "report": report, "chosen": chosen,
+                "chosen_report": {family: {"setting": name, **report[name]} for family, name in chosen.items()},
+                "start": {"per_seed": {str(s): starts[s] for s in starts}, "report_mean": start}}
     chosen_matching = chosen["matching_anchored"]
     sizes = group_size_settings(task, settings[chosen_matching]["setting"])
     size_jobs = [pool.submit(run_child, child_command(args, task, seed, sizes, task_dir / f"group_size_seed{seed}"),

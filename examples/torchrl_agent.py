@@ -67,7 +67,8 @@ from torchrl.objectives.value import GAE  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo import FlowGRPOLoss, TrajectoryBalanceLoss, TrajectoryMatchingLoss  # noqa: E402
+from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION  # noqa: E402
 from torchrl_tmpo.collectors import GroupedCollector  # noqa: E402
 from torchrl_tmpo.envs import GymnasiumGroupEnv  # noqa: E402
 from torchrl_tmpo.modules import DistributionActor  # noqa: E402
@@ -75,8 +76,12 @@ from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments,
 from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
 from torchrl_tmpo.trainers import total_loss  # noqa: E402
 
-LOSSES = ("matching", "flow_grpo", "ppo")
-GROUPED = ("matching", "flow_grpo")  # the losses that read trajectory groups
+LOSSES = ("matching", "matching_budget", "matching_budget_trust_region", "trajectory_balance", "flow_grpo",
+          "flow_grpo_adaptive_kl", "ppo")
+DEFAULT_LOSSES = ("matching", "flow_grpo", "ppo")
+# the losses that read trajectory groups
+GROUPED = ("matching", "matching_budget", "matching_budget_trust_region", "trajectory_balance", "flow_grpo",
+           "flow_grpo_adaptive_kl")
 EVALUATION_SEED = 100_000  # evaluation resets: disjoint from every training reset
 
 
@@ -84,7 +89,12 @@ def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("runs/torchrl_agent"))
     parser.add_argument("--env", default="HalfCheetah-v5", help="a gymnasium MuJoCo task without early termination")
-    parser.add_argument("--losses", nargs="+", choices=LOSSES, default=list(LOSSES))
+    parser.add_argument("--losses", nargs="+", choices=LOSSES, default=list(DEFAULT_LOSSES))
+    parser.add_argument("--kl-budget", type=float, default=DEFAULT_KL_BUDGET,
+                        help="nats: the matching / trajectory-balance target's distance to the pre-trained policy, and "
+                             "the adaptive-KL baseline's target")
+    parser.add_argument("--trust-region", type=float, default=DEFAULT_TRUST_REGION,
+                        help="nats per transition: the bound on the KL to the collecting policy (masked above it)")
     parser.add_argument("--seeds", type=int, default=None,
                         help="how many seeds (--first-seed, --first-seed + 1, ...; default 3, 1 with --quick)")
     add_script_arguments(parser, first_seed=0, max_steps=(200, "T, the episode length"),
@@ -144,11 +154,19 @@ def make_ppo(actor, critic) -> tuple[ClipPPOLoss, GAE]:
 
 def make_loss(args, name: str, actor, critic):
     """The only thing that differs between post-training runs (and, for PPO, its advantage module)."""
+    reference = DistributionActor(copy.deepcopy(actor))  # the pre-trained policy, frozen
     if name == "matching":
-        reference = DistributionActor(copy.deepcopy(actor))  # the pre-trained policy, frozen
         return TrajectoryMatchingLoss.recommended(DistributionActor(actor), reference, beta=args.beta), None
+    if name in ("matching_budget", "matching_budget_trust_region"):
+        trust_region = args.trust_region if name == "matching_budget_trust_region" else None
+        return TrajectoryMatchingLoss.recommended(DistributionActor(actor), reference, kl_budget=args.kl_budget,
+                                                  trust_region=trust_region), None
+    if name == "trajectory_balance":
+        return TrajectoryBalanceLoss(DistributionActor(actor), reference, kl_budget=args.kl_budget), None
     if name == "flow_grpo":
         return FlowGRPOLoss(DistributionActor(actor)), None
+    if name == "flow_grpo_adaptive_kl":
+        return FlowGRPOLoss(DistributionActor(actor), reference_actor=reference, kl_target=args.kl_budget), None
     return make_ppo(actor, critic)
 
 
@@ -176,6 +194,8 @@ def update(loss_fn, advantage, optimizer, batch, *, epochs: int, minibatches: in
         with torch.no_grad():
             advantage(batch)
         batch = batch.reshape(-1)
+    else:  # before the batch is split: what the minibatches compare against (reference, collecting policy)
+        loss_fn.cache_batch(batch)
     parameters = list(loss_fn.parameters())
     for _ in range(epochs):
         for index in torch.randperm(batch.shape[0]).chunk(minibatches):
@@ -184,6 +204,8 @@ def update(loss_fn, advantage, optimizer, batch, *, epochs: int, minibatches: in
             total_loss(losses).backward()
             torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
             optimizer.step()
+    if advantage is None:
+        loss_fn.after_batch()  # once per collected batch (the adaptive KL coefficient)
     return losses
 
 
@@ -357,12 +379,13 @@ def main() -> None:
     post_steps = args.iterations * args.groups * args.group_size * args.max_steps
     print(f"{args.env}, T = {args.max_steps}, {args.seeds} seed(s), {metrics['pretrain_env_steps']} PPO pre-training "
           f"env steps, then {post_steps} post-training env steps per loss; {metrics['seconds']:.0f} s")
-    print(f"{'loss':10s} {'return before':>16s} {'return after':>16s} {'mode before':>16s} {'mode after':>16s} "
+    width = max(len(name) for name in losses)
+    print(f"{'loss':{width}s} {'return before':>16s} {'return after':>16s} {'mode before':>16s} {'mode after':>16s} "
           f"{'s / iteration':>14s}")
     for name, summary in losses.items():
         cells = [f"{summary[mode][when]['mean']:8.1f} ± {summary[mode][when]['std']:5.1f}"
                  for mode in ("stochastic", "deterministic") for when in ("before", "after")]
-        print(f"{name:10s} {cells[0]:>16s} {cells[1]:>16s} {cells[2]:>16s} {cells[3]:>16s} "
+        print(f"{name:{width}s} {cells[0]:>16s} {cells[1]:>16s} {cells[2]:>16s} {cells[3]:>16s} "
               f"{summary['seconds_per_iteration']['mean']:14.2f}")
     print(f"(mean ± std over seeds {seeds}; 'mode' is the deterministic policy) wrote {args.out / 'metrics.json'}")
 

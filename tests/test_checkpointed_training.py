@@ -11,7 +11,7 @@ from torchrl_tmpo.collectors import GroupedCollector
 from torchrl_tmpo.tasks import WallDetourEnv
 from torchrl_tmpo.metrics import route_coverage
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
-from torchrl_tmpo.experiments import ExperimentCheckpoint, method_loss, train_with_checkpoints
+from torchrl_tmpo.experiments import ExperimentCheckpoint, method_loss, method_replay_buffer, train_with_checkpoints
 
 ITERATIONS, GROUPS, GROUP_SIZE, MAX_STEPS = 5, 2, 2, 8
 RUN = "tmpo/seed0"
@@ -27,14 +27,15 @@ def _mean_x(rewards, mask, steps):
     return (steps.get("observation")[..., 0] * mask).sum(-1) / mask.sum(-1)
 
 
-def _build():
+def _build(setting=None):
     """A small WallDetour setup (the example's structure), seeded so that every build is the same."""
     torch.manual_seed(0), random.seed(0), np.random.seed(0)
     net = ChunkVelocity(4, 2, observation_dim=2, hidden=16, num_blocks=1)
     # No generator of its own: the action noise comes from torch's global generator, so that the run
     # resumes exactly only if the global random state is restored too.
     policy = ActionChunkPolicy(FlowSampler(net, FlowSDE(0.5), event_shape=(4, 2), num_steps=2), execute_horizon=2)
-    loss = method_loss({"loss": "tmpo", "beta": 1.0, "standardize": True, "kl_to_ref_coeff": 0.1}, policy)
+    loss = method_loss(setting or {"loss": "tmpo", "beta": 1.0, "standardize": True, "kl_to_ref_coeff": 0.1}, policy,
+                       script_keys=["replay"])
     optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
     collector = GroupedCollector(WallDetourEnv(GROUPS * GROUP_SIZE, max_steps=MAX_STEPS), policy, groups_per_batch=GROUPS,
                                  group_size=GROUP_SIZE, max_steps=MAX_STEPS, total_groups=ITERATIONS * GROUPS, seed=17,
@@ -56,12 +57,13 @@ def _metrics(kill_at=None):
     return batch_metrics
 
 
-def _train(folder, *, resume=False, kill_at=None, every=2):
+def _train(folder, *, resume=False, kill_at=None, every=2, setting=None):
     logger = CSVLogger(exp_name="exp", log_dir=str(folder))
     checkpoint = ExperimentCheckpoint(folder, resume=resume, every=every, logger=logger)
-    loss, optimizer, collector = _build()
+    loss, optimizer, collector = _build(setting)
+    replay_buffer = None if setting is None else method_replay_buffer(setting, seed=3)
     curve = train_with_checkpoints(RUN, loss, optimizer, collector, iterations=ITERATIONS, checkpoint=checkpoint,
-                                   batch_metrics=_metrics(kill_at), logger=logger)
+                                   batch_metrics=_metrics(kill_at), logger=logger, replay_buffer=replay_buffer)
     return curve, loss, checkpoint
 
 
@@ -101,3 +103,20 @@ def test_the_curve_is_logged_per_update_and_the_progress_postfix_gets_each_row_a
     rows = (tmp_path / "exp" / "scalars" / RUN / "loss.csv").read_text().splitlines()
     assert [line.split(",")[0] for line in rows] == [str(step) for step in range(ITERATIONS)]
     assert ExperimentCheckpoint(tmp_path, resume=True).progress(RUN)["iteration"] == ITERATIONS
+
+
+def test_a_run_with_replay_resumes_with_the_buffer_it_had(tmp_path):
+    """The replayed groups are part of the run's state: a resumed run replays the groups the killed one stored."""
+    setting = {"loss": "trajectory_balance", "beta": 1.0, "replay": {"capacity": 4, "groups": 2}}
+    curve, loss, _ = _train(tmp_path / "uninterrupted", setting=setting)
+    with pytest.raises(_Killed):
+        _train(tmp_path / "resumed", kill_at=3, setting=setting)
+    saved = ExperimentCheckpoint(tmp_path / "resumed", resume=True).progress(RUN)
+    assert set(saved["state"]) == {"loss", "optimizer", "collector", "curve", "replay_buffer"}
+    resumed_curve, resumed_loss, _ = _train(tmp_path / "resumed", resume=True, setting=setting)
+    assert resumed_curve == curve
+    expected, actual = loss.state_dict(), resumed_loss.state_dict()
+    assert all(torch.equal(expected[key], actual[key]) for key in expected), "parameters differ"
+    # Without the buffer's state the resumed run would replay nothing at update 3: another curve.
+    fresh_curve, _, _ = _train(tmp_path / "no_replay", setting={**setting, "replay": None})
+    assert fresh_curve[2:] != curve[2:]

@@ -194,3 +194,40 @@ def test_the_kl_budget_loss_gets_micro_batch_from_the_core():
                                micro_batch=micro_batch)(batch)["loss_tm"].backward()
         gradients.append(torch.cat([p.grad.flatten() for p in actor.parameters()]))
     torch.testing.assert_close(gradients[1], gradients[0], rtol=1e-10, atol=1e-12)
+
+
+def test_one_temperature_for_the_batch_meets_the_budget_on_average_and_equals_a_grid_search():
+    generator = torch.Generator().manual_seed(5)
+    # Groups with very different reward spreads: one beta must serve them all.
+    rewards = torch.rand(3, 6, generator=generator, dtype=torch.float64) * torch.tensor([[0.1], [1.0], [3.0]],
+                                                                                       dtype=torch.float64)
+    log_weights = 0.3 * torch.randn(3, 6, generator=generator, dtype=torch.float64)
+    beta, kl = kl_budget_temperature(rewards, log_weights, 0.05, per_group=False)
+    assert torch.equal(beta, beta[:1].expand(3))
+    assert kl.mean().item() == pytest.approx(0.05, abs=1e-6)
+    torch.testing.assert_close(_kl(beta, rewards, log_weights), kl, atol=1e-10, rtol=1e-8)
+    grid = torch.logspace(-3, 2, 200_001, dtype=torch.float64)
+    mean_kl = torch.stack([_kl(grid, rewards[g].expand(len(grid), -1), log_weights[g].expand(len(grid), -1))
+                           for g in range(3)]).mean(0)
+    best = grid[(mean_kl - 0.05).abs().argmin()]
+    assert abs(beta[0].item() - best.item()) <= 1e-4 * best.item()
+    # The narrow group ends below the budget, the wide one above it.
+    assert kl[0] < 0.05 < kl[2]
+
+
+def test_the_batch_scope_of_the_loss_is_scale_free_and_refuses_unknown_scopes():
+    import copy
+
+    from torchrl_tmpo.objectives import TrajectoryMatchingLoss
+    from torchrl_tmpo.toys import GaussianStepActor
+
+    actor = GaussianStepActor(event_dim=2)
+    loss = TrajectoryMatchingLoss.recommended(actor, copy.deepcopy(actor), kl_budget=0.1, kl_budget_scope="batch")
+    assert loss.kl_budget_scope == "batch"
+    with pytest.raises(ValueError, match="kl_budget_scope"):
+        TrajectoryMatchingLoss.recommended(actor, copy.deepcopy(actor), kl_budget=0.1, kl_budget_scope="context")
+    rewards = torch.tensor([[0.1, 0.7, 0.3, 0.9], [0.0, 0.05, 0.02, 0.01]], dtype=torch.float64)
+    betas = {c: kl_budget_temperature(c * rewards, torch.zeros_like(rewards), 0.2, per_group=False)[0]
+             for c in (0.01, 1.0, 100.0)}
+    for c, beta in betas.items():
+        torch.testing.assert_close(beta * c, betas[1.0], rtol=1e-9, atol=0)

@@ -8,9 +8,9 @@ import pytest
 import torch
 from conftest import make_chunk_policy
 
-from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo import FlowGRPOLoss, TrajectoryBalanceLoss, TrajectoryMatchingLoss
 from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA
-from torchrl_tmpo.experiments import method_loss
+from torchrl_tmpo.experiments import method_loss, method_replay_buffer
 from torchrl_tmpo.experiments.strategy_coverage import SCRIPT_SETTING_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,6 +44,17 @@ SETTINGS = [
                               "kl_to_ref_coeff": None, "anchored": True}),
     ({"loss": "tmpo_recommended", "beta": 3.0, "loss_kwargs": {"micro_batch": 2}},
      TrajectoryMatchingLoss, {"beta": 3.0, "target": "anchored", "micro_batch": 2, "anchored": True}),
+    ({"loss": "tmpo_recommended", "kl_budget": 0.03, "trust_region": 0.01, "loss_kwargs": {"kl_budget_scope": "batch"}},
+     TrajectoryMatchingLoss, {"kl_budget": 0.03, "kl_budget_scope": "batch", "trust_region": 0.01,
+                              "target": "anchored", "anchored": True}),
+    ({"loss": "reward_max", "kl_target": 0.5},
+     FlowGRPOLoss, {"kl_target": 0.5, "kl_in_reward_coeff": 1.0, "kl_to_ref_coeff": None, "anchored": True}),
+    ({"loss": "reward_max", "trust_region": 0.02},
+     FlowGRPOLoss, {"trust_region": 0.02, "anchored": False}),
+    ({"loss": "trajectory_balance"},
+     TrajectoryBalanceLoss, {"beta": 1.0, "kl_budget": None, "anchored": True}),
+    ({"loss": "trajectory_balance", "kl_budget": 0.1, "trust_region": 0.05},
+     TrajectoryBalanceLoss, {"kl_budget": 0.1, "trust_region": 0.05, "anchored": True}),
 ]
 
 
@@ -143,4 +154,12 @@ def test_every_method_of_the_examples_and_the_frontier_grid_builds():
                  for entry in frontier.group_size_settings("wall_detour", chosen).values()]
     for setting, script_keys in settings:
         assert isinstance(method_loss(setting, make_chunk_policy(2, 2), script_keys=script_keys),
-                          (FlowGRPOLoss, TrajectoryMatchingLoss))
+                          (FlowGRPOLoss, TrajectoryMatchingLoss, TrajectoryBalanceLoss))
+
+
+def test_a_replay_setting_builds_the_buffer_it_asks_for_and_refuses_other_keys():
+    buffer = method_replay_buffer({"loss": "trajectory_balance", "replay": {"capacity": 16, "groups": 4}}, seed=0)
+    assert buffer.batch_size == 4 and buffer._storage.max_size == 16 and len(buffer) == 0
+    assert method_replay_buffer({"loss": "trajectory_balance"}, seed=0) is None
+    with pytest.raises(ValueError, match="'replay' must be a dict with the keys"):
+        method_replay_buffer({"loss": "trajectory_balance", "replay": {"capacity": 16}}, seed=0)

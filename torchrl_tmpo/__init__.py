@@ -1,7 +1,7 @@
 """torchrl_tmpo: Uni-TMPO trajectory matching for diffusion and flow policies in TorchRL."""
 
-from torchrl_tmpo.objectives import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.objectives import FlowGRPOLoss, TrajectoryBalanceLoss, TrajectoryMatchingLoss
 
 __version__ = "0.8.0"
 
-__all__ = ["FlowGRPOLoss", "TrajectoryMatchingLoss", "__version__"]
+__all__ = ["FlowGRPOLoss", "TrajectoryBalanceLoss", "TrajectoryMatchingLoss", "__version__"]

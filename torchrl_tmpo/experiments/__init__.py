@@ -9,7 +9,7 @@ package is how the examples compare methods, kept in the library so that no exam
 from torchrl_tmpo.experiments.checkpointed_training import train_with_checkpoints
 from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS, ExperimentCheckpoint
 from torchrl_tmpo.experiments.method_grid import run_method_grid
-from torchrl_tmpo.experiments.method_loss import method_loss
+from torchrl_tmpo.experiments.method_loss import method_loss, method_replay_buffer
 from torchrl_tmpo.experiments.script import add_script_arguments, save_figure, script_config, seed_statistics, write_json
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "ExperimentCheckpoint",
     "add_script_arguments",
     "method_loss",
+    "method_replay_buffer",
     "run_method_grid",
     "save_figure",
     "script_config",

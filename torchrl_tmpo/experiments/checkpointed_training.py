@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 from torchrl_tmpo.trainers.loop import train_step
+from torchrl_tmpo.trainers.replay import replay_train_step
 
 __all__ = ["train_with_checkpoints"]
 
@@ -48,6 +49,7 @@ def train_with_checkpoints(
     logger=None,
     description: str | None = None,
     progress_postfix: Callable[[Mapping[str, float], float], Mapping[str, Any]] | None = None,
+    replay_buffer=None,
 ) -> list[dict[str, float]]:
     """Trains ``loss_module`` on every batch of ``collector``, resuming ``run`` from ``checkpoint``.
 
@@ -81,6 +83,10 @@ def train_with_checkpoints(
         description: the progress bar's label (default: ``run``).
         progress_postfix: ``(row, seconds) -> {label: value}`` shown after the progress bar,
             with ``seconds`` the update's wall time (train step and row); None shows nothing.
+        replay_buffer: a buffer of past groups (:func:`~torchrl_tmpo.trainers.group_replay_buffer`):
+            each update then trains on the fresh groups plus groups replayed from it
+            (:func:`~torchrl_tmpo.trainers.replay_train_step`), and the buffer's state (its groups
+            and its sampler's generator) is checkpointed with the run. None: on-policy updates.
 
     Returns:
         The curve: one row per update, those restored from the checkpoint included.
@@ -109,12 +115,17 @@ def train_with_checkpoints(
         loss_module.load_state_dict(state["loss"])
         optimizer.load_state_dict(state["optimizer"])
         collector.load_state_dict(state["collector"])
+        if replay_buffer is not None:
+            replay_buffer.load_state_dict(state["replay_buffer"])
         curve = state["curve"]
         checkpoint.restore_random_state(run)
     progress = tqdm(collector, total=iterations, initial=start, desc=description or run, leave=False, disable=None)
     for iteration, batch in enumerate(progress, start):
         update_started = time.perf_counter()
-        losses = train_step(loss_module, optimizer, batch, num_epochs=num_epochs)
+        if replay_buffer is None:
+            losses = train_step(loss_module, optimizer, batch, num_epochs=num_epochs)
+        else:
+            losses = replay_train_step(loss_module, optimizer, batch, replay_buffer, num_epochs=num_epochs)
         row = dict(batch_metrics(batch, losses))
         curve.append(row)
         if logger is not None:
@@ -122,7 +133,7 @@ def train_with_checkpoints(
                 logger.log_scalar(f"{run}/{key}", value, step=iteration)
         if progress_postfix is not None:
             progress.set_postfix(dict(progress_postfix(row, time.perf_counter() - update_started)))
-        checkpoint.save_progress(run, iteration + 1, lambda: {"loss": loss_module.state_dict(),
-                                                              "optimizer": optimizer.state_dict(),
-                                                              "collector": collector.state_dict(), "curve": curve})
+        checkpoint.save_progress(run, iteration + 1, lambda: {
+            "loss": loss_module.state_dict(), "optimizer": optimizer.state_dict(), "collector": collector.state_dict(),
+            "curve": curve, **({} if replay_buffer is None else {"replay_buffer": replay_buffer.state_dict()})})
     return curve

@@ -14,20 +14,24 @@ from collections.abc import Collection, Mapping
 from typing import Any
 
 from torch import nn
+from torchrl.data import ReplayBuffer
 
-from torchrl_tmpo.objectives import FlowGRPOLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.objectives import FlowGRPOLoss, TrajectoryBalanceLoss, TrajectoryMatchingLoss
+from torchrl_tmpo.trainers import group_replay_buffer
 
-__all__ = ["method_loss"]
+__all__ = ["method_loss", "method_replay_buffer"]
 
 # Flow-GRPO's clip range, pinned here so that the examples' numbers do not move with a library default.
 _REWARD_MAX_CLIP_EPSILON = 0.2
 # loss -> (required keys, optional keys). "loss" itself is always required.
 _LOSS_KEYS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "reward_max": ((), ("kl_to_ref_coeff", "kl_in_reward_coeff", "loss_kwargs")),
-    "tmpo": (("beta", "standardize"), ("target", "kl_to_ref_coeff", "loss_kwargs")),
-    "tmpo_recommended": ((), ("beta", "kl_to_ref_coeff", "loss_kwargs")),
+    "reward_max": ((), ("kl_to_ref_coeff", "kl_in_reward_coeff", "kl_target", "trust_region", "loss_kwargs")),
+    "tmpo": (("beta", "standardize"), ("target", "kl_to_ref_coeff", "trust_region", "loss_kwargs")),
+    "tmpo_recommended": ((), ("beta", "kl_budget", "kl_to_ref_coeff", "trust_region", "loss_kwargs")),
+    "trajectory_balance": ((), ("beta", "kl_budget", "trust_region", "loss_kwargs")),
 }
-_ALL_KEYS = ("loss", "beta", "standardize", "target", "kl_to_ref_coeff", "kl_in_reward_coeff", "loss_kwargs")
+_ALL_KEYS = ("loss", "beta", "standardize", "target", "kl_to_ref_coeff", "kl_in_reward_coeff", "kl_target",
+             "kl_budget", "trust_region", "loss_kwargs")
 
 
 def method_loss(
@@ -36,7 +40,7 @@ def method_loss(
     reference: nn.Module | None = None,
     *,
     script_keys: Collection[str] = (),
-) -> FlowGRPOLoss | TrajectoryMatchingLoss:
+) -> FlowGRPOLoss | TrajectoryMatchingLoss | TrajectoryBalanceLoss:
     """The loss module a method setting asks for, on ``policy``.
 
     ``setting["loss"]`` picks the loss; the other keys are its hyperparameters:
@@ -50,13 +54,22 @@ def method_loss(
       ``kl_to_ref_coeff`` is given;
     * ``"tmpo_recommended"``: :meth:`TrajectoryMatchingLoss.recommended
       <torchrl_tmpo.objectives.TrajectoryMatchingLoss.recommended>` (anchored target, raw
-      rewards), always anchored at ``reference``; ``beta`` defaults to ``RECOMMENDED_BETA``.
+      rewards), always anchored at ``reference``; ``beta`` defaults to ``RECOMMENDED_BETA``;
+    * ``"trajectory_balance"``: :class:`~torchrl_tmpo.objectives.TrajectoryBalanceLoss` (the
+      log-variance of ``s - s_ref - beta R`` within each group), always anchored at ``reference``.
 
     The keys:
 
-    * ``loss``: ``"reward_max"``, ``"tmpo"`` or ``"tmpo_recommended"`` (required).
+    * ``loss``: ``"reward_max"``, ``"tmpo"``, ``"tmpo_recommended"`` or ``"trajectory_balance"``
+      (required).
     * ``beta``: inverse temperature of the matching target (``"tmpo"``: required;
-      ``"tmpo_recommended"``: optional).
+      ``"tmpo_recommended"``, ``"trajectory_balance"``: optional).
+    * ``kl_budget``: the target's distance to ``reference`` in nats, instead of ``beta``
+      (``"tmpo_recommended"``, ``"trajectory_balance"``).
+    * ``kl_target``: the KL to ``reference`` (nats per trajectory) that an adaptive
+      ``kl_in_reward_coeff`` keeps (``"reward_max"``; the coefficient, when given, is its start).
+    * ``trust_region``: the bound in nats per transition on the KL to the policy that collected
+      the batch (every loss; its mode, ``trust_region_mode``, goes in ``loss_kwargs``).
     * ``standardize``: standardize the rewards within each group (``"tmpo"`` only, required).
     * ``target``: ``"paper"`` or ``"anchored"`` (``"tmpo"`` only).
     * ``kl_to_ref_coeff``: coefficient of the KL term to ``reference`` (every loss; absent or
@@ -84,7 +97,7 @@ def method_loss(
             ``kernel``, ``num_epochs``): accepted and left alone.
 
     Returns:
-        A ``FlowGRPOLoss`` or a ``TrajectoryMatchingLoss``.
+        A ``FlowGRPOLoss``, a ``TrajectoryMatchingLoss`` or a ``TrajectoryBalanceLoss``.
 
     Raises:
         ValueError: the setting has no ``loss`` key or an unknown one, misses a key its loss
@@ -134,16 +147,22 @@ def method_loss(
 
     kl_to_ref_coeff, kl_in_reward_coeff = setting.get("kl_to_ref_coeff"), setting.get("kl_in_reward_coeff")
     if loss == "reward_max":
-        anchored = kl_to_ref_coeff is not None or kl_in_reward_coeff is not None
+        kl_target = setting.get("kl_target")
+        anchored = kl_to_ref_coeff is not None or kl_in_reward_coeff is not None or kl_target is not None
         arguments = {"kl_to_ref_coeff": kl_to_ref_coeff, "kl_in_reward_coeff": kl_in_reward_coeff}
+        if kl_target is not None:
+            arguments["kl_target"] = kl_target
     elif loss == "tmpo":
         target = setting.get("target", "paper")
         anchored = target == "anchored" or kl_to_ref_coeff is not None
         arguments = {"beta": setting["beta"], "standardize_rewards": setting["standardize"], "target": target,
                      "kl_to_ref_coeff": kl_to_ref_coeff}
-    else:  # "tmpo_recommended": anchored by construction; only the keys given reach recommended()
+    else:  # "tmpo_recommended", "trajectory_balance": anchored by construction; only the keys given reach them
         anchored = True
-        arguments = {key: setting[key] for key in ("beta", "kl_to_ref_coeff") if setting.get(key) is not None}
+        arguments = {key: setting[key] for key in ("beta", "kl_budget", "kl_to_ref_coeff")
+                     if setting.get(key) is not None}
+    if setting.get("trust_region") is not None:
+        arguments["trust_region"] = setting["trust_region"]
     repeated = sorted({"reference_actor", *arguments} & set(loss_kwargs))
     if repeated:
         raise ValueError(f"loss_kwargs repeats {repeated}, which the setting's own keys (or the reference) set; "
@@ -157,4 +176,37 @@ def method_loss(
     if loss == "tmpo":
         return TrajectoryMatchingLoss(policy, reference_actor=reference if anchored else None, **arguments,
                                       **loss_kwargs)
+    if loss == "trajectory_balance":
+        return TrajectoryBalanceLoss(policy, reference, **arguments, **loss_kwargs)
     return TrajectoryMatchingLoss.recommended(policy, reference, **arguments, **loss_kwargs)
+
+
+_REPLAY_KEYS = ("capacity", "groups")
+
+
+def method_replay_buffer(setting: Mapping[str, Any], seed: int) -> ReplayBuffer | None:
+    """The replay buffer a method setting asks for with its ``replay`` key, or None (on-policy).
+
+    ``setting["replay"] = {"capacity": C, "groups": n}``: a buffer of the last ``C`` collected
+    groups, ``n`` of them replayed beside each fresh batch
+    (:func:`~torchrl_tmpo.trainers.group_replay_buffer`, seeded with ``seed``). The scripts pass
+    ``"replay"`` in their ``script_keys``: it is a training choice, not a loss argument.
+
+    Args:
+        setting: the method setting.
+        seed: seeds the buffer's sampler.
+
+    Raises:
+        ValueError: ``replay`` is not a dict with exactly the keys ``capacity`` and ``groups``.
+
+    Examples:
+        >>> buffer = method_replay_buffer({"loss": "trajectory_balance", "replay": {"capacity": 64, "groups": 8}}, 0)
+        >>> buffer.batch_size, method_replay_buffer({"loss": "reward_max"}, 0)
+        (8, None)
+    """
+    replay = setting.get("replay")
+    if replay is None:
+        return None
+    if not isinstance(replay, Mapping) or sorted(replay) != sorted(_REPLAY_KEYS):
+        raise ValueError(f"setting key 'replay' must be a dict with the keys {list(_REPLAY_KEYS)}, got {replay!r}.")
+    return group_replay_buffer(replay["capacity"], replay["groups"], seed=seed)

@@ -32,11 +32,12 @@ from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
 from torchrl_tmpo.experiments.checkpointed_training import train_with_checkpoints
 from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 from torchrl_tmpo.experiments.method_grid import run_method_grid
-from torchrl_tmpo.experiments.method_loss import method_loss
+from torchrl_tmpo.experiments.method_loss import method_loss, method_replay_buffer
 from torchrl_tmpo.experiments.script import save_figure, script_config, seed_statistics, write_json
 from torchrl_tmpo.metrics import route_coverage
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowNoise, FlowSampler, FlowSDE, NoiseHead
 from torchrl_tmpo.objectives import fit_flow_matching
+from torchrl_tmpo.objectives.functional import path_scores
 from torchrl_tmpo.tasks.protocol import StrategyTask
 
 __all__ = [
@@ -56,7 +57,7 @@ __all__ = [
 REWARD_MAX_KL_COEFF = 10.0
 REWARD_MAX_KL_EPOCHS = 4
 # The setting keys the experiment reads itself; method_loss reads (and checks) the others.
-SCRIPT_SETTING_KEYS = ("kernel", "num_epochs", "group_size")
+SCRIPT_SETTING_KEYS = ("kernel", "num_epochs", "group_size", "replay")
 EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes never reuse a training seed
 PATHS_DRAWN = 24  # rollouts per panel of the paths figure
 
@@ -178,8 +179,27 @@ def _training_collector(task: StrategyTask, args: argparse.Namespace, policy, se
                                      seed=seed, **settings)
 
 
+def _kl_to_start(batches: list, start_policy) -> float:
+    """Mean ``s_policy - s_start`` over the evaluated trajectories: KL(pi || pi_start) per episode, in nats.
+
+    The recorded log-densities are the evaluated policy's own (the batches were sampled from it), so the
+    mean of the path-score difference is the Monte Carlo estimate of the path KL to the starting policy.
+    """
+    gaps = []
+    for batch in batches:
+        index, weight = batch["trajectories", "path_index"], batch["trajectories", "path_weight"]
+        recorded = batch["transitions", "log_prob"]
+        start = start_policy.log_prob(batch["transitions"])
+        used = torch.zeros_like(recorded, dtype=torch.bool).scatter(-1, index.flatten(-2), (weight > 0).flatten(-2))
+        # Padding slots that no path reads may hold any value: they enter with weight 0.
+        recorded, start = torch.where(used, recorded, 0.0), torch.where(used, start, 0.0)
+        gaps.append((path_scores(recorded, index, weight) - path_scores(start, index, weight)).reshape(-1))
+    return torch.cat(gaps).mean().item()
+
+
 @torch.no_grad()
-def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, block_left: bool) -> dict:
+def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, block_left: bool,
+              start_policy=None) -> dict:
     names = task.names
     env = _make_env(task, args, block_left)
     settings = _collector_arguments(task, args, None)
@@ -189,17 +209,22 @@ def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, b
     labelled = [task.strategies_and_success(batch) for batch in batches]
     coverage = route_coverage(torch.cat([label for label, _ in labelled]), torch.cat([s for _, s in labelled]))
     paths, valid = task.drawn_paths(batches[0])
-    return {"success": coverage["success"], names.coverage: coverage["route_mass"],
+    kl = {} if start_policy is None else {"kl_to_start": _kl_to_start(batches, start_policy)}
+    return {**kl, "success": coverage["success"], names.coverage: coverage["route_mass"],
             names.entropy: coverage["route_entropy"],
             "mean_reward": torch.cat([b["trajectories", "episode_reward"].reshape(-1) for b in batches]).mean().item(),
             "paths": paths[:PATHS_DRAWN].tolist(), "path_valid": valid[:PATHS_DRAWN].tolist(),
             "path_strategy": labelled[0][0][:PATHS_DRAWN].tolist()}
 
 
-def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: int) -> dict:
-    """In distribution, then with LEFT blocked, on the seed's evaluation episodes."""
-    return {"id": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, False),
-            "block_left": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, True)}
+def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: int, start_policy=None) -> dict:
+    """In distribution, then with LEFT blocked, on the seed's evaluation episodes.
+
+    With ``start_policy`` (the policy before post-training), each split also reports ``kl_to_start``:
+    the path KL of the evaluated policy to it, nats per episode.
+    """
+    return {"id": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, False, start_policy),
+            "block_left": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, True, start_policy)}
 
 
 def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
@@ -207,6 +232,7 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
     names = task.names
     torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
     policy = make_chunk_policy(task, args, net, seed, setting.get("kernel", "flow_sde"))
+    start_policy = copy.deepcopy(policy)  # what kl_to_start measures against
     loss_module = method_loss(setting, policy, script_keys=SCRIPT_SETTING_KEYS)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
     data = _training_collector(task, args, policy, 1000 * seed + 17, setting.get("group_size"))
@@ -222,9 +248,10 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
     curve = train_with_checkpoints(f"{name}/seed{seed}", loss_module, optimizer, data, iterations=args.iterations,
                                    checkpoint=checkpoint, batch_metrics=batch_metrics,
                                    num_epochs=setting.get("num_epochs", 1), logger=logger,
-                                   description=f"{name} seed {seed}", progress_postfix=postfix)
+                                   description=f"{name} seed {seed}", progress_postfix=postfix,
+                                   replay_buffer=method_replay_buffer(setting, seed))
     data.shutdown()
-    return policy, curve
+    return policy, curve, start_policy
 
 
 def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
@@ -236,6 +263,7 @@ def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
         names.right: seed_statistics([r["id"][names.coverage][1] for r in runs]),
         names.entropy: seed_statistics([r["id"][names.entropy] for r in runs]),
         "block_left_success": seed_statistics([r["block_left"]["success"] for r in runs]),
+        "kl_to_start": seed_statistics([r["id"].get("kl_to_start", 0.0) for r in runs]),
     }
 
 
@@ -311,9 +339,11 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
 
     def method_results(name: str, seed: int, net: ChunkVelocity) -> dict:
         train_started = time.perf_counter()
-        policy, curve = _train(task, args, name, args.method_settings[name], net, seed, logger, checkpoint)
+        policy, curve, start_policy = _train(task, args, name, args.method_settings[name], net, seed, logger,
+                                             checkpoint)
         seconds_per_update = (time.perf_counter() - train_started) / args.iterations
-        return {**evaluate_splits(task, args, policy, seed), "curve": curve, "seconds_per_update": seconds_per_update}
+        return {**evaluate_splits(task, args, policy, seed, start_policy), "curve": curve,
+                "seconds_per_update": seconds_per_update}
 
     runs = run_method_grid(checkpoint, range(args.first_seed, args.first_seed + args.seeds), args.methods,
                            prepare_seed=lambda seed: fit_sft_velocity(task, args, seed, checkpoint),
@@ -342,8 +372,10 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
 def _print_table(task: StrategyTask, title: str, methods: Mapping[str, Mapping[str, Any]], width: int) -> None:
     names = task.names
     print(title)
-    print(f"{'method':{width}s} {'ID success':>11s} {'LEFT/RIGHT':>11s} {'entropy':>8s} {'Block-Left':>11s}")
+    print(f"{'method':{width}s} {'ID success':>11s} {'LEFT/RIGHT':>11s} {'entropy':>8s} {'Block-Left':>11s} "
+          f"{'KL to start':>11s}")
     for name, summary in methods.items():
         print(f"{name:{width}s} {summary['id_success']['mean']:11.2f} "
               f"{summary[names.left]['mean']:5.2f}/{summary[names.right]['mean']:.2f} "
-              f"{summary[names.entropy]['mean']:8.2f} {summary['block_left_success']['mean']:11.2f}")
+              f"{summary[names.entropy]['mean']:8.2f} {summary['block_left_success']['mean']:11.2f} "
+              f"{summary['kl_to_start']['mean']:11.2f}")

@@ -36,6 +36,7 @@ from torchrl_tmpo.data.trajectory_groups import (
     read_layout,
 )
 from torchrl_tmpo.objectives.functional import (
+    _statistics_dtype,
     gaussian_kl,
     indistinguishable_groups,
     informative_groups,
@@ -47,6 +48,17 @@ from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_t
 __all__ = ["GroupBatch", "TrajectoryGroupLoss"]
 
 _SCORE_REDUCTIONS = ("sum", "mean")
+_TRUST_REGION_MODES = ("mask", "lagrange")
+#: Bounds of the trust region's Lagrange multiplier (``trust_region_mode="lagrange"``).
+TRUST_REGION_MULTIPLIER_BOUNDS = (1e-6, 1e6)
+
+_UNCACHED_BEHAVIOUR = (
+    "{loss}: the behaviour moments of the trust region could not be cached in this batch ({why}), so each "
+    "forward recomputes them from the current actor and the trust region compares the policy with itself "
+    "(KL 0: no constraint). Call loss.cache_behaviour_moments(batch) right after collection, before locking "
+    "the batch, storing it in a replay buffer or splitting it, and regroup a flat layout once with "
+    "torchrl_tmpo.data.group_by_id. (Warned once per loss.)"
+)
 
 _IDENTICAL_TRAJECTORIES = (
     "{loss}: every group of this batch is uninformative because its K trajectories are identical "
@@ -171,6 +183,42 @@ class TrajectoryGroupLoss(LossModule):
     the count of used transitions, then the score checks); ``micro_batch`` adds one per
     ``backward()``.
 
+    With ``trust_region`` (delta), several epochs on one batch (PPO-style reuse) stay
+    within delta nats per transition of the behaviour policy ``pi_b``, the policy that
+    collected the batch, instead of fitting the K samples' weights exactly. The distance
+    is the exact Gaussian ``KL_u = KL(pi_b(.|u) || pi_theta(.|u))`` of each used
+    transition, from the actor's ``transition_moments`` (needed) and the behaviour moments
+    ``behaviour_loc`` / ``behaviour_scale`` recorded in the batch, reduced over the event
+    dims with ``score_reduction`` and computed in float32 or wider. When the batch lacks
+    them, the first forward on it computes them from the current actor (no grad, used
+    transitions only) and caches them in the batch, so later epochs compare against the
+    collection-time policy: **that first forward must happen before any optimizer step on
+    the batch** (:func:`~torchrl_tmpo.trainers.train_step` does this), or call
+    :meth:`cache_behaviour_moments` right after collection. Two modes:
+
+    * ``"mask"`` (Flow-DPPO): transitions with ``KL_u > delta`` contribute no gradient
+      (their log-density is detached before :meth:`loss_terms`, in both the one-pass and
+      the ``micro_batch`` path). Diagnostics ``trust_region_kl`` (mean ``KL_u`` over the
+      used transitions) and ``trust_region_masked_fraction``. The mask bounds the gradient,
+      not the KL: a masked transition still moves through the parameters it shares with
+      the others, and with the momentum of an optimizer such as Adam (plain SGD stops once
+      every transition is past delta).
+    * ``"lagrange"`` (MPO's M-step): adds ``loss_trust_region = m * mean_u KL_u``,
+      differentiable through the current moments, with a multiplier ``m`` (the persistent
+      buffer ``trust_region_multiplier``) updated after every forward in training mode with
+      grad enabled, by dual ascent in log space::
+
+          m <- clamp(m * 2 ** clamp(KL / delta - 1, -1, 1), 1e-6, 1e6)
+
+      with KL the forward's ``trust_region_kl``. ``KL - delta`` is the gradient of the dual
+      function in ``m``; the step is taken on ``log m`` (``m`` stays positive), scaled by
+      ``1 / delta`` (the same step for any delta) and clamped to PPO's adaptive-KL factor
+      of 2 per update. Its fixed point is ``KL = delta`` exactly, averaged over the forwards
+      (PPO's doubling rule has a dead band ``[delta / 1.5, 1.5 delta]`` instead); the first
+      forward on a batch measures KL 0 and lowers ``m``, the later epochs raise it while
+      they exceed delta. Tensor ops only: no host sync. Diagnostics ``trust_region_kl``
+      and ``trust_region_multiplier`` (the value this forward used).
+
     Args:
         actor: the policy being trained.
         score_reduction: ``"sum"`` (exact density over event dims, the paper) or
@@ -192,6 +240,11 @@ class TrajectoryGroupLoss(LossModule):
             reach only the actor's parameters (not tensors upstream of the input). As
             with an ordinary graph, a second ``backward()`` raises unless the first
             passed ``retain_graph=True``.
+        trust_region: delta (nats per transition, a finite number > 0), or None (no trust
+            region). Needs ``actor.transition_moments(transitions) -> (mean, std)``.
+        trust_region_mode: ``"mask"`` (default) or ``"lagrange"`` (see above).
+        trust_region_multiplier: the initial Lagrange multiplier of ``"lagrange"`` (default
+            1.0, within ``[1e-6, 1e6]``); only with ``trust_region_mode="lagrange"``.
 
     Examples:
         A new loss (here: minus the mean score of each group's best trajectory):
@@ -247,9 +300,23 @@ class TrajectoryGroupLoss(LossModule):
                 :meth:`~TrajectoryGroupLoss.cache_reference_log_prob`), so further epochs
                 over the batch do not rescore the reference. 0 at transitions that no path
                 reads with a non-zero weight.
+            behaviour_loc: key *inside* ``transitions`` of the mean of the behaviour policy
+                (the one that collected the batch) at each transition, ``[*groups, U, *event]``
+                with ``*event`` the event shape of the actor's ``transition_moments``; read by a
+                loss with ``trust_region``. Read when present; written (with
+                ``behaviour_scale``) by the first forward on a batch without it, and by
+                :meth:`~TrajectoryGroupLoss.cache_behaviour_moments`, from the actor's
+                ``transition_moments`` under no grad: 0 at transitions that no path reads with a
+                non-zero weight.
+            behaviour_scale: key *inside* ``transitions`` of the behaviour policy's std,
+                ``[*groups, U, *event]`` or with singleton event dims (broadcast against
+                ``behaviour_loc``), finite and > 0 at the used transitions; 1 at the unused ones
+                when written by the loss. Both entries or neither.
         """
 
         reference_log_prob: NestedKey = "reference_log_prob"
+        behaviour_loc: NestedKey = "behaviour_loc"
+        behaviour_scale: NestedKey = "behaviour_scale"
 
     default_keys = _AcceptedKeys
 
@@ -262,6 +329,9 @@ class TrajectoryGroupLoss(LossModule):
         kl_to_ref_coeff: float | None = None,
         reward_eps: float = 1e-6,
         micro_batch: int | None = None,
+        trust_region: float | None = None,
+        trust_region_mode: str = "mask",
+        trust_region_multiplier: float | None = None,
     ) -> None:
         super().__init__()
         # bool is an int subclass: micro_batch=True would silently mean chunks of 1 (refused).
@@ -285,7 +355,38 @@ class TrajectoryGroupLoss(LossModule):
         self.score_reduction = score_reduction
         self._log_prob_kwargs = {"reduction": score_reduction} if takes_reduction else {}
         self._warned_identical_trajectories = False
+        self._warned_uncached_behaviour = False
         self._set_reference(actor, reference_actor, kl_to_ref_coeff)
+        self._set_trust_region(actor, trust_region, trust_region_mode, trust_region_multiplier)
+
+    def _set_trust_region(
+        self,
+        actor: nn.Module,
+        trust_region: float | None,
+        trust_region_mode: str,
+        trust_region_multiplier: float | None,
+    ) -> None:
+        self.trust_region_mode = check_choice("trust_region_mode", trust_region_mode, _TRUST_REGION_MODES)
+        self.trust_region = check_number("trust_region", trust_region, minimum=0, strict=True, allow_none=True)
+        lagrange = self.trust_region is not None and trust_region_mode == "lagrange"
+        if trust_region_multiplier is not None and not lagrange:
+            raise ValueError(
+                "trust_region_multiplier is the initial multiplier of trust_region_mode='lagrange'; got "
+                f"trust_region={trust_region!r}, trust_region_mode={trust_region_mode!r}."
+            )
+        if self.trust_region is not None and not callable(getattr(actor, "transition_moments", None)):
+            raise TypeError(
+                "trust_region needs transition_moments(transitions) -> (mean, std) on the actor (the KL to the "
+                f"behaviour policy is the Gaussian KL of the transition moments); {type(actor).__name__} has none."
+                f"{_wrap_hint(actor)}"
+            )
+        if not lagrange:
+            self.trust_region_multiplier = None
+            return
+        low, high = TRUST_REGION_MULTIPLIER_BOUNDS
+        multiplier = 1.0 if trust_region_multiplier is None else trust_region_multiplier
+        multiplier = check_number("trust_region_multiplier", multiplier, minimum=low, maximum=high)
+        self.register_buffer("trust_region_multiplier", torch.tensor(multiplier))
 
     def _set_reference(
         self, actor: nn.Module, reference_actor: nn.Module | None, kl_to_ref_coeff: float | None
@@ -385,23 +486,104 @@ class TrajectoryGroupLoss(LossModule):
             A TensorDict of scalars with the keys :attr:`out_keys`: ``loss_*`` entries are
             differentiable, the others detached.
         """
-        batch = self._read_groups(tensordict, read_sample_log_prob=self._reads_sample_log_prob)
+        trust_region = self.trust_region is not None
+        batch = self._read_groups(
+            tensordict, read_sample_log_prob=self._reads_sample_log_prob, read_behaviour_moments=trust_region
+        )
+        if trust_region:
+            batch = self._with_behaviour_moments(batch, tensordict)
         if self._reads_reference_log_prob:
             reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
             batch = batch._replace(reference_scores=reference_scores)
         batch = self._prepare_batch(batch)
+        trust_kl, frozen = self._trust_region_mask(batch)
         if self.micro_batch is None or not torch.is_grad_enabled():
             # Without micro_batch, or without a gradient to build (no_grad, inference_mode):
             # one pass (chunked by micro_batch when set).
-            terms = self._checked_loss_terms(self._log_prob(batch), batch)
+            log_prob = self._log_prob(batch)
+            if frozen is not None:  # the mask: no gradient through the transitions beyond delta
+                log_prob = torch.where(frozen, log_prob.detach(), log_prob)
+            terms = self._checked_loss_terms(log_prob, batch)
             reference_kl = self._reference_kl_terms(batch)
+            trust = self._trust_region_terms(batch, trust_kl)
         else:
-            terms, reference_kl = self._two_pass_terms(batch)
-        # Losses first, then the reference KL, then the diagnostics.
+            terms, reference_kl, trust = self._two_pass_terms(batch, trust_kl, frozen)
+        # Losses first, then the reference KL and the trust region's, then the diagnostics.
         out = {key: value for key, value in terms.items() if key.startswith("loss_")}
         out.update(reference_kl)
+        out.update({key: value for key, value in trust.items() if key.startswith("loss_")})
         out.update({key: value.detach() for key, value in terms.items() if not key.startswith("loss_")})
+        out.update({key: value.detach() for key, value in trust.items() if not key.startswith("loss_")})
+        self._after_forward(out)
         return TensorDict(out, batch_size=[])
+
+    def _after_forward(self, out: dict[str, torch.Tensor]) -> None:
+        """Controller updates after each forward (subclasses extend): the Lagrange multiplier's dual step.
+
+        Runs in training mode with grad enabled only; tensor ops, no host sync.
+        """
+        if self.trust_region_multiplier is None or not (self.training and torch.is_grad_enabled()):
+            return
+        with torch.no_grad():
+            multiplier = self.trust_region_multiplier
+            excess = (out["trust_region_kl"] / self.trust_region - 1.0).clamp(-1.0, 1.0)
+            excess = torch.nan_to_num(excess, nan=0.0)  # a non-finite KL leaves the multiplier unchanged
+            low, high = TRUST_REGION_MULTIPLIER_BOUNDS
+            multiplier.copy_((multiplier * torch.exp2(excess).to(multiplier.dtype)).clamp(low, high))
+
+    def after_batch(self) -> None:
+        """Call once after the updates on each collected batch (a no-op here; subclasses' controllers).
+
+        The per-batch controllers act here, not per forward: e.g. the adaptive KL coefficient of
+        :class:`~torchrl_tmpo.objectives.FlowGRPOLoss` (``kl_target``), whose measured KL does not
+        change across the epochs of one batch. :func:`~torchrl_tmpo.trainers.train_step` calls it
+        after its epochs; a custom loop calls it after the last optimizer step on each collected
+        batch (after all its minibatches).
+
+        Examples:
+            >>> from torchrl_tmpo import TrajectoryMatchingLoss
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> TrajectoryMatchingLoss(GaussianStepActor(event_dim=2)).after_batch()  # nothing to update
+        """
+
+    @property
+    def reads_reference_log_prob(self) -> bool:
+        """Whether this loss, as configured, reads the reference actor's log-densities (and caches them)."""
+        return self._reads_reference_log_prob
+
+    def cache_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Stores in a fresh batch what later epochs and minibatches compare against: call it once per batch.
+
+        The reference log-densities when the loss reads them (:meth:`cache_reference_log_prob`)
+        and the collecting policy's moments with a ``trust_region``
+        (:meth:`cache_behaviour_moments`). Call it right after collection, before any update and
+        before splitting the batch into minibatches (each minibatch is a copy: what a forward
+        caches there is lost with it). Nothing to cache: the batch is returned unchanged.
+
+        Args:
+            tensordict: a grouped trajectory-group batch.
+
+        Returns:
+            ``tensordict``, with the entries written in place.
+
+        Examples:
+            >>> import copy
+            >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+            >>> from torchrl_tmpo import TrajectoryMatchingLoss
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> actor = GaussianStepActor(event_dim=2)
+            >>> loss = TrajectoryMatchingLoss.recommended(actor, copy.deepcopy(actor), trust_region=0.01)
+            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=2, group_size=4,
+            ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
+            >>> batch = loss.cache_batch(next(iter(collector)))
+            >>> sorted(key for key in batch["transitions"].keys() if key.startswith(("reference", "behaviour")))
+            ['behaviour_loc', 'behaviour_scale', 'reference_log_prob']
+        """
+        if self._reads_reference_log_prob:
+            self.cache_reference_log_prob(tensordict)
+        if self.trust_region is not None:
+            self.cache_behaviour_moments(tensordict)
+        return tensordict
 
     def _log_prob(self, batch: GroupBatch) -> torch.Tensor:
         """The actor's ``[*groups, U]`` log-densities, on the used transitions only."""
@@ -413,20 +595,24 @@ class TrajectoryGroupLoss(LossModule):
         self._check_scores(scores, batch.informative, batch.reference_scores)
         return self.loss_terms(log_prob, scores, batch)
 
-    def _two_pass_terms(self, batch: GroupBatch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    def _two_pass_terms(
+        self, batch: GroupBatch, trust_kl: torch.Tensor | None = None, frozen: torch.Tensor | None = None
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """:meth:`loss_terms` without a graph through the actor, each ``loss_*`` value wired to a
-        micro-batched backward; and the reference KL terms, wired to the same backward.
+        micro-batched backward; and the reference KL and trust-region terms, wired to the same backward.
 
         The per-transition coefficient of each ``loss_*`` value is its autograd gradient
         w.r.t. a detached leaf of the log-densities: ``d loss / d log_prob_u``. Its gradient
         w.r.t. the parameters is then ``sum_u coef_u grad log_prob_u``, which the backward
-        recomputes ``micro_batch`` transitions at a time.
+        recomputes ``micro_batch`` transitions at a time. The trust region's mask (``frozen``)
+        acts on the leaf, so the masked transitions' coefficients are 0.
         """
         with torch.no_grad():
             log_prob = self._log_prob(batch)
         leaf = log_prob.detach().requires_grad_(True)
         with torch.enable_grad():
-            terms = self._checked_loss_terms(leaf, batch)
+            scored = leaf if frozen is None else torch.where(frozen, leaf.detach(), leaf)
+            terms = self._checked_loss_terms(scored, batch)
         loss_keys = [key for key in terms if key.startswith("loss_")]
         values, linear_terms = [], []
         for key in loss_keys:
@@ -438,17 +624,30 @@ class TrajectoryGroupLoss(LossModule):
                 coefficient = torch.zeros_like(leaf)
             values.append(value.detach())
             linear_terms.append(LinearTerm(self._transition_log_prob, self._on_used(coefficient, batch)))
-        reference_kl = {}
+        extra_keys = []
         if self.kl_to_ref_coeff is not None:
             with torch.no_grad():
                 kl_to_ref, kl_term = self._reference_kl_linear_term(batch)
             values.append(self.kl_to_ref_coeff * kl_to_ref)
             linear_terms.append(kl_term)
+            extra_keys.append("loss_kl_to_ref")
+        if self.trust_region_multiplier is not None:
+            with torch.no_grad():
+                trust, trust_term = self._trust_region_linear_term(batch)
+            values.append(trust["loss_trust_region"])
+            linear_terms.append(trust_term)
+            extra_keys.append("loss_trust_region")
+        else:
+            trust = self._trust_region_terms(batch, trust_kl)
         losses = self._two_pass_outputs(values, linear_terms, batch)
         terms = {key: losses[loss_keys.index(key)] if key in loss_keys else value for key, value in terms.items()}
+        extra = dict(zip(extra_keys, losses[len(loss_keys):]))
+        reference_kl = {}
         if self.kl_to_ref_coeff is not None:
-            reference_kl = {"loss_kl_to_ref": losses[-1], "kl_to_ref": kl_to_ref}
-        return terms, reference_kl
+            reference_kl = {"loss_kl_to_ref": extra["loss_kl_to_ref"], "kl_to_ref": kl_to_ref}
+        if "loss_trust_region" in extra:
+            trust["loss_trust_region"] = extra["loss_trust_region"]
+        return terms, reference_kl, trust
 
     # ------------------------------------------------------------------ keys
 
@@ -461,9 +660,14 @@ class TrajectoryGroupLoss(LossModule):
         return in_keys
 
     def _all_out_keys(self) -> list[str]:
-        """Every key :meth:`forward` returns: :attr:`term_keys`, then the reference KL's."""
+        """Every key :meth:`forward` returns: :attr:`term_keys`, then the reference KL's and the trust region's."""
         keys = list(self.term_keys)
-        return keys + (["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else [])
+        keys += ["loss_kl_to_ref", "kl_to_ref"] if self.kl_to_ref_coeff is not None else []
+        if self.trust_region is not None:
+            keys += (["loss_trust_region", "trust_region_kl", "trust_region_multiplier"]
+                     if self.trust_region_multiplier is not None
+                     else ["trust_region_kl", "trust_region_masked_fraction"])
+        return keys
 
     @property
     def out_keys(self) -> list[str]:
@@ -494,7 +698,13 @@ class TrajectoryGroupLoss(LossModule):
         # TorchRL's ``out_keys_source``: every key, whatever the selection.
         return self._all_out_keys()
 
-    def _read_groups(self, tensordict: TensorDictBase, *, read_sample_log_prob: bool = False) -> GroupBatch:
+    def _read_groups(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        read_sample_log_prob: bool = False,
+        read_behaviour_moments: bool = False,
+    ) -> GroupBatch:
         """Reads and validates one batch; every value check, and the count of used
         transitions, cost one host sync in all.
 
@@ -503,6 +713,9 @@ class TrajectoryGroupLoss(LossModule):
             read_sample_log_prob: the loss uses the recorded log-density: require it,
                 check it is finite and, when a reduction code is recorded, that it
                 matches ``score_reduction``.
+            read_behaviour_moments: the loss has a trust region: when the batch holds
+                cached behaviour moments, check their shapes, and that they are finite
+                (the std > 0) at the used transitions.
         """
         keys = self.tensor_keys
         if self._is_flat_layout(tensordict):
@@ -531,6 +744,8 @@ class TrajectoryGroupLoss(LossModule):
         # Indices clamped: they are not validated before the sync either, and an out-of-range
         # scatter would fail (or assert on a GPU) before the check could name them.
         used = used_transitions(path_index.clamp(0, num_transitions - 1), path_weight, num_transitions)
+        if read_behaviour_moments:
+            checks.extend(self._behaviour_moment_checks(transitions, used))
         (num_used,) = _check_and_read(checks, [used.sum()])
         used_index = None
         if num_used < used.numel():
@@ -803,6 +1018,224 @@ class TrajectoryGroupLoss(LossModule):
 
     def _reference_transition_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
         return self.reference_actor.log_prob(transitions, **self._log_prob_kwargs)
+
+    # ------------------------------------------------------------------ trust region
+
+    def cache_behaviour_moments(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Records the current actor's transition moments in a batch: the trust region's behaviour policy.
+
+        Call it right after collection, before any optimizer step on the batch and before
+        splitting it into minibatches or extending a replay buffer with it (copies made
+        before the cache would each cache the policy of their own first forward). Writes
+        ``tensor_keys.behaviour_loc`` and ``tensor_keys.behaviour_scale`` inside
+        ``tensor_keys.transitions`` (``[G, U, *event]``, computed under no grad on the used
+        transitions: 0 and 1 at the others), which every forward then reads as the
+        behaviour policy. ``forward`` does the same by itself on a batch without them, so a
+        loop whose first forward on each batch precedes its updates
+        (:func:`~torchrl_tmpo.trainers.train_step`) needs no call. It always recomputes
+        (overwriting a cache). Only the grouped layout holds the cache.
+
+        Args:
+            tensordict: a grouped trajectory-group batch, collected by the actor.
+
+        Returns:
+            ``tensordict``, with the entries written in place.
+
+        Raises:
+            ValueError: if the loss has no ``trust_region``, or for a flat layout.
+
+        Examples:
+            >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+            >>> from torchrl_tmpo import FlowGRPOLoss
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> actor = GaussianStepActor(event_dim=2)
+            >>> loss = FlowGRPOLoss(actor, trust_region=0.05)
+            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=2, group_size=4,
+            ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
+            >>> batch = loss.cache_behaviour_moments(next(iter(collector)))
+            >>> batch["transitions", "behaviour_loc"].shape, batch["transitions", "behaviour_scale"].shape
+            (torch.Size([2, 12, 2]), torch.Size([2, 12, 2]))
+            >>> loss(batch)["trust_region_kl"].item()  # the policy that collected the batch: KL 0
+            0.0
+        """
+        if self.trust_region is None:
+            raise ValueError(
+                f"{type(self).__name__} has no trust_region; cache_behaviour_moments records the behaviour "
+                "policy that the trust region compares with (build the loss with trust_region=...)."
+            )
+        if self._is_flat_layout(tensordict):
+            raise ValueError(
+                "cache_behaviour_moments needs the grouped layout; a flat layout (with "
+                f"{self.tensor_keys.group_id!r}) is regrouped into a new TensorDict on every call, which "
+                "would not keep the cache. Regroup it once with torchrl_tmpo.data.group_by_id."
+            )
+        batch = self._read_groups(tensordict)
+        loc, scale = self._compute_behaviour_moments(batch)
+        batch.transitions.set(self.tensor_keys.behaviour_loc, loc)
+        batch.transitions.set(self.tensor_keys.behaviour_scale, scale)
+        return tensordict
+
+    def _behaviour_moment_checks(self, transitions: TensorDictBase, used: torch.Tensor) -> list[DeferredCheck]:
+        """Cached behaviour moments: both or neither, the std broadcastable to the mean (raised now);
+        finite, the std > 0, at the used transitions (deferred to the batch's host sync)."""
+        keys = self.tensor_keys
+        loc_key, scale_key, transitions_key = keys.behaviour_loc, keys.behaviour_scale, keys.transitions
+        loc, scale = transitions.get(loc_key, None), transitions.get(scale_key, None)
+        if loc is None and scale is None:
+            return []
+        if loc is None or scale is None:
+            present, missing = (loc_key, scale_key) if scale is None else (scale_key, loc_key)
+            raise ValueError(
+                f"{present!r} inside {transitions_key!r} is present but {missing!r} is not: the cached behaviour "
+                "moments (mean and std of the policy that collected the batch) come as both or neither. Write both "
+                "(loss.cache_behaviour_moments) or delete both to have them recomputed."
+            )
+        try:
+            broadcast = torch.broadcast_shapes(loc.shape, scale.shape)
+        except RuntimeError:
+            broadcast = None
+        if scale.ndim != loc.ndim or broadcast != loc.shape:
+            raise ValueError(
+                f"{scale_key!r} inside {transitions_key!r} (the cached behaviour std) has shape {tuple(scale.shape)}, "
+                f"which does not broadcast to the shape {tuple(loc.shape)} of {loc_key!r}: it must be "
+                "[*groups, U, *event] or have singleton event dims. Delete both entries to have them recomputed."
+            )
+        batch_dims = transitions.batch_dims
+
+        def on_used(bad: torch.Tensor) -> torch.Tensor:
+            return bad & used.reshape(*used.shape, *([1] * (bad.ndim - batch_dims)))
+
+        bad_loc = on_used(~torch.isfinite(loc))
+        bad_scale = on_used(~(torch.isfinite(scale) & (scale > 0)))
+
+        def message(key: NestedKey, bad: torch.Tensor, requirement: str) -> Callable[[], str]:
+            return lambda: (
+                f"{key!r} inside {transitions_key!r} has {int(bad.sum())} value(s) at used transitions that are not "
+                f"{requirement} (first at index {tuple(bad.nonzero()[0].tolist())}); the behaviour moments must be "
+                f"finite, the std > 0. Delete both entries to have them recomputed from the actor."
+            )
+
+        return [(bad_loc, message(loc_key, bad_loc, "finite")),
+                (bad_scale, message(scale_key, bad_scale, "finite and > 0"))]
+
+    def _with_behaviour_moments(self, batch: GroupBatch, tensordict: TensorDictBase) -> GroupBatch:
+        """The batch with behaviour moments: cached ones, or the current actor's, then cached in the batch.
+
+        A locked batch (or a flat layout, regrouped on every call) cannot keep them: its
+        transitions are then a shallow copy holding them, and a warning says so once.
+        """
+        keys, transitions = self.tensor_keys, batch.transitions
+        if transitions.get(keys.behaviour_loc, None) is not None:
+            return batch
+        loc, scale = self._compute_behaviour_moments(batch)
+        uncached = "a locked batch" if transitions.is_locked else (
+            "a flat layout, regrouped on every call" if self._is_flat_layout(tensordict) else None)
+        if uncached is not None:
+            if not self._warned_uncached_behaviour:
+                self._warned_uncached_behaviour = True
+                warnings.warn(_UNCACHED_BEHAVIOUR.format(loss=type(self).__name__, why=uncached), UserWarning,
+                              stacklevel=3)
+            if transitions.is_locked:
+                transitions = transitions.copy()
+        transitions.set(keys.behaviour_loc, loc)
+        transitions.set(keys.behaviour_scale, scale)
+        return batch._replace(transitions=transitions)
+
+    def _compute_behaviour_moments(self, batch: GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's moments ``[*groups, U, *event]`` (std expanded) on the used transitions: 0 / 1 elsewhere."""
+        with torch.no_grad():
+            moments = chunked_apply(self._stacked_moments, batch.transitions, self.micro_batch, batch.used_index)
+        shape = batch.transitions.batch_size
+        if batch.used_index is not None:
+            base = moments.new_zeros(shape.numel(), *moments.shape[1:])
+            base[..., 1] = 1.0  # mean 0, std 1 at the unused transitions
+            moments = base.index_copy(0, batch.used_index, moments)
+        loc, scale = moments.reshape(*shape, *moments.shape[1:]).unbind(-1)
+        return loc.contiguous(), scale.contiguous()
+
+    def _stacked_moments(self, transitions: TensorDictBase) -> torch.Tensor:
+        """``[*batch, *event, 2]``: mean and (expanded) std of the actor's transition moments."""
+        mean, std = self._actor_moments(transitions)
+        dtype = torch.promote_types(mean.dtype, std.dtype)
+        return torch.stack(torch.broadcast_tensors(mean.to(dtype), std.to(dtype)), -1)
+
+    def _actor_moments(self, transitions: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``actor.transition_moments``, checked: two tensors, the mean ``[*batch, *event]``."""
+        moments = self.actor_network.transition_moments(transitions)
+        name = type(self.actor_network).__name__
+        if (not isinstance(moments, (tuple, list)) or len(moments) != 2
+                or not all(isinstance(value, torch.Tensor) for value in moments)):
+            raise TypeError(f"{name}.transition_moments must return (mean, std) tensors, got {type(moments).__name__}.")
+        mean, std = moments
+        if mean.shape[: transitions.batch_dims] != transitions.batch_size:
+            raise ValueError(
+                f"{name}.transition_moments returned a mean of shape {tuple(mean.shape)} for transitions of batch "
+                f"{tuple(transitions.batch_size)}; it must be [*batch, *event]."
+            )
+        return mean, std
+
+    def _transition_trust_region_kl(self, transitions: TensorDictBase) -> torch.Tensor:
+        """KL(pi_behaviour || pi_theta) of each transition, ``[*batch]``, in float32 or wider."""
+        keys = self.tensor_keys
+        mean, std = self._actor_moments(transitions)
+        loc, scale = transitions.get(keys.behaviour_loc), transitions.get(keys.behaviour_scale)
+        batch_dims = transitions.batch_dims
+        if loc.shape != mean.shape:
+            raise ValueError(
+                f"{keys.behaviour_loc!r} inside {keys.transitions!r} (the cached behaviour mean) has event shape "
+                f"{tuple(loc.shape[batch_dims:])}, but {type(self.actor_network).__name__}.transition_moments "
+                f"returns means of event shape {tuple(mean.shape[batch_dims:])}. Delete both behaviour entries to "
+                "have them recomputed."
+            )
+        dtype = _statistics_dtype(mean, std, loc, scale)
+        kl = gaussian_kl(loc.to(dtype), scale.to(dtype), mean.to(dtype), std.to(dtype))
+        kl = kl.expand(torch.broadcast_shapes(kl.shape, mean.shape))
+        event_dims = tuple(range(batch_dims, kl.ndim))
+        if not event_dims:
+            return kl
+        return kl.sum(event_dims) if self.score_reduction == "sum" else kl.mean(event_dims)
+
+    def _trust_region_mask(self, batch: GroupBatch) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Mask mode: the no-grad ``KL_u`` ``[num_used]`` and the ``[*groups, U]`` mask ``KL_u > delta``
+        (False at unused transitions). ``(None, None)`` otherwise."""
+        if self.trust_region is None or self.trust_region_multiplier is not None:
+            return None, None
+        with torch.no_grad():
+            kl = self._used_values(self._transition_trust_region_kl, batch)
+        above = kl > self.trust_region
+        shape = batch.transitions.batch_size
+        if batch.used_index is None:
+            return kl, above.reshape(shape)
+        frozen = torch.zeros(shape.numel(), dtype=torch.bool, device=above.device)
+        return kl, frozen.scatter(0, batch.used_index, above).reshape(shape)
+
+    def _trust_region_terms(self, batch: GroupBatch, trust_kl: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """One-pass trust-region outputs: the mask's diagnostics, or ``loss_trust_region`` and its own."""
+        if self.trust_region is None:
+            return {}
+        if self.trust_region_multiplier is None:
+            return {
+                "trust_region_kl": trust_kl.sum() / batch.num_used,
+                "trust_region_masked_fraction": (trust_kl > self.trust_region).to(trust_kl.dtype).sum()
+                / batch.num_used,
+            }
+        mean_kl = self._used_values(self._transition_trust_region_kl, batch).sum() / batch.num_used
+        multiplier = self.trust_region_multiplier.detach().clone()
+        return {"loss_trust_region": multiplier * mean_kl, "trust_region_kl": mean_kl.detach(),
+                "trust_region_multiplier": multiplier}
+
+    def _trust_region_linear_term(self, batch: GroupBatch) -> tuple[dict[str, torch.Tensor], LinearTerm]:
+        """Two-pass Lagrange term (call under ``no_grad``): its outputs and :class:`LinearTerm`.
+
+        ``loss_trust_region = m * mean_u KL_u``, so each used transition's coefficient is ``m / num_used``.
+        """
+        kl = self._used_values(self._transition_trust_region_kl, batch)
+        mean_kl = kl.sum() / batch.num_used
+        multiplier = self.trust_region_multiplier.detach().clone()
+        coefficient = (multiplier / batch.num_used).to(kl.dtype) * torch.ones_like(kl)
+        outputs = {"loss_trust_region": multiplier * mean_kl, "trust_region_kl": mean_kl,
+                   "trust_region_multiplier": multiplier}
+        return outputs, LinearTerm(self._transition_trust_region_kl, coefficient)
 
     # ------------------------------------------------------------------ reference KL
 

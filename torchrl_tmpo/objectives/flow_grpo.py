@@ -63,6 +63,30 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             batch and cached like the anchored matching target's). The optimum is
             ``pi ∝ pi_ref exp(R / kl_in_reward_coeff)``: the anchored matching target's
             fixed point at ``beta = 1 / kl_in_reward_coeff``. A schedulable buffer.
+        kl_target: adapt ``kl_in_reward_coeff`` to this KL to the reference (None: fixed), in
+            nats per trajectory (the units of the matching loss's ``kl_budget``), by PPO's
+            adaptive-KL rule (TorchRL's ``KLPENPPOLoss``) on the measured ``kl_in_reward``
+            (the mean ``s_old - s_ref`` over trajectories, a Monte Carlo estimate of
+            KL(pi_old || pi_ref) of the trajectories): ``coeff *= kl_increment`` if it
+            exceeds ``1.5 * kl_target``, ``coeff *= kl_decrement`` if it is below
+            ``kl_target / 1.5``, unchanged in between. The rule runs once per collected
+            batch, in :meth:`after_batch` (``s_old`` is recorded, so the measurement does not
+            change across the epochs of one batch): each forward in training mode with grad
+            enabled adds its measurement to an accumulator (persistent buffers
+            ``kl_in_reward_sum`` / ``kl_in_reward_count``, tensor ops, no host sync), and
+            :meth:`after_batch` applies the rule to their mean and resets them.
+            :func:`~torchrl_tmpo.trainers.train_step` calls it after its epochs. Needs
+            ``reference_actor``; ``kl_in_reward_coeff`` is the initial coefficient (> 0;
+            default 1.0). Adds the diagnostic ``kl_in_reward_coeff`` (the value this forward
+            used).
+        kl_increment: the factor above the band (>= 1; TorchRL's name).
+        kl_decrement: the factor below the band (in ``(0, 1]``; TorchRL's name).
+        trust_region, trust_region_mode, trust_region_multiplier: a trust region to the
+            behaviour policy for several epochs per batch, as in
+            :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss` (``"mask"``: transitions more
+            than ``trust_region`` nats from the behaviour policy get no gradient, on top of the
+            ratio clip; ``"lagrange"``: the penalty ``loss_trust_region``). Needs the actor's
+            ``transition_moments``.
         micro_batch: if set (a positive int), the two-pass exact gradient, as in
             :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`. The clipped surrogate
             is not linear in ``log_prob``, but after the no-grad pass its derivative w.r.t.
@@ -75,7 +99,10 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         TensorDict with ``loss_objective`` (+ ``loss_kl_to_ref``) and detached
         diagnostics ``ratio_mean``, ``clip_fraction``, ``kl_approx``,
         ``advantage_abs_mean``, ``frac_informative`` (+ ``kl_to_ref``; + ``kl_in_reward``,
-        the mean ``s_old - s_ref`` over trajectories, with ``kl_in_reward_coeff``).
+        the mean ``s_old - s_ref`` over trajectories, with ``kl_in_reward_coeff``; +
+        ``kl_in_reward_coeff`` with ``kl_target``; + ``loss_trust_region``,
+        ``trust_region_kl``, ``trust_region_masked_fraction`` / ``trust_region_multiplier``
+        with ``trust_region``).
 
     Examples:
         >>> from torchrl_tmpo.collectors import IndependentGroupCollector
@@ -107,7 +134,33 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         kl_to_ref_coeff: float | None = None,
         kl_in_reward_coeff: float | None = None,
         micro_batch: int | None = None,
+        kl_target: float | None = None,
+        kl_increment: float = 2.0,
+        kl_decrement: float = 0.5,
+        trust_region: float | None = None,
+        trust_region_mode: str = "mask",
+        trust_region_multiplier: float | None = None,
     ) -> None:
+        if kl_target is not None:
+            kl_target = check_number("kl_target", kl_target, minimum=0, strict=True)
+            if reference_actor is None:
+                raise ValueError(
+                    "kl_target adapts kl_in_reward_coeff to the measured KL to the reference, but reference_actor "
+                    "is None."
+                )
+            if kl_in_reward_coeff is None:
+                if kl_to_ref_coeff is not None:
+                    raise ValueError(
+                        "kl_target adapts kl_in_reward_coeff (the KL folded into the reward), not kl_to_ref_coeff: "
+                        "give kl_in_reward_coeff=<initial coefficient> with kl_target (kl_to_ref_coeff then stays "
+                        "fixed), or drop kl_target."
+                    )
+                kl_in_reward_coeff = 1.0
+            check_number("kl_in_reward_coeff", kl_in_reward_coeff, minimum=0, strict=True)
+            kl_increment = check_number("kl_increment", kl_increment, minimum=1)
+            kl_decrement = check_number("kl_decrement", kl_decrement, minimum=0, maximum=1)
+            if kl_decrement == 0:
+                raise ValueError("kl_decrement must be a finite number in (0, 1], got 0.0.")
         if kl_in_reward_coeff is not None:
             if reference_actor is None:
                 raise ValueError("kl_in_reward_coeff was given but reference_actor is None.")
@@ -121,6 +174,9 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             kl_to_ref_coeff=kl_to_ref_coeff,
             reward_eps=reward_eps,
             micro_batch=micro_batch,
+            trust_region=trust_region,
+            trust_region_mode=trust_region_mode,
+            trust_region_multiplier=trust_region_multiplier,
         )
         check_number("clip_epsilon", clip_epsilon, minimum=0, strict=True)
         check_number("advantage_eps", advantage_eps, minimum=0)
@@ -130,6 +186,12 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             self.kl_in_reward_coeff = None
         else:
             self.register_coeff_buffer("kl_in_reward_coeff", kl_in_reward_coeff)
+        self.kl_target = kl_target
+        self.kl_increment, self.kl_decrement = kl_increment, kl_decrement
+        if kl_target is not None:
+            # The adaptive rule's accumulator of the measured KL over the forwards on one batch.
+            self.register_buffer("kl_in_reward_sum", torch.zeros(()))
+            self.register_buffer("kl_in_reward_count", torch.zeros((), dtype=torch.long))
 
     @property
     def _reads_reference_log_prob(self) -> bool:
@@ -140,7 +202,57 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         return True
 
     def _all_out_keys(self) -> list[str]:
-        return super()._all_out_keys() + (["kl_in_reward"] if self.kl_in_reward_coeff is not None else [])
+        keys = super()._all_out_keys() + (["kl_in_reward"] if self.kl_in_reward_coeff is not None else [])
+        return keys + (["kl_in_reward_coeff"] if self.kl_target is not None else [])
+
+    def _after_forward(self, out: dict[str, torch.Tensor]) -> None:
+        super()._after_forward(out)
+        if self.kl_target is not None and self.training and torch.is_grad_enabled():
+            with torch.no_grad():
+                self.kl_in_reward_sum.add_(out["kl_in_reward"].to(self.kl_in_reward_sum.dtype))
+                self.kl_in_reward_count.add_(1)
+
+    def after_batch(self) -> None:
+        """With ``kl_target``: PPO's adaptive-KL rule on the mean KL measured since the last call.
+
+        Call once after the updates on each collected batch
+        (:func:`~torchrl_tmpo.trainers.train_step` does). ``kl_in_reward_coeff`` is multiplied
+        by ``kl_increment`` if the mean ``kl_in_reward`` of the forwards since the last call
+        exceeds ``1.5 * kl_target``, by ``kl_decrement`` if it is below ``kl_target / 1.5``;
+        the accumulator is then reset. Without a forward since the last call, or without
+        ``kl_target``, nothing changes. Tensor ops only (no host sync).
+
+        Examples:
+            >>> import copy
+            >>> from torchrl_tmpo.collectors import IndependentGroupCollector
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> actor = GaussianStepActor(event_dim=2)
+            >>> reference = copy.deepcopy(actor)
+            >>> with torch.no_grad():
+            ...     _ = reference.net[2].bias.add_(1.0)  # a reference far from the sampling policy
+            >>> loss = FlowGRPOLoss(actor, reference_actor=reference, kl_target=0.01, kl_in_reward_coeff=0.1)
+            >>> collector = IndependentGroupCollector(actor, lambda x: x[..., 0], groups_per_batch=2, group_size=4,
+            ...                                       contexts=torch.zeros(2, 2), sample_kwargs={"num_steps": 3})
+            >>> batch = next(iter(collector))
+            >>> for _ in range(3):  # three epochs on one batch: one measurement
+            ...     _ = loss(batch)
+            >>> loss.after_batch()
+            >>> round(loss.kl_in_reward_coeff.item(), 6)  # the KL is far above 1.5 * kl_target: doubled once
+            0.2
+        """
+        super().after_batch()
+        if self.kl_target is None:
+            return
+        with torch.no_grad():
+            count = self.kl_in_reward_count
+            kl = self.kl_in_reward_sum / count.clamp_min(1)
+            coeff = self.kl_in_reward_coeff
+            one = torch.ones((), dtype=coeff.dtype, device=coeff.device)
+            factor = torch.where(kl > 1.5 * self.kl_target, one * self.kl_increment,
+                                 torch.where(kl < self.kl_target / 1.5, one * self.kl_decrement, one))
+            coeff.mul_(torch.where(count > 0, factor, one))
+            self.kl_in_reward_sum.zero_()
+            count.zero_()
 
     def _prepare_batch(self, batch: GroupBatch) -> GroupBatch:
         """With ``kl_in_reward_coeff``: the KL-penalized rewards, and their informative mask."""
@@ -182,6 +294,8 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
                 sample_scores = self._sample_scores(batch)
                 out["kl_in_reward"] = (sample_scores.to(batch.reward.dtype)
                                        - batch.reference_scores.to(batch.reward.dtype)).mean()
+            if self.kl_target is not None:
+                out["kl_in_reward_coeff"] = self.kl_in_reward_coeff.detach().clone()
         return out
 
     def _coefficient_checks(self):

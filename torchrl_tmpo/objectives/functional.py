@@ -646,6 +646,7 @@ def kl_budget_temperature(
     *,
     iterations: int = 64,
     max_beta_range: float = 1e4,
+    per_group: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """The inverse temperature whose tilted reference is ``kl_budget`` nats from the reference.
 
@@ -660,22 +661,32 @@ def kl_budget_temperature(
     samples alone), ``beta`` stops at ``max_beta_range / range(R)`` and the KL reported is what
     that reaches; groups whose rewards are all equal get ``beta = 0`` and KL 0.
 
+    With ``per_group=False`` one temperature serves the whole batch: the root of the mean KL over
+    the groups whose rewards differ (in units of the largest reward range of the batch). Groups
+    with a small reward spread then get a target close to their reference, and groups with a
+    large one a target beyond the budget.
+
     Args:
         rewards: ``[*groups, K]``.
         log_reference_weights: ``[*groups, K]``, the reference's unnormalized log-weights on the samples.
         kl_budget: the budget in nats (> 0).
         iterations: bisection steps (64 resolve ``log beta`` to far below float64's precision).
         max_beta_range: the largest ``beta * range(R)`` searched.
+        per_group: one root per group (default), or one for the batch (``False``).
 
     Returns:
         ``(beta, kl)``, both ``[*groups]`` in float64: the temperature in the rewards' units and the
-        KL of its target to the reference.
+        KL of its target to the reference (with ``per_group=False``, the same beta in every group
+        whose rewards differ, 0 elsewhere, and each group's own KL).
 
     Examples:
         >>> rewards = torch.tensor([[0.0, 1.0, 2.0], [0.0, 10.0, 20.0]])
         >>> beta, kl = kl_budget_temperature(rewards, torch.zeros(2, 3), 0.1)
         >>> [round(v, 6) for v in kl.tolist()], round((beta[0] / beta[1]).item(), 6)
         ([0.1, 0.1], 10.0)
+        >>> beta, kl = kl_budget_temperature(rewards, torch.zeros(2, 3), 0.1, per_group=False)
+        >>> round(kl.mean().item(), 6), bool(beta[0] == beta[1]), bool(kl[0] < kl[1])
+        (0.1, True, True)
     """
     check_number("kl_budget", kl_budget, minimum=0, strict=True)
     check_integer("iterations", iterations, minimum=1)
@@ -687,6 +698,9 @@ def kl_budget_temperature(
     log_r = torch.log_softmax(log_reference_weights.detach().to(torch.float64), dim=-1)
     spread = rewards.amax(-1) - rewards.amin(-1)
     informative = spread > 0
+    if not per_group:
+        # One unit for the batch: its largest range (the groups keep their relative spreads).
+        spread = torch.where(informative, spread.amax(), spread)
     # Range units: u in [0, 1] with the best sample at 1, so exp(beta u) never overflows.
     units = (rewards - rewards.amin(-1, keepdim=True)) / torch.where(informative, spread, 1.0).unsqueeze(-1)
 
@@ -694,11 +708,19 @@ def kl_budget_temperature(
         log_q = torch.log_softmax(log_r + beta_units.unsqueeze(-1) * units, dim=-1)
         return (log_q.exp() * (log_q - log_r)).sum(-1)
 
+    def solved_kl(beta_units: Tensor) -> Tensor:
+        kl = kl_of(beta_units)
+        if per_group:
+            return kl
+        # The mean over the groups whose rewards differ, the same for every group.
+        mean = (kl * informative).sum() / informative.sum().clamp(min=1)
+        return mean.expand_as(kl)
+
     low = torch.full_like(spread, math.log(1e-8))
     high = torch.full_like(spread, math.log(max_beta_range))
     for _ in range(iterations):
         middle = (low + high) / 2
-        below = kl_of(middle.exp()) < kl_budget
+        below = solved_kl(middle.exp()) < kl_budget
         low, high = torch.where(below, middle, low), torch.where(below, high, middle)
     beta_units = torch.where(informative, ((low + high) / 2).exp(), torch.zeros_like(spread))
     return beta_units / torch.where(informative, spread, 1.0), kl_of(beta_units)

@@ -17,14 +17,34 @@ from torchrl_tmpo.objectives.functional import (
     path_scores,
 )
 
-__all__ = ["BUDGET_DIAGNOSTICS", "RECOMMENDED_BETA", "AnchoredTarget", "PaperTarget", "TrajectoryMatchingLoss"]
+__all__ = ["BUDGET_DIAGNOSTICS", "DEFAULT_KL_BUDGET", "DEFAULT_TRUST_REGION", "RECOMMENDED_BETA", "AnchoredTarget", "PaperTarget", "TrajectoryMatchingLoss"]
 
 #: Inverse temperature of :meth:`TrajectoryMatchingLoss.recommended` (raw rewards), chosen by
 #: ``examples/frontier.py`` on the tuning seeds (100-102) of WallDetour.
 RECOMMENDED_BETA = 1.0
+DEFAULT_KL_BUDGET = 0.03
+"""The KL budget (nats per trajectory, one temperature per batch) chosen once on the five-mode toy's and
+WallDetour's tuning seeds (100-102) and frozen for every other task (docs/findings.md)."""
+DEFAULT_TRUST_REGION = 0.01
+"""The trust region (nats per transition, masked above it) chosen with :data:`DEFAULT_KL_BUDGET`, for
+several epochs per batch."""
 BUDGET_DIAGNOSTICS = ("beta_solved", "target_kl_to_reference", "target_effective_sample_size")
 """The diagnostics a loss with ``kl_budget`` adds: the solved temperature, the target's KL to the
 reference and its effective sample size ``1 / sum q^2``, each averaged over informative groups."""
+
+
+def check_temperature_arguments(beta: float | None, kl_budget: float | None) -> bool:
+    """Checks that at most one of ``beta`` and ``kl_budget`` is given; returns whether the budget is.
+
+    Raises:
+        ValueError: both are given, or ``kl_budget`` is not a finite number > 0.
+    """
+    if kl_budget is None:
+        return False
+    check_number("kl_budget", kl_budget, minimum=0, strict=True)
+    if beta is not None:
+        raise ValueError("give beta or kl_budget, not both: kl_budget solves beta from the batch.")
+    return True
 
 
 class PaperTarget:
@@ -114,6 +134,12 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             (:func:`~torchrl_tmpo.objectives.functional.kl_budget_temperature`), so the target, and
             training, do not depend on the reward's scale. Adds the diagnostics ``beta_solved``,
             ``target_kl_to_reference`` and ``target_effective_sample_size``.
+        kl_budget_scope: ``"batch"`` (default): one temperature for the batch, whose mean KL over
+            the groups is the budget, so a group moves in proportion to its reward spread; ``"group"``:
+            one temperature per group (per context), every context's target ``kl_budget`` nats from
+            its reference whatever its spread: a group whose rewards differ by noise (all successes
+            differing in efficiency) is pushed as far as one that separates success from failure,
+            which collapsed WallDetour onto one route at every budget (docs/findings.md).
         reward_eps: informative-group threshold epsilon_R.
         standardize_eps: added to each group's reward std when standardizing
             (``(R - mean) / (std + standardize_eps)``).
@@ -141,6 +167,10 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             reach only the actor's parameters (not tensors upstream of the input). As
             with an ordinary graph, a second ``backward()`` raises unless the first
             passed ``retain_graph=True``.
+        trust_region: delta, nats per transition (None: off): a trust region to the behaviour
+            policy for several epochs per batch, as in :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`.
+        trust_region_mode: ``"mask"`` (no gradient beyond delta) or ``"lagrange"`` (``loss_trust_region``).
+        trust_region_multiplier: the ``"lagrange"`` multiplier's starting value (default 1).
 
     Returns (from ``forward``):
         TensorDict with ``loss_tm`` (+ ``loss_kl_to_ref``) and detached diagnostics
@@ -174,11 +204,15 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         *,
         beta: float | None = None,
         kl_budget: float | None = None,
+        kl_budget_scope: str = "batch",
         reward_eps: float = 1e-6,
         score_reduction: str = "sum",
         reference_actor: nn.Module | None = None,
         kl_to_ref_coeff: float | None = None,
         micro_batch: int | None = None,
+        trust_region: float | None = None,
+        trust_region_mode: str = "mask",
+        trust_region_multiplier: float | None = None,
         target: str = "paper",
         standardize_rewards: bool = True,
         standardize_eps: float = 1e-8,
@@ -190,11 +224,11 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             kl_to_ref_coeff=kl_to_ref_coeff,
             reward_eps=reward_eps,
             micro_batch=micro_batch,
+            trust_region=trust_region,
+            trust_region_mode=trust_region_mode,
+            trust_region_multiplier=trust_region_multiplier,
         )
-        if kl_budget is not None:
-            check_number("kl_budget", kl_budget, minimum=0, strict=True)
-            if beta is not None:
-                raise ValueError("give beta or kl_budget, not both: kl_budget solves beta per group.")
+        if check_temperature_arguments(beta, kl_budget):
             if target != "anchored":
                 raise ValueError(f"kl_budget needs target='anchored' (a budget on the distance to the reference), "
                                  f"got target={target!r}.")
@@ -206,6 +240,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         self._target = _TARGETS[check_choice("target", target, tuple(_TARGETS))]
         self._target.check(reference_actor, kl_to_ref_coeff)
         self.kl_budget = kl_budget
+        self.kl_budget_scope = check_choice("kl_budget_scope", kl_budget_scope, ("group", "batch"))
         self.register_coeff_buffer("beta", beta)
         self.standardize_rewards = standardize_rewards
         self.standardize_eps = standardize_eps
@@ -289,7 +324,8 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             # One root per group (per context): every context's target is then kl_budget nats from the
             # reference, whatever its reward spread. The solve is invariant to each group's shift and
             # scale, so the raw rewards give the standardized ones' target; beta is in their units.
-            solved, target_kl = kl_budget_temperature(batch.reward, prior, self.kl_budget)
+            solved, target_kl = kl_budget_temperature(batch.reward, prior, self.kl_budget,
+                                                      per_group=self.kl_budget_scope == "group")
             beta, standardize, dtype = solved.unsqueeze(-1), False, torch.float64  # kept in the solve's precision
         log_target = boltzmann_log_target(
             batch.reward.to(dtype), beta, self.standardize_eps, prior, standardize, informative=batch.informative,

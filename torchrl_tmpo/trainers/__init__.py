@@ -15,12 +15,15 @@ from torchrl_tmpo.trainers.checkpoint import (
     set_random_state,
 )
 from torchrl_tmpo.trainers.loop import total_loss, train_step
+from torchrl_tmpo.trainers.replay import group_replay_buffer, replay_train_step
 
 __all__ = [
     "CheckpointError",
     "atomic_file",
+    "group_replay_buffer",
     "load_checkpoint",
     "random_state",
+    "replay_train_step",
     "save_checkpoint",
     "set_random_state",
     "total_loss",

@@ -41,7 +41,11 @@ def train_step(
     """``num_epochs`` gradient steps on one collected batch, on the sum of its ``loss_*`` terms.
 
     With ``num_epochs > 1`` the batch is reused PPO-style: the losses compare the current
-    policy with the log-densities recorded at collection.
+    policy with the log-densities recorded at collection (and, with a ``trust_region``, with
+    the behaviour moments that the first forward caches in the batch, before any update).
+    After the epochs, the loss's ``after_batch()`` hook runs once when it has one (the
+    per-batch controllers of this library's losses, e.g. ``FlowGRPOLoss(kl_target=...)``);
+    any other loss module (TorchRL's included) is trained the same way without it.
 
     Args:
         loss_module: e.g. :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`.
@@ -83,6 +87,9 @@ def train_step(
         else:
             grad_norm = torch.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
         optimizer.step()
+    after_batch = getattr(loss_module, "after_batch", None)
+    if callable(after_batch):
+        after_batch()
     out = losses.detach()
     out.set("loss", objective.detach())
     out.set("grad_norm", grad_norm.detach())
