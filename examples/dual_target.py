@@ -31,8 +31,8 @@ Writes ``metrics.json`` (per method: ``id_success``, ``left_share`` / ``right_sh
 successful ID episodes, ``target_entropy`` (normalized binary entropy of the shares),
 ``block_left_success``; mean, spread and per-seed values), ``target_choice.png``,
 ``paths.png`` (end-effector paths seen from above, ID and blocked, per method),
-``training_curves.png``, TorchRL CSV logs and ``checkpoint.pt`` (every ``--checkpoint-every``
-updates; ``--resume`` continues a killed run).
+``training_curves.png``, ``reward_vs_kl.png``, TorchRL CSV logs and ``checkpoint.pt`` (every
+``--checkpoint-every`` updates; ``--resume`` continues a killed run).
 """
 
 from __future__ import annotations

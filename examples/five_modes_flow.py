@@ -184,10 +184,13 @@ def make_loss(setting: dict, sampler: FlowSampler, args):
 
 
 @torch.no_grad()
-def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator) -> dict:
-    samples, _ = sampler.sample(batch_size=args.eval_samples, generator=generator)
+def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator, start_sampler=None) -> dict:
+    samples, transitions = sampler.sample(batch_size=args.eval_samples, generator=generator)
     mass = mode_mass(reward.mode_of(samples, MODE_RADIUS), reward.num_modes)
-    return {
+    # The path KL to the policy before post-training, nats per sample (Monte Carlo over the evaluated paths).
+    kl = {} if start_sampler is None or not isinstance(sampler, FlowSampler) else {
+        "kl_to_start": (transitions["log_prob"] - start_sampler.log_prob(transitions)).sum(-1).mean().item()}
+    return {**kl,
         "mode_mass": mass.tolist(),
         "mode_entropy": normalized_entropy(mass).item(),
         "reward": reward(samples).mean().item(),
@@ -200,6 +203,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
                run: str) -> dict:
     torch.manual_seed(args.seed + 1)
     sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, setting.get("score_reduction", "sum"))
+    start_sampler = copy.deepcopy(sampler)  # what kl_to_start measures against
     loss = make_loss(setting, sampler, args)
     optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
     replay_buffer = method_replay_buffer(setting, seed=args.seed + 5)
@@ -223,7 +227,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
     start = time.perf_counter() - seconds
     for update in tqdm(range(first_update, args.updates + 1), desc=run, leave=False, disable=None):
         if update % args.eval_every == 0 or update == args.updates:
-            result = evaluate(sampler, reward, args, eval_generator)
+            result = evaluate(sampler, reward, args, eval_generator, start_sampler)
             history["update"].append(update)
             for key in ("mode_mass", "reward", "mode_entropy"):
                 history[key].append(result[key])
@@ -385,7 +389,8 @@ def describe(setting: dict) -> str:
     return ",".join(f"{k}={v}" for k, v in setting.items() if k != "loss") or setting["loss"]
 
 
-SUMMARY_KEYS = ("modes_kept", "reward", "mode_entropy", "mode_mass", "tv_to_marginal_tilt", "tv_to_per_noise_tilt")
+SUMMARY_KEYS = ("modes_kept", "reward", "mode_entropy", "mode_mass", "kl_to_start", "tv_to_marginal_tilt",
+                "tv_to_per_noise_tilt")
 
 
 def comparison_runs(methods: list[str], kernels: list[str]) -> dict[str, tuple[str, str, dict]]:
@@ -413,12 +418,15 @@ def describe_distances(result: dict) -> str:
 
 def print_kernel_table(results: dict) -> None:
     """Method, kernel, modes kept, reward and the TV distance to each predicted fixed point."""
-    print(f"  {'method':<18} {'kernel':<11} {'kept':>4} {'reward':>7} {'TV marginal':>12} {'TV per-noise':>13}")
+    width = max(len(result["method"]) for result in results.values())
+    print(f"  {'method':<{width}} {'kernel':<11} {'kept':>4} {'reward':>7} {'entropy':>7} {'KL to start':>11} "
+          f"{'TV marginal':>12} {'TV per-noise':>13}")
     for result in results.values():
         tv = [f"{result[key]:.3f}" if result[key] is not None else "-"
               for key in ("tv_to_marginal_tilt", "tv_to_per_noise_tilt")]
-        print(f"  {result['method']:<18} {result['kernel']:<11} {result['modes_kept']:>4} {result['reward']:>7.3f} "
-              f"{tv[0]:>12} {tv[1]:>13}")
+        kl = f"{result['kl_to_start']:.2f}" if result.get("kl_to_start") is not None else "-"
+        print(f"  {result['method']:<{width}} {result['kernel']:<11} {result['modes_kept']:>4} {result['reward']:>7.3f} "
+              f"{result['mode_entropy']:>7.2f} {kl:>11} {tv[0]:>12} {tv[1]:>13}")
 
 
 def main() -> None:
@@ -471,7 +479,7 @@ def main() -> None:
     metrics["kernels"] = {kernel: {
         "transition": "FlowSDE",
         "noise_level": args.noise_level if kernel == "flow_sde" else FlowSDE.MEMORYLESS_NOISE_LEVEL,
-        "methods": {method: {"run": run, **{key: results[run][key] for key in SUMMARY_KEYS}}
+        "methods": {method: {"run": run, **{key: results[run].get(key) for key in SUMMARY_KEYS}}
                     for run, (method, run_kernel, _) in runs.items() if run_kernel == kernel},
     } for kernel in args.kernels}
     write_json(args.out / "metrics.json", metrics)

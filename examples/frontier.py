@@ -111,7 +111,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("runs/frontier"))
     parser.add_argument("--task", choices=[*TASKS, "all"], default="all")
     parser.add_argument("--families", nargs="+", default=None,
-                        help="run these families only (default: all; the group-size check needs matching_anchored)")
+                        help="run these families only (default: all; reward_max is required, the group-size check "
+                             "needs matching_anchored)")
     parser.add_argument("--workers", type=int, default=2, help="child runs at a time (one thread each)")
     parser.add_argument("--resume", action="store_true", help="continue from the children's checkpoints")
     parser.add_argument("--quick", action="store_true", help="smoke run: one seed per split, two values per family")
@@ -119,6 +120,12 @@ def parse_args() -> argparse.Namespace:
                         help="learning rate of every five-mode run (chosen on the tuning seeds)")
     args = parser.parse_args()
     args.tasks = list(TASKS) if args.task == "all" else [args.task]
+    if args.families is not None:
+        known = sorted({family for spec in TASKS.values() for family in spec["families"]})
+        if unknown := sorted(set(args.families) - set(known)):
+            parser.error(f"unknown families {unknown}; known: {known}")
+        if "reward_max" not in args.families:
+            parser.error("--families must include reward_max: the selection rule measures against it")
     args.tuning_seeds, args.report_seeds = (TUNING_SEEDS[:1], REPORT_SEEDS[:1]) if args.quick else \
         (TUNING_SEEDS, REPORT_SEEDS)
     return args
@@ -219,6 +226,8 @@ def choose(task: str, tuning: dict[str, dict], settings: dict[str, dict]) -> dic
     chosen = {}
     for family in TASKS[task]["families"]:
         names = [name for name, e in settings.items() if e["family"] == family]
+        if not names:  # not among --families
+            continue
         qualifying = [name for name in names if tuning[name]["reward"]["mean"] >= floor]
         key = (lambda n: (tuning[n]["diversity"]["mean"], tuning[n]["reward"]["mean"])) if qualifying else \
             (lambda n: (tuning[n]["reward"]["mean"], tuning[n]["diversity"]["mean"]))
@@ -230,7 +239,8 @@ def plot_frontier(task: str, report: dict[str, dict], settings: dict[str, dict],
                   path: Path) -> None:
     """Two panels: every setting, and a zoom on the settings that kept at least half the start's diversity."""
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
-    colors = dict(zip(TASKS[task]["families"], ["k", "tab:gray", "tab:blue", "tab:red", "tab:orange"]))
+    colors = dict(zip(TASKS[task]["families"], ["k", "tab:gray", "tab:blue", "tab:red", "tab:orange", "tab:green",
+                                                "tab:purple", "tab:brown"]))
     for axis in axes:
         for family in TASKS[task]["families"]:
             for epochs, style in zip(EPOCHS, ("-", "--")):

@@ -32,8 +32,9 @@ After training, each policy is evaluated in distribution (ID) and with LEFT bloc
 
 Writes ``metrics.json`` (per method: ID success, LEFT/RIGHT mass, normalized route entropy,
 Block-Left success; mean and spread over seeds), ``rollouts.png`` (ID and Block-Left
-rollouts per method), ``route_mass.png``, ``training_curves.png``, TorchRL CSV logs and
-``checkpoint.pt`` (every ``--checkpoint-every`` updates; ``--resume`` continues a killed run).
+rollouts per method), ``route_mass.png``, ``training_curves.png``, ``reward_vs_kl.png`` (ID
+success against ``kl_to_start``, the path KL to the policy before post-training), TorchRL CSV
+logs and ``checkpoint.pt`` (every ``--checkpoint-every`` updates; ``--resume`` continues a killed run).
 """
 
 from __future__ import annotations

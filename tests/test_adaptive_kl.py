@@ -210,3 +210,22 @@ def test_kl_target_with_both_anchors_adapts_only_the_reward_one():
     loss.after_batch()
     assert loss.kl_in_reward_coeff.item() == pytest.approx(0.8)
     assert loss.kl_to_ref_coeff.item() == 0.5
+
+
+def test_a_target_that_cannot_be_reached_stops_the_coefficient_at_its_bound_instead_of_overflowing():
+    import copy
+
+    from torchrl_tmpo import FlowGRPOLoss
+    from torchrl_tmpo.objectives.flow_grpo import ADAPTIVE_KL_COEFF_BOUNDS
+    from torchrl_tmpo.toys import GaussianStepActor
+
+    actor = GaussianStepActor(event_dim=2)
+    loss = FlowGRPOLoss(actor, reference_actor=copy.deepcopy(actor), kl_target=0.01, kl_in_reward_coeff=1.0)
+    for _ in range(200):  # 2^200 overflows float32: the measured KL stays far above the target
+        loss.kl_in_reward_sum.fill_(5.0), loss.kl_in_reward_count.fill_(1)
+        loss.after_batch()
+    assert loss.kl_in_reward_coeff.item() == ADAPTIVE_KL_COEFF_BOUNDS[1]
+    for _ in range(200):
+        loss.kl_in_reward_sum.fill_(0.0), loss.kl_in_reward_count.fill_(1)
+        loss.after_batch()
+    assert loss.kl_in_reward_coeff.item() == pytest.approx(ADAPTIVE_KL_COEFF_BOUNDS[0])

@@ -110,6 +110,35 @@ def test_wall_detour_reward_max_collapses_and_anchored_raw_keeps_both_routes(tmp
     assert anchored["id_success"]["mean"] >= 0.8
 
 
+def _frontier_families_run(tmp_path, families):
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import frontier
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    command = [sys.executable, str(ROOT / "examples" / "frontier.py"), "--quick", "--out", str(tmp_path),
+               "--families", *families]
+    subprocess.run(command, capture_output=True, text=True, check=True)
+    return frontier, json.loads((tmp_path / "metrics.json").read_text())
+
+
+def test_frontier_quick_run_of_some_families_sweeps_those_and_predicts_the_budget_fixed_points(tmp_path):
+    families = ["reward_max", "matching_anchored", "matching_kl_budget"]
+    frontier, metrics = _frontier_families_run(tmp_path, families)
+    for task in frontier.TASKS:
+        result = metrics["tasks"][task]
+        # reward_max (1 setting) + two values of each swept family, each with 1 and 4 epochs.
+        assert len(result["settings"]) == 2 * (1 + 2 + 2)
+        assert len(result["records"]) == 2 * len(result["settings"])
+        assert set(result["chosen"]) == set(families)
+    budget = [r for r in metrics["tasks"]["five_modes"]["records"] if r["family"] == "matching_kl_budget"]
+    assert len(budget) == 2 * 2 * 2  # two budgets x two epoch counts x two seeds
+    for record in budget:  # the population tilt whose KL to the reference samples is the budget
+        predicted = record["predicted_fixed_point"]
+        assert predicted["marginal_tilt"]["kl_to_reference"] == pytest.approx(record["value"], rel=1e-4)
+
+
+@pytest.mark.slow
 def test_frontier_quick_run_writes_one_record_per_setting_and_seed(tmp_path):
     sys.path.insert(0, str(ROOT / "examples"))
     try:
@@ -138,7 +167,8 @@ def test_frontier_quick_run_writes_one_record_per_setting_and_seed(tmp_path):
         assert (tmp_path / f"frontier_{task}.png").stat().st_size > 1000
         assert (tmp_path / f"group_size_{task}.png").stat().st_size > 1000
     convergence = metrics["tasks"]["five_modes"]["fixed_point_convergence"]
-    assert len(convergence) == 2 * 2 * 2  # the anchored settings of the reported seed
+    # The settings with a predicted fixed point (anchored, KL in the reward, the three KL-budget families), reported seed.
+    assert len(convergence) == 5 * 2 * 2
     assert (tmp_path / "fixed_point_five_modes.png").stat().st_size > 1000
     # The toy's anchored settings carry their predicted fixed point pi_ref exp(beta R) (beta = 1 / c in reward).
     anchored = [r for r in metrics["tasks"]["five_modes"]["records"]

@@ -254,6 +254,14 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
     return policy, curve, start_policy
 
 
+def _diverged(task: StrategyTask, error: str) -> dict:
+    """The record of a run whose policy became non-finite: no episode succeeds, its KL is unknown (None)."""
+    names = task.names
+    split = {"success": 0.0, names.coverage: [0.0, 0.0], names.entropy: 0.0, "mean_reward": None,
+             "kl_to_start": None, "paths": [], "path_valid": [], "path_strategy": []}
+    return {"id": dict(split), "block_left": dict(split), "curve": [], "diverged": error}
+
+
 def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
     """Mean and spread (std over seeds) of each scalar metric."""
     names = task.names
@@ -264,6 +272,7 @@ def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
         names.entropy: seed_statistics([r["id"][names.entropy] for r in runs]),
         "block_left_success": seed_statistics([r["block_left"]["success"] for r in runs]),
         "kl_to_start": seed_statistics([r["id"].get("kl_to_start", 0.0) for r in runs]),
+        "diverged": sum(1 for r in runs if r.get("diverged")),
     }
 
 
@@ -312,6 +321,19 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
     axes[0].set_xlabel("update"), axes[1].set_xlabel("update"), axes[1].legend(fontsize=7)
     save_figure(fig, out / "training_curves.png", dpi=120)
 
+    fig, axis = plt.subplots(figsize=(6, 4.2))
+    for method in methods:
+        stats = results[method]["summary"]
+        kl, success = stats["kl_to_start"], stats["id_success"]
+        if kl["mean"] is None:  # a diverged seed: no KL to place it at
+            continue
+        axis.errorbar(kl["mean"], success["mean"], xerr=kl["std"], yerr=success["std"], fmt="o", capsize=2)
+        axis.annotate(method, (kl["mean"], success["mean"]), fontsize=6)
+    axis.set_xscale("symlog", linthresh=0.1)
+    axis.set(xlabel="KL to the starting policy (nats per episode)", ylabel="ID success",
+             title=f"{task.name}: reward against KL to the start (mean ± std over seeds)")
+    save_figure(fig, out / "reward_vs_kl.png", dpi=120)
+
 
 def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, experiment: str, title: str,
                           start_setting: Mapping[str, Any], table_width: int = 18) -> dict:
@@ -339,8 +361,14 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
 
     def method_results(name: str, seed: int, net: ChunkVelocity) -> dict:
         train_started = time.perf_counter()
-        policy, curve, start_policy = _train(task, args, name, args.method_settings[name], net, seed, logger,
-                                             checkpoint)
+        try:
+            policy, curve, start_policy = _train(task, args, name, args.method_settings[name], net, seed, logger,
+                                                 checkpoint)
+        except ValueError as error:
+            if "non-finite" not in str(error):
+                raise
+            print(f"{name} seed {seed} diverged: {error}", flush=True)
+            return _diverged(task, str(error))
         seconds_per_update = (time.perf_counter() - train_started) / args.iterations
         return {**evaluate_splits(task, args, policy, seed, start_policy), "curve": curve,
                 "seconds_per_update": seconds_per_update}
@@ -378,4 +406,5 @@ def _print_table(task: StrategyTask, title: str, methods: Mapping[str, Mapping[s
         print(f"{name:{width}s} {summary['id_success']['mean']:11.2f} "
               f"{summary[names.left]['mean']:5.2f}/{summary[names.right]['mean']:.2f} "
               f"{summary[names.entropy]['mean']:8.2f} {summary['block_left_success']['mean']:11.2f} "
-              f"{summary['kl_to_start']['mean']:11.2f}")
+              + (f"{summary['kl_to_start']['mean']:11.2f}" if summary["kl_to_start"]["mean"] is not None else
+                 f"{'-':>11s}") + (f"  ({summary['diverged']} diverged)" if summary.get("diverged") else ""))

@@ -17,7 +17,11 @@ from torchrl_tmpo.objectives.functional import (
     path_scores,
 )
 
-__all__ = ["FlowGRPOLoss"]
+__all__ = ["ADAPTIVE_KL_COEFF_BOUNDS", "FlowGRPOLoss"]
+
+ADAPTIVE_KL_COEFF_BOUNDS = (1e-6, 1e6)
+"""The range of the adaptive ``kl_in_reward_coeff`` (``kl_target``): without a bound, a target the policy
+cannot reach doubles it on every batch until it overflows (WallDetour diverged after ~130 batches)."""
 
 
 class FlowGRPOLoss(TrajectoryGroupLoss):
@@ -218,8 +222,8 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         Call once after the updates on each collected batch
         (:func:`~torchrl_tmpo.trainers.train_step` does). ``kl_in_reward_coeff`` is multiplied
         by ``kl_increment`` if the mean ``kl_in_reward`` of the forwards since the last call
-        exceeds ``1.5 * kl_target``, by ``kl_decrement`` if it is below ``kl_target / 1.5``;
-        the accumulator is then reset. Without a forward since the last call, or without
+        exceeds ``1.5 * kl_target``, by ``kl_decrement`` if it is below ``kl_target / 1.5``,
+        and kept within :data:`ADAPTIVE_KL_COEFF_BOUNDS`; the accumulator is then reset. Without a forward since the last call, or without
         ``kl_target``, nothing changes. Tensor ops only (no host sync).
 
         Examples:
@@ -250,7 +254,10 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             one = torch.ones((), dtype=coeff.dtype, device=coeff.device)
             factor = torch.where(kl > 1.5 * self.kl_target, one * self.kl_increment,
                                  torch.where(kl < self.kl_target / 1.5, one * self.kl_decrement, one))
-            coeff.mul_(torch.where(count > 0, factor, one))
+            # Clamped: a target the policy cannot reach would otherwise double the coefficient on every
+            # batch until it overflows to inf (and the penalized rewards to NaN).
+            low, high = ADAPTIVE_KL_COEFF_BOUNDS
+            coeff.copy_((coeff * torch.where(count > 0, factor, one)).clamp(low, high))
             self.kl_in_reward_sum.zero_()
             count.zero_()
 
