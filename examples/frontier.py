@@ -160,7 +160,8 @@ def child_command(args, task: str, seed: int, settings: dict[str, dict], out: Pa
         command += ["--seed", str(seed), "--lr", str(args.lr_five_modes),
                     "--settings", json.dumps([entry["setting"] for entry in settings.values()])]
         if args.quick:
-            command += ["--updates", "3", "--pretrain-updates", "20", "--eval-samples", "200", "--eval-every", "1"]
+            command += ["--updates", "3", "--pretrain-updates", "20", "--eval-samples", "200", "--eval-every", "1",
+                        "--reference-noises", "4", "--completions-per-noise", "100"]
     return command
 
 

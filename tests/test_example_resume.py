@@ -19,7 +19,8 @@ KILLED_EXIT_CODE = 17  # ExperimentCheckpoint's simulated kill
 QUICK_CONFIGS = {
     "five_peaks.py": ["--steps", "12", "--eval-every", "4", "--checkpoint-every", "5"],
     "five_modes_flow.py": ["--updates", "6", "--pretrain-updates", "20", "--eval-samples", "200",
-                           "--eval-every", "3", "--checkpoint-every", "2"],
+                           "--eval-every", "3", "--checkpoint-every", "2", "--reference-noises", "4",
+                           "--completions-per-noise", "100"],
     "tree_toy.py": ["--iterations", "6", "--pretrain-updates", "10", "--eval-every", "2", "--eval-samples", "100",
                     "--checkpoint-every", "2"],
     "wall_detour.py": ["--quick", "--iterations", "4", "--checkpoint-every", "2"],

@@ -35,7 +35,8 @@ def test_readme_quickstart_runs_and_keeps_the_modes_it_claims():
 
 def test_five_modes_flow_example_writes_metrics_and_plots(tmp_path):
     command = [sys.executable, str(ROOT / "examples" / "five_modes_flow.py"), "--out", str(tmp_path),
-               "--updates", "6", "--pretrain-updates", "20", "--eval-samples", "200", "--eval-every", "3"]
+               "--updates", "6", "--pretrain-updates", "20", "--eval-samples", "200", "--eval-every", "3",
+               "--reference-noises", "4", "--completions-per-noise", "100"]
     result = subprocess.run(command, capture_output=True, text=True, check=True)
     assert "reward_max" in result.stdout
     metrics = json.loads((tmp_path / "metrics.json").read_text())
