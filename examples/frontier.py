@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -49,6 +47,8 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo.experiments import save_figure, script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.experiments.child_process import run_child_script  # noqa: E402
+from torchrl_tmpo.experiments.selection_rule import reward_floor, select_setting  # noqa: E402
 from torchrl_tmpo.objectives import DEFAULT_TRUST_REGION  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parent
@@ -165,15 +165,6 @@ def child_command(args, task: str, seed: int, settings: dict[str, dict], out: Pa
     return command
 
 
-def run_child(command: list[str], log: Path) -> None:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    with open(log, "w") as handle:
-        result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, env=environment)
-    if result.returncode != 0:
-        raise RuntimeError(f"{' '.join(command[:3])} ... failed with exit code {result.returncode}; see {log}")
-
-
 def read_child(task: str, out: Path, settings: dict[str, dict]) -> tuple[list[dict], dict]:
     """One record per setting of a finished child, and the start's (SFT / base) numbers."""
     if task == "wall_detour":
@@ -221,18 +212,15 @@ def summarize(records: list[dict]) -> dict:
 
 def choose(task: str, tuning: dict[str, dict], settings: dict[str, dict]) -> dict[str, str]:
     """SELECTION_RULE on the tuning seeds' summaries: family -> chosen setting name."""
-    kind, tolerance = TASKS[task]["tolerance"]
     best = max(tuning[name]["reward"]["mean"] for name, e in settings.items() if e["family"] == "reward_max")
-    floor = best - tolerance if kind == "minus" else best * tolerance
+    floor = reward_floor(best, TASKS[task]["tolerance"])
     chosen = {}
     for family in TASKS[task]["families"]:
         names = [name for name, e in settings.items() if e["family"] == family]
-        if not names:  # not among --families
-            continue
-        qualifying = [name for name in names if tuning[name]["reward"]["mean"] >= floor]
-        key = (lambda n: (tuning[n]["diversity"]["mean"], tuning[n]["reward"]["mean"])) if qualifying else \
-            (lambda n: (tuning[n]["reward"]["mean"], tuning[n]["diversity"]["mean"]))
-        chosen[family] = max(qualifying or names, key=key)
+        if names:  # absent: not among --families
+            chosen[family] = select_setting({name: {"reward": tuning[name]["reward"]["mean"],
+                                                    "diversity": tuning[name]["diversity"]["mean"]}
+                                             for name in names}, floor)
     return chosen
 
 
@@ -330,7 +318,7 @@ def group_size_settings(task: str, chosen_setting: dict) -> dict[str, dict]:
 def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
     task_dir = args.out / task
     settings = grid(task, args.quick, args.families)
-    jobs = {(split, seed): pool.submit(run_child, child_command(args, task, seed, settings, task_dir / f"seed{seed}"),
+    jobs = {(split, seed): pool.submit(run_child_script, child_command(args, task, seed, settings, task_dir / f"seed{seed}"),
                                        task_dir / f"seed{seed}.log")
             for split, seeds in (("tuning", args.tuning_seeds), ("report", args.report_seeds)) for seed in seeds}
     for future in tqdm(as_completed(jobs.values()), total=len(jobs), desc=f"{task} seeds", disable=None):
@@ -363,7 +351,7 @@ def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
                 "start": {"per_seed": {str(s): starts[s] for s in starts}, "report_mean": start}}
     chosen_matching = chosen["matching_anchored"]
     sizes = group_size_settings(task, settings[chosen_matching]["setting"])
-    size_jobs = [pool.submit(run_child, child_command(args, task, seed, sizes, task_dir / f"group_size_seed{seed}"),
+    size_jobs = [pool.submit(run_child_script, child_command(args, task, seed, sizes, task_dir / f"group_size_seed{seed}"),
                              task_dir / f"group_size_seed{seed}.log") for seed in args.report_seeds]
     for future in size_jobs:
         future.result()

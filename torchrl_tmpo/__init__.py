@@ -2,6 +2,6 @@
 
 from torchrl_tmpo.objectives import FlowGRPOLoss, TrajectoryBalanceLoss, TrajectoryMatchingLoss
 
-__version__ = "0.8.0"
+__version__ = "0.9.0"
 
 __all__ = ["FlowGRPOLoss", "TrajectoryBalanceLoss", "TrajectoryMatchingLoss", "__version__"]

@@ -1,5 +1,6 @@
-"""Training primitives: one optimization step, and checkpoint files that resume exactly
-(atomic writes, weights-only loads, the global random states).
+"""Training primitives: one optimization step, checkpoint files that resume exactly
+(atomic writes, weights-only loads, the global random states), and trained policies saved as
+safetensors weights beside their constructor (:func:`save_policy`, :func:`load_policy`).
 
 The experiment harness of the examples (named runs, method grids, script outputs) lives in
 :mod:`torchrl_tmpo.experiments`.
@@ -16,15 +17,18 @@ from torchrl_tmpo.trainers.checkpoint import (
 )
 from torchrl_tmpo.trainers.loop import total_loss, train_step
 from torchrl_tmpo.trainers.replay import group_replay_buffer, replay_train_step
+from torchrl_tmpo.trainers.saved_policy import load_policy, save_policy
 
 __all__ = [
     "CheckpointError",
     "atomic_file",
     "group_replay_buffer",
     "load_checkpoint",
+    "load_policy",
     "random_state",
     "replay_train_step",
     "save_checkpoint",
+    "save_policy",
     "set_random_state",
     "total_loss",
     "train_step",
