@@ -32,7 +32,19 @@ successful ID episodes, ``target_entropy`` (normalized binary entropy of the sha
 ``block_left_success``; mean, spread and per-seed values), ``target_choice.png``,
 ``paths.png`` (end-effector paths seen from above, ID and blocked, per method),
 ``training_curves.png``, ``reward_vs_kl.png``, TorchRL CSV logs and ``checkpoint.pt`` (every
-``--checkpoint-every`` updates; ``--resume`` continues a killed run).
+``--checkpoint-every`` updates; ``--resume`` continues a killed run). Per seed, ``metrics.json`` holds
+``methods.<method>.<metric>.per_seed`` (the seeds in ``seeds``) and ``seconds_per_update.<method>``.
+
+Every finished run's policy is saved to ``policies/<method>_seed<seed>/`` (the SFT policy as
+``policies/sft_seed<seed>/``; ``torchrl_tmpo.trainers.save_policy``, built by
+``torchrl_tmpo.modules.chunk_flow_policy``; ``--merge-from`` copies the merged runs' folders),
+one line away from acting::
+
+    from tensordict import TensorDict
+    from torchrl_tmpo.trainers import load_policy
+    policy = load_policy("runs/dual_target_fetch/policies/tmpo_recommended_seed0")
+    td = policy(TensorDict({"observation": observation}, [n]))  # Fetch: observation [n, 25]
+    td["action"], td["vla_action", "chunk"]  # [n, 4, 4] executed actions, [n, 8, 4] the whole chunk
 """
 
 from __future__ import annotations

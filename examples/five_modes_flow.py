@@ -39,10 +39,24 @@ mode mass's total-variation distance to each.
     python examples/five_modes_flow.py --kernels flow_sde memoryless --out runs/five_modes_kernels
     python examples/five_modes_flow.py --sweep --out runs/five_modes_sweep
     python examples/five_modes_flow.py --settings '[{"loss": "reward_max", "kernel": "outcome_density"}]'
+    python examples/five_modes_flow.py --settings '{"rm_noise": {"loss": "reward_max", "kernel": "flow_noise"}}'
+
+``--settings`` takes a JSON list of settings (runs named ``sweep_0``, ``sweep_1``, ...) or a JSON
+object name -> setting (runs named by its keys).
 
 Writes ``metrics.json`` (``sweep.json`` with ``--sweep`` or ``--settings``), ``samples.png``,
 ``mode_mass.png`` and ``reward_vs_entropy.png`` to ``--out``, and ``checkpoint.pt`` every
-``--checkpoint-every`` updates: ``--resume`` continues a killed run where it stopped.
+``--checkpoint-every`` updates: ``--resume`` continues a killed run where it stopped. Each run's
+record holds its ``name``, ``seed``, ``reward`` (mean reward), ``mode_entropy``, ``modes_kept``,
+``kl_to_start``, ``seconds`` and ``seconds_per_update``.
+
+Every post-trained policy is saved (``torchrl_tmpo.trainers.save_policy``, built by
+``torchrl_tmpo.toys.toy_flow_policy``) to ``<out>/policies/<run>_seed<seed>/``, and the pre-trained
+start (with the Flow-SDE kernel at ``--noise-level``) to ``<out>/policies/start_seed<seed>/``::
+
+    from torchrl_tmpo.trainers import load_policy
+    policy = load_policy("runs/five_modes/policies/tmpo_recommended_seed0")
+    samples, transitions = policy.sample(batch_size=1000)  # samples [1000, 2]
 """
 
 from __future__ import annotations
@@ -51,6 +65,7 @@ import argparse
 import copy
 import itertools
 import json
+import re
 import time
 from pathlib import Path
 
@@ -65,8 +80,7 @@ from torchrl_tmpo.collectors import IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.rewards import FivePeakReward  # noqa: E402
 from torchrl_tmpo.metrics import MODE_KEPT_THRESHOLD, mode_mass, modes_kept, normalized_entropy  # noqa: E402
 from torchrl_tmpo.metrics import mode_mass_total_variation, predicted_fixed_point  # noqa: E402
-from torchrl_tmpo.modules import FlowNoise, FlowSampler, FlowSDE, MLPVelocity, NoiseHead  # noqa: E402
-from torchrl_tmpo.modules import OutcomeDensityFlow  # noqa: E402
+from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.objectives.functional import kl_budget_temperature  # noqa: E402
 from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA  # noqa: E402
@@ -74,7 +88,8 @@ from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments,
 from torchrl_tmpo.experiments import method_replay_buffer  # noqa: E402
 from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION  # noqa: E402
 from torchrl_tmpo.experiments import script_config, write_json  # noqa: E402
-from torchrl_tmpo.trainers import replay_train_step, train_step  # noqa: E402
+from torchrl_tmpo.toys import toy_flow_policy  # noqa: E402
+from torchrl_tmpo.trainers import replay_train_step, save_policy, train_step  # noqa: E402
 
 MODE_RADIUS = 0.35
 # Chosen by examples/frontier.py on the tuning seeds 100-102 of this toy (docs/findings.md, section 7), both with
@@ -108,6 +123,10 @@ REFERENCE_CHUNK = 50_000  # reference samples per sampler call of the predicted 
 # Below this many effective completions per initial noise the per-noise estimate is flagged: it is
 # then nearer the best-of-M distribution than the per-noise tilt.
 MIN_EFFECTIVE_COMPLETIONS = 5.0
+POLICIES_FOLDER = "policies"  # <out>/policies/<run>_seed<seed>: the saved final policies
+START_NAME = "start"
+POLICY_BUILDER = "torchrl_tmpo.toys:toy_flow_policy"
+RUN_NAME = re.compile(r"[A-Za-z0-9_.@+=-]+")  # --settings names: they name folders
 
 
 def parse_args() -> argparse.Namespace:
@@ -129,10 +148,37 @@ def parse_args() -> argparse.Namespace:
                          completions_per_noise=(5000, "M, reference completions of each initial noise"))
     parser.add_argument("--sweep", action="store_true", help="run the setting sweep instead")
     parser.add_argument("--settings", type=str, default=None,
-                        help='run these settings instead, a JSON list such as \'[{"loss": "tmpo", '
-                             '"target": "anchored", "kernel": "outcome_density"}]\'')
+                        help='run these settings instead: a JSON list such as \'[{"loss": "tmpo", '
+                             '"target": "anchored", "kernel": "outcome_density"}]\' (runs sweep_0, sweep_1, ...) '
+                             'or a JSON object name -> setting such as \'{"rm": {"loss": "reward_max"}}\'')
     ExperimentCheckpoint.add_arguments(parser, every=50)
-    return parser.parse_args()
+    args = parser.parse_args()
+    if args.settings is not None:
+        try:
+            named_settings(json.loads(args.settings))
+        except (ValueError, TypeError) as error:
+            parser.error(f"--settings: {error}")
+    return args
+
+
+def named_settings(settings: list | dict) -> list[tuple[str, str, dict]]:
+    """``(checkpoint run, name, setting)`` of each ``--settings`` entry, in order.
+
+    A list's entries are the runs ``"sweep {i}"`` (the checkpoint's names since the sweep existed),
+    named ``sweep_{i}``; an object's keys name its runs (and their checkpoint entries).
+    """
+    if isinstance(settings, dict):
+        entries = [(name, name, setting) for name, setting in settings.items()]
+    elif isinstance(settings, list):
+        entries = [(f"sweep {index}", f"sweep_{index}", setting) for index, setting in enumerate(settings)]
+    else:
+        raise TypeError(f"expected a JSON list of settings or an object name -> setting, got {type(settings).__name__}")
+    for _, name, setting in entries:
+        if not RUN_NAME.fullmatch(name):
+            raise ValueError(f"the run name {name!r} may only hold letters, digits and _ . @ + = - (it names a folder)")
+        if not isinstance(setting, dict) or "loss" not in setting:
+            raise ValueError(f"the setting of {name!r} must be an object with a 'loss' key, got {setting!r}")
+    return entries
 
 
 def pretrain(args) -> MLPVelocity:
@@ -144,18 +190,23 @@ def pretrain(args) -> MLPVelocity:
     return net
 
 
+def policy_config(kernel: str, args, reduction: str) -> dict:
+    """The ``toy_flow_policy`` keyword arguments (JSON data) of a run's policy."""
+    return {"event_dim": 2, "hidden": 128, "kernel": kernel, "noise_level": args.noise_level, "num_steps": args.steps,
+            "reduction": reduction, "noise_hidden": 32, "sigma_min": 0.02, "sigma_max": 0.3}
+
+
 def make_sampler(net: MLPVelocity, kernel: str, args, reduction: str):
-    if kernel == "outcome_density":  # scored by the exact density of the final sample
-        return OutcomeDensityFlow(copy.deepcopy(net), event_dim=2, num_steps=args.steps)
-    if kernel == "flow_sde":
-        transition = FlowSDE(args.noise_level)
-    elif kernel == "memoryless":  # a = sqrt(2): the reference's final sample forgets its initial noise
-        transition = FlowSDE.memoryless()
-    elif kernel == "flow_noise":
-        transition = FlowNoise(NoiseHead((2,), hidden=32), sigma_min=0.02, sigma_max=0.3)
-    else:
-        raise ValueError(f"unknown kernel {kernel!r}; known: flow_sde, memoryless, flow_noise, outcome_density.")
-    return FlowSampler(copy.deepcopy(net), transition, event_shape=(2,), num_steps=args.steps, reduction=reduction)
+    """A copy of ``net`` under ``kernel`` (``torchrl_tmpo.toys.TOY_FLOW_KERNELS``)."""
+    return toy_flow_policy(**policy_config(kernel, args, reduction), velocity_net=copy.deepcopy(net))
+
+
+def save_run_policy(args, sampler, name: str, setting: dict, result: dict) -> None:
+    """Writes ``<out>/policies/<name>_seed<seed>/`` with the run's scalar results as metadata."""
+    config = policy_config(setting.get("kernel", DEFAULT_KERNEL), args, setting.get("score_reduction", "sum"))
+    metrics = {key: value for key, value in result.items() if value is None or isinstance(value, (int, float))}
+    save_policy(args.out / POLICIES_FOLDER / f"{name}_seed{args.seed}", sampler, builder=POLICY_BUILDER,
+                config=config, metadata={"method": name, "seed": args.seed, "setting": setting, "metrics": metrics})
 
 
 def loss_setting(setting: dict, args) -> dict:
@@ -188,8 +239,10 @@ def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator, star
     samples, transitions = sampler.sample(batch_size=args.eval_samples, generator=generator)
     mass = mode_mass(reward.mode_of(samples, MODE_RADIUS), reward.num_modes)
     # The path KL to the policy before post-training, nats per sample (Monte Carlo over the evaluated paths).
-    kl = {} if start_sampler is None or not isinstance(sampler, FlowSampler) else {
-        "kl_to_start": (transitions["log_prob"] - start_sampler.log_prob(transitions)).sum(-1).mean().item()}
+    # None for the outcome-density policy: its score is the outcome's, not a path's.
+    kl = {} if start_sampler is None else {"kl_to_start": None if not isinstance(sampler, FlowSampler) else
+                                           (transitions["log_prob"] - start_sampler.log_prob(transitions))
+                                           .sum(-1).mean().item()}
     return {**kl,
         "mode_mass": mass.tolist(),
         "mode_entropy": normalized_entropy(mass).item(),
@@ -246,16 +299,28 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
             "eval_generator": eval_generator.get_state(), "history": history, "snapshots": snapshots,
             "seconds": time.perf_counter() - start, "result": result})
     final = {key: value for key, value in result.items() if key != "samples"}
-    return {"setting": setting, **final, "seconds": time.perf_counter() - start,
-            "history": history, "snapshots": snapshots}
+    seconds = time.perf_counter() - start
+    return sampler, {"setting": setting, **final, "seconds": seconds,
+                     "seconds_per_update": seconds / max(args.updates, 1), "history": history, "snapshots": snapshots}
 
 
-def run_once(checkpoint: ExperimentCheckpoint, run: str, setting: dict, net, reward, args) -> dict:
-    """``post_train`` unless the checkpoint holds the run's results already."""
+def run_once(checkpoint: ExperimentCheckpoint, run: str, setting: dict, net, reward, args,
+             name: str | None = None) -> dict:
+    """``post_train`` unless the checkpoint holds the run's results already; the policy goes to ``policies/``.
+
+    A computed run's policy is saved before the run is finished in the checkpoint (so a resumed
+    experiment has it); a run merged from another ``--out`` (``--merge-from``) brings its folder.
+    """
+    name = name or run
+    folder = Path(POLICIES_FOLDER, f"{name}_seed{args.seed}")
     if (result := checkpoint.finished(run)) is None:
-        result = post_train(setting, net, reward, args, checkpoint, run)
+        sampler, result = post_train(setting, net, reward, args, checkpoint, run)
+        save_run_policy(args, sampler, name, setting, result)
         checkpoint.finish(run, result)
-    return dict(result)
+    elif checkpoint.copy_merged(folder) is None:
+        print(f"no saved policy for {name}: it finished before policies were saved, and no --merge-from folder "
+              f"holds {folder}", flush=True)
+    return {"name": name, "seed": args.seed, **result}
 
 
 def plot_comparison(results: dict, reward: FivePeakReward, out: Path) -> None:
@@ -436,12 +501,14 @@ def main() -> None:
     checkpoint = ExperimentCheckpoint.from_args(args, args.out)
     net = MLPVelocity(event_dim=2, hidden=128)
     net.load_state_dict(checkpoint.cache("pretrained", lambda: pretrain(args).state_dict()))
+    save_run_policy(args, make_sampler(net, DEFAULT_KERNEL, args, "sum"), START_NAME,
+                    {"loss": "flow-matching BC only", "kernel": DEFAULT_KERNEL}, {})
     config = script_config(args)
     if args.sweep or args.settings:
-        settings = json.loads(args.settings) if args.settings else sweep_settings()
+        entries = named_settings(json.loads(args.settings) if args.settings else sweep_settings())
         rows, reference_draws = [], {}
-        for index, setting in enumerate(settings):
-            result = run_once(checkpoint, f"sweep {index}", setting, net, reward, args)
+        for run, name, setting in entries:
+            result = run_once(checkpoint, run, setting, net, reward, args, name)
             result.pop("snapshots")
             score_against_predictions(result, predicted_fixed_points(setting, reference_draws, net, reward, args))
             rows.append(result)

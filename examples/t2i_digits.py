@@ -19,6 +19,21 @@ ten digits every iteration), seeds, group size K, denoising steps and images per
 * ``tmpo_score_mean``: ``tmpo`` with ``score_reduction="mean"`` (the paper's sum over 64 pixel
   dims makes the policy distribution over a group one-hot: compare ``policy_entropy``).
 
+Each row is a method setting in the language of ``torchrl_tmpo.experiments.method_loss`` (``loss`` in
+``reward_max`` / ``tmpo`` / ``tmpo_recommended`` / ``trajectory_balance``, ``beta``, ``kl_budget``,
+``kl_target``, ``trust_region``, ``kl_to_ref_coeff``, ``loss_kwargs``, ...) plus this script's keys:
+``collector`` (``independent``, ``coarse_to_fine``, ``random_window`` or ``fixed``; required),
+``num_epochs`` (optimizer epochs per batch, default 1) and ``replay`` (``{"capacity": C, "groups": n}``:
+``n`` groups replayed from the last ``C`` beside each fresh batch). ``--settings JSON`` adds rows
+(``{"name": setting, ...}``) that ``--rows`` then accepts by name, beside these rows and the
+benchmark's named rows, which are not in the default ``--rows``:
+
+* ``matching_kl_budget``: coarse-to-fine tree, ``tmpo_recommended`` with ``kl_budget=DEFAULT_KL_BUDGET``;
+* ``matching_kl_budget_trust_region``: the same with ``trust_region=DEFAULT_TRUST_REGION``, 4 epochs per batch;
+* ``reward_max_adaptive_kl``: independent samples, ``reward_max`` with ``kl_target=DEFAULT_KL_BUDGET``;
+* ``trajectory_balance_replay``: coarse-to-fine tree, ``trajectory_balance`` with ``kl_budget=DEFAULT_KL_BUDGET``
+  and replay ``{"capacity": 40, "groups": 10}`` (the last 4 batches' groups, 10 replayed per batch of 10).
+
 Reward protocols (``--reward``): ``correctness`` (``DigitCorrectnessReward``: a classifier's
 probability of the prompted digit, GenEval's role), ``preference`` (``StrokeReward``: stroke
 thickness, PickScore's role) and ``mix`` (``ScheduledRewardMix``, 3:1 -> 1:3). ``task_reward`` is
@@ -29,17 +44,32 @@ trains peft adapters only, with the adapter-disabled model as the reference.
     python examples/t2i_digits.py --out runs/t2i_digits                     # 3 seeds, ~12 min (one thread)
     python examples/t2i_digits.py --quick --out runs/t2i_digits_quick       # < 2 min
     python examples/t2i_digits.py --model sd3-tiny --lora 4 --reward mix --out runs/t2i_sd3_lora
+    python examples/t2i_digits.py --quick --rows base matching_kl_budget mine \
+        --settings '{"mine": {"collector": "coarse_to_fine", "loss": "tmpo_recommended", "beta": 3.0}}'
 
 Writes ``metrics.json`` (per row: wall-clock and CPU time per iteration, task and other reward, latent and feature
-diversity, near-duplicate rate, policy entropy; mean, spread and per-seed values), ``table.md``,
+diversity, near-duplicate rate, policy entropy, ``kl_to_start``; mean, spread and per-seed values), ``table.md``,
 ``samples.png`` (3 prompts x rows x 3 samples), ``curves.png``, TorchRL CSV logs and
-``checkpoint.pt`` (``--resume`` continues a killed run).
+``checkpoint.pt`` (``--resume`` continues a killed run). ``kl_to_start`` is the path KL (nats per
+image) of the trained policy to the pre-trained one, ``mean(s_trained - s_base)`` over the evaluation
+samples (``s``: the sum of a sample's transition log-densities; 0 for ``base``).
+
+Each trained run's final policy is saved under ``OUT/policies/<row>_seed<seed>/`` (safetensors weights +
+``policy.json``, rebuilt by ``torchrl_tmpo.experiments.t2i_digits:digit_flow_policy``; with ``--lora`` also the
+adapters in peft's format under ``adapter/``), with its method, seed, setting and metrics as metadata.
+Loading and sampling one is one line::
+
+    policy = load_policy("runs/t2i_digits/policies/tmpo_recommended_seed0"); images, _ = policy.sample(torch.arange(10))
+
+(``from torchrl_tmpo.trainers import load_policy``).
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import json
+import sys
 import time
 from pathlib import Path
 
@@ -52,20 +82,21 @@ from tensordict import TensorDict  # noqa: E402
 from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss  # noqa: E402
 from torchrl_tmpo.collectors import CoarseToFineScheduler, FixedScheduler, IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.collectors import RandomWindowScheduler, TreeCollector  # noqa: E402
 from torchrl_tmpo.rewards import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitCorrectnessReward  # noqa: E402
 from torchrl_tmpo.rewards import ScheduledRewardMix, StrokeReward, load_digits_images  # noqa: E402
 from torchrl_tmpo.rewards import load_or_train_digit_classifier  # noqa: E402
 from torchrl_tmpo.metrics import diversity_summary  # noqa: E402
-from torchrl_tmpo.modules import AdapterDisabledReference, ClassConditionalMLPVelocity  # noqa: E402
-from torchrl_tmpo.modules import ClassPromptEmbedding, DiffusersVelocity, FlowSampler, FlowSDE  # noqa: E402
-from torchrl_tmpo.modules import add_lora_adapters  # noqa: E402
-from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
+from torchrl_tmpo.modules import AdapterDisabledReference, lora_parameters  # noqa: E402
+from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION, fit_flow_matching  # noqa: E402
 from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import method_loss, method_replay_buffer  # noqa: E402
 from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
-from torchrl_tmpo.trainers import atomic_file, train_step  # noqa: E402
+from torchrl_tmpo.experiments.t2i_digits import DIGIT_POLICY_BUILDER, digit_flow_policy, digit_velocity  # noqa: E402
+from torchrl_tmpo.experiments.t2i_digits import save_lora_adapter  # noqa: E402
+from torchrl_tmpo.toys import GaussianStepActor  # noqa: E402
+from torchrl_tmpo.trainers import atomic_file, replay_train_step, save_policy, train_step  # noqa: E402
 
 # Flow-GRPO + KL: the setting examples/frontier.py chose on WallDetour's tuning seeds (KL coefficient 10,
 # 4 optimizer epochs per batch; docs/findings.md, section 7). Not re-tuned for images.
@@ -75,20 +106,59 @@ KL_EPOCHS = 4
 # the mean distance between two real digits of the same class (3.9).
 DUPLICATE_THRESHOLD = 2.0
 SAMPLE_PROMPTS = (2, 5, 8)  # the prompts shown in samples.png
-ROWS = {
+# The setting keys this script reads itself (method_loss reads the others).
+SCRIPT_SETTING_KEYS = ("collector", "num_epochs", "replay")
+COLLECTORS = ("independent", "coarse_to_fine", "random_window", "fixed")
+PAPER_TMPO = {"loss": "tmpo", "beta": 1.0, "standardize": True}  # Uni-TMPO's paper target, standardized rewards
+ROWS = {  # the default --rows (the README's table)
     "base": None,
-    "flow_grpo": {"collector": "independent", "loss": "flow_grpo"},
-    "flow_grpo_kl": {"collector": "independent", "loss": "flow_grpo", "kl_to_ref_coeff": KL_COEFF,
+    "flow_grpo": {"collector": "independent", "loss": "reward_max"},
+    "flow_grpo_kl": {"collector": "independent", "loss": "reward_max", "kl_to_ref_coeff": KL_COEFF,
                      "num_epochs": KL_EPOCHS},
-    "tree_grpo": {"collector": "random_window", "loss": "flow_grpo"},
-    "tmpo": {"collector": "coarse_to_fine", "loss": "tmpo"},
+    "tree_grpo": {"collector": "random_window", "loss": "reward_max"},
+    "tmpo": {"collector": "coarse_to_fine", **PAPER_TMPO},
     "tmpo_recommended": {"collector": "coarse_to_fine", "loss": "tmpo_recommended"},
-    "matching_random_window": {"collector": "random_window", "loss": "tmpo"},
-    "matching_fixed_levels": {"collector": "fixed", "loss": "tmpo"},
-    "tmpo_score_mean": {"collector": "coarse_to_fine", "loss": "tmpo", "score_reduction": "mean"},
+    "matching_random_window": {"collector": "random_window", **PAPER_TMPO},
+    "matching_fixed_levels": {"collector": "fixed", **PAPER_TMPO},
+    "tmpo_score_mean": {"collector": "coarse_to_fine", **PAPER_TMPO, "loss_kwargs": {"score_reduction": "mean"}},
+}
+# Replay for trajectory balance: the groups of the last 4 batches (10 prompts each), 10 of them replayed
+# beside each fresh batch of 10 (half of every update replayed).
+REPLAY = {"capacity": 40, "groups": 10}
+BENCHMARK_ROWS = {  # the benchmark's named rows (examples/benchmark.py): run them with --rows
+    "matching_kl_budget": {"collector": "coarse_to_fine", "loss": "tmpo_recommended", "kl_budget": DEFAULT_KL_BUDGET},
+    "matching_kl_budget_trust_region": {"collector": "coarse_to_fine", "loss": "tmpo_recommended",
+                                        "kl_budget": DEFAULT_KL_BUDGET, "trust_region": DEFAULT_TRUST_REGION,
+                                        "num_epochs": 4},
+    "reward_max_adaptive_kl": {"collector": "independent", "loss": "reward_max", "kl_target": DEFAULT_KL_BUDGET},
+    "trajectory_balance_replay": {"collector": "coarse_to_fine", "loss": "trajectory_balance",
+                                  "kl_budget": DEFAULT_KL_BUDGET, "replay": REPLAY},
 }
 COLUMNS = ("time_per_iteration_s", "time_per_iteration_cpu_s", "task_reward", "other_reward", "latent_diversity",
-           "feature_diversity", "near_duplicate_rate", "correctness", "stroke", "policy_entropy", "policy_max_prob")
+           "feature_diversity", "near_duplicate_rate", "correctness", "stroke", "policy_entropy", "policy_max_prob",
+           "kl_to_start")
+
+
+def check_setting(setting) -> None:
+    """Refuses a setting this script cannot run, naming the key: its script keys here, the rest via method_loss."""
+    if not isinstance(setting, dict):
+        raise ValueError(f"a setting is a JSON object (dict), got {setting!r}.")
+    if setting.get("collector") not in COLLECTORS:
+        described = f"setting key 'collector' is {setting['collector']!r}" if "collector" in setting else \
+            "the setting has no 'collector' key"
+        raise ValueError(f"{described}; it must be one of {list(COLLECTORS)}.")
+    epochs = setting.get("num_epochs", 1)
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise ValueError(f"setting key 'num_epochs' must be an integer >= 1, got {epochs!r}.")
+    method_replay_buffer(setting, 0)
+    # The loss's keys and values, on a toy actor (its own RNG: the run's random states stay untouched).
+    with torch.random.fork_rng(devices=[]):
+        method_loss(setting, GaussianStepActor(event_dim=2), script_keys=SCRIPT_SETTING_KEYS)
+
+
+def row_setting(args, name: str):
+    """The setting of a row: one of ROWS or BENCHMARK_ROWS, or given with --settings (None: base)."""
+    return {**ROWS, **BENCHMARK_ROWS, **args.settings}[name]
 
 
 def parse_args() -> argparse.Namespace:
@@ -98,7 +168,12 @@ def parse_args() -> argparse.Namespace:
                         help="folder of the pre-trained model and the classifier (default: OUT/cache)")
     parser.add_argument("--model", choices=["flux-tiny", "sd3-tiny", "mlp"], default="flux-tiny")
     parser.add_argument("--reward", choices=["correctness", "preference", "mix"], default="correctness")
-    parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    parser.add_argument("--rows", nargs="+", default=None,
+                        help=f"rows to run, by name: of {list(ROWS)} (the default, followed by the --settings "
+                             f"rows), {list(BENCHMARK_ROWS)} or --settings")
+    parser.add_argument("--settings", default=None, metavar="JSON",
+                        help='more rows, a JSON object name -> setting, e.g. \'{"mine": {"collector": '
+                             '"coarse_to_fine", "loss": "tmpo_recommended", "beta": 3.0}}\'')
     parser.add_argument("--lora", type=int, default=None, metavar="RANK", help="train LoRA adapters of this rank only")
     add_script_arguments(parser, seeds=3, first_seed=0, iterations=(40, "RL updates (one collected batch each)"),
                          steps=(10, "denoising steps"), branch_factor=2,
@@ -111,6 +186,31 @@ def parse_args() -> argparse.Namespace:
     args = parser.parse_args()
     if args.lora is not None and args.model == "mlp":
         parser.error("--lora adapts a diffusers transformer: use --model flux-tiny or sd3-tiny.")
+    try:
+        args.settings = {} if args.settings is None else json.loads(args.settings)
+    except json.JSONDecodeError as error:
+        parser.error(f"--settings is not valid JSON: {error}")
+    if not isinstance(args.settings, dict):
+        parser.error(f"--settings must be a JSON object of name -> setting, got {args.settings!r}.")
+    for name, setting in args.settings.items():
+        if name in ROWS:  # the README's rows keep their meaning; the benchmark rows may be redefined
+            parser.error(f"--settings row {name!r} is already a row of this script: give it another name.")
+        if setting is None:
+            parser.error(f"--settings row {name!r}: a setting cannot be null (the base row is 'base').")
+    if args.rows is None:
+        args.rows = [*ROWS, *args.settings]
+    known = [*ROWS, *BENCHMARK_ROWS, *args.settings]
+    unknown = [name for name in args.rows if name not in known]
+    if unknown:
+        parser.error(f"--rows: unknown row(s) {unknown}; known rows: {known}.")
+    if len(set(args.rows)) != len(args.rows):
+        parser.error(f"--rows names a row twice: {args.rows}.")
+    for name in args.rows:
+        if (setting := row_setting(args, name)) is not None:
+            try:
+                check_setting(setting)
+            except (TypeError, ValueError) as error:
+                parser.error(f"row {name!r}: {error}")
     if args.quick:
         args.seeds, args.iterations, args.pretrain_updates, args.eval_samples = 1, 2, 30, 4
     args.group_size = args.branch_factor**args.levels
@@ -122,32 +222,13 @@ def cache_dir(args) -> Path:
     return args.cache if args.cache is not None else args.out / "cache"
 
 
-def make_velocity(model: str) -> torch.nn.Module:
-    """A fresh class-conditional velocity network (initialized from torch's global RNG)."""
-    import diffusers
-
-    if model == "mlp":
-        return ClassConditionalMLPVelocity(DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, hidden=256)
-    if model == "flux-tiny":  # 8x8x1 latents packed into 16 tokens of 4 channels, as FluxPipeline packs
-        transformer = diffusers.FluxTransformer2DModel(
-            patch_size=1, in_channels=4, num_layers=1, num_single_layers=2, attention_head_dim=16,
-            num_attention_heads=4, joint_attention_dim=32, pooled_projection_dim=32, axes_dims_rope=(4, 6, 6))
-    else:  # SD3 patchifies 2x2 itself: 16 tokens
-        transformer = diffusers.SD3Transformer2DModel(
-            sample_size=8, patch_size=2, in_channels=1, num_layers=3, attention_head_dim=16, num_attention_heads=4,
-            joint_attention_dim=32, caption_projection_dim=64, pooled_projection_dim=32, out_channels=1,
-            pos_embed_max_size=4)
-    return DiffusersVelocity(transformer, cond_encoder=ClassPromptEmbedding.for_transformer(transformer,
-                                                                                            DIGIT_NUM_CLASSES))
-
-
 def pretrained_velocity(args) -> torch.nn.Module:
     """Flow matching on the digits (label -> image) at first use, then read from ``--cache``."""
     name = f"t2i_digits_{args.model}_updates{args.pretrain_updates}_batch{args.pretrain_batch}_v1.pt"
     path = cache_dir(args) / name
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        velocity = make_velocity(args.model)
+        velocity = digit_velocity(args.model)  # a fresh network, initialized from the seeded global RNG
         if path.exists():
             velocity.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
             return velocity
@@ -176,26 +257,53 @@ def make_rewards(args, classifier, total_iterations: int) -> dict:
     return {"training": training, "correctness": correctness, "stroke": stroke}
 
 
-def make_policy(args, velocity: torch.nn.Module, seed: int, reduction: str = "sum"):
-    """The policy (a copy of the pre-trained model), its trainable parameters and its reference."""
+def policy_config(args) -> dict:
+    """The plain-data arguments of ``digit_flow_policy`` that rebuild this script's policy (saved with it)."""
+    return {"model": args.model, "num_steps": args.steps, "noise_level": args.noise_level, "lora_rank": args.lora}
+
+
+def make_policy(args, velocity: torch.nn.Module, seed: int):
+    """The policy (a copy of the pre-trained model), its trainable parameters and its reference.
+
+    The reference is the policy before post-training: a frozen copy, or with LoRA the policy with its
+    adapters disabled. The losses that anchor read it, and ``kl_to_start`` is measured against it.
+    """
     torch.manual_seed(seed)
-    policy = FlowSampler(copy.deepcopy(velocity), FlowSDE(args.noise_level), event_shape=DIGIT_IMAGE_SHAPE,
-                         num_steps=args.steps, reduction=reduction)
+    policy = digit_flow_policy(**policy_config(args), velocity=copy.deepcopy(velocity))
     if args.lora is not None:
-        trainable = add_lora_adapters(policy, rank=args.lora)
-        return policy, trainable, AdapterDisabledReference(policy)
+        return policy, lora_parameters(policy), AdapterDisabledReference(policy)
     return policy, list(policy.parameters()), copy.deepcopy(policy).requires_grad_(False)
 
 
 def make_loss(setting: dict, policy, reference):
-    reduction = setting.get("score_reduction", "sum")
-    if setting["loss"] == "tmpo_recommended":
-        return TrajectoryMatchingLoss.recommended(policy, reference, score_reduction=reduction)
-    if setting["loss"] == "flow_grpo":
-        coeff = setting.get("kl_to_ref_coeff")
-        return FlowGRPOLoss(policy, clip_epsilon=0.2, score_reduction=reduction,
-                            reference_actor=reference if coeff is not None else None, kl_to_ref_coeff=coeff)
-    return TrajectoryMatchingLoss(policy, beta=1.0, standardize_rewards=True, score_reduction=reduction)
+    """The setting's loss (``method_loss``), anchored at ``reference`` where the setting anchors."""
+    return method_loss(setting, policy, reference, script_keys=SCRIPT_SETTING_KEYS)
+
+
+def policy_folder(args, name: str, seed: int) -> Path:
+    return args.out / "policies" / f"{name}_seed{seed}"
+
+
+def save_trained_policy(args, name: str, setting: dict, seed: int, policy, result: dict) -> Path:
+    """``OUT/policies/<row>_seed<seed>/``: the weights and policy.json (and the peft adapter with --lora)."""
+    metrics = {key: value for key, value in result.items()
+               if value is None or (isinstance(value, (int, float)) and not isinstance(value, bool))}
+    folder = save_policy(policy_folder(args, name, seed), policy, builder=DIGIT_POLICY_BUILDER,
+                         config=policy_config(args),
+                         metadata={"method": name, "seed": seed, "setting": setting, "metrics": metrics})
+    if args.lora is not None:
+        save_lora_adapter(policy, folder / "adapter")
+    return folder
+
+
+def restore_policy_folder(args, checkpoint: ExperimentCheckpoint, name: str, seed: int) -> None:
+    """A finished run read from the checkpoint keeps its policy folder: a merged run's is copied here."""
+    folder = policy_folder(args, name, seed)
+    if (folder / "policy.json").is_file():
+        return
+    if checkpoint.copy_merged(folder.relative_to(args.out)) is None:
+        print(f"warning: finished run {name}/seed{seed} has no saved policy in {folder} (finished by an older "
+              "version of this script?)", file=sys.stderr)
 
 
 def make_collector(args, setting: dict, policy, reward, seed: int):
@@ -219,10 +327,25 @@ def make_collector(args, setting: dict, policy, reward, seed: int):
 
 
 @torch.no_grad()
-def evaluate(args, policy, rewards: dict, seed: int) -> dict:
-    """``eval_samples`` images per prompt from the same noise for every row of a seed."""
+def kl_to_start(policy, transitions, start_policy) -> float:
+    """Mean ``s_policy - s_start`` over the samples: the path KL to the starting policy, nats per image.
+
+    ``transitions`` were sampled by ``policy`` (their recorded log-densities are its own), so the mean
+    of the path-score difference (each path's transition log-densities summed) is its Monte Carlo estimate.
+    """
+    recorded = transitions[policy.keys.log_prob]
+    return (recorded - start_policy.log_prob(transitions)).sum(-1).mean().item()
+
+
+@torch.no_grad()
+def evaluate(args, policy, rewards: dict, seed: int, start_policy=None) -> dict:
+    """``eval_samples`` images per prompt from the same noise for every row of a seed.
+
+    ``kl_to_start``: the path KL to ``start_policy`` on these samples (None: the policy is the start, 0).
+    """
     prompts = torch.arange(DIGIT_NUM_CLASSES).repeat_interleave(args.eval_samples)
-    images, _ = policy.sample(prompts, generator=torch.Generator().manual_seed(10_000 + seed))
+    images, transitions = policy.sample(prompts, generator=torch.Generator().manual_seed(10_000 + seed))
+    kl = 0.0 if start_policy is None else kl_to_start(policy, transitions, start_policy)
     correctness = rewards["correctness"].score(images, prompts)
     stroke = rewards["stroke"].score(images)
     task, other = {"correctness": (correctness, stroke), "preference": (stroke, correctness),
@@ -233,7 +356,7 @@ def evaluate(args, policy, rewards: dict, seed: int) -> dict:
     shown = groups[list(SAMPLE_PROMPTS), :3]
     return {"task_reward": task.mean().item(), "other_reward": other.mean().item(),
             "correctness": correctness.mean().item(), "stroke": stroke.mean().item(), **diversity,
-            "samples": shown.tolist()}
+            "kl_to_start": kl, "samples": shown.tolist()}
 
 
 def train(args, name: str, setting: dict, velocity, classifier, seed: int, logger: CSVLogger,
@@ -244,11 +367,16 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
     optimizer = torch.optim.Adam(trainable, lr=args.lr)
     rewards = make_rewards(args, classifier, args.iterations)
     data = make_collector(args, setting, policy, rewards["training"], seed)
+    replay = method_replay_buffer(setting, seed)
+    trust_region = getattr(loss_module, "trust_region", None) is not None
+    num_epochs = setting.get("num_epochs", 1)
     curve, times, start = [], [], 0
     if (saved := checkpoint.progress(run)) is not None:
         state, start = saved["state"], saved["iteration"]
         loss_module.load_state_dict(state["loss"]), optimizer.load_state_dict(state["optimizer"])
         data.load_state_dict(state["collector"])
+        if replay is not None:
+            replay.load_state_dict(state["replay"])
         curve, times = state["curve"], state["times"]
         checkpoint.restore_random_state(run)
     mix = rewards["training"] if isinstance(rewards["training"], ScheduledRewardMix) else None
@@ -258,7 +386,12 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
                     disable=None)
     tick = (time.perf_counter(), time.process_time())
     for iteration, batch in enumerate(progress, start):
-        out = train_step(loss_module, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
+        if trust_region:  # the collecting policy's moments (and reference log-densities), before any update
+            loss_module.cache_batch(batch)
+        if replay is None:
+            out = train_step(loss_module, optimizer, batch, num_epochs=num_epochs)  # then loss.after_batch()
+        else:
+            out = replay_train_step(loss_module, optimizer, batch, replay, num_epochs=num_epochs)
         # collection + update (checkpointing excluded): wall-clock and CPU seconds of this process
         times.append([time.perf_counter() - tick[0], time.process_time() - tick[1]])
         row = {"reward": batch["trajectories", "episode_reward"].mean().item(), "loss": out["loss"].item()}
@@ -273,9 +406,11 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
         checkpoint.save_progress(run, iteration + 1, lambda: {"loss": loss_module.state_dict(),
                                                               "optimizer": optimizer.state_dict(),
                                                               "collector": data.state_dict(), "curve": curve,
-                                                              "times": times})
+                                                              "times": times,
+                                                              **({} if replay is None else
+                                                                 {"replay": replay.state_dict()})})
         tick = (time.perf_counter(), time.process_time())
-    result = evaluate(args, policy, rewards, seed)
+    result = evaluate(args, policy, rewards, seed, start_policy=reference)
     # Medians over iterations (robust to the first iteration's warm-up); on a shared machine the CPU
     # time is the measure to compare (the wall-clock time includes waiting for a core).
     result["time_per_iteration_s"] = sorted(wall for wall, _ in times)[len(times) // 2]
@@ -284,6 +419,7 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
         values = [row[key] for row in curve if key in row]
         result[key] = sum(values) / len(values) if values else None
     result["curve"] = curve
+    save_trained_policy(args, name, setting, seed, policy, result)  # before the run is recorded as finished
     return result
 
 
@@ -351,20 +487,23 @@ def main() -> None:
     started = time.perf_counter()
     classifier = load_or_train_digit_classifier(cache_dir(args))
     velocity = pretrained_velocity(args)
-    results = {name: {"setting": ROWS[name], "runs": []} for name in args.rows}
+    results = {name: {"setting": row_setting(args, name), "runs": []} for name in args.rows}
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for name in args.rows:
+            setting = row_setting(args, name)
             if (run := checkpoint.finished(f"{name}/seed{seed}")) is None:
-                if ROWS[name] is None:  # base: the pre-trained model
+                if setting is None:  # base: the pre-trained model
                     policy, _, _ = make_policy(args, velocity, seed)
                     run = {**evaluate(args, policy, make_rewards(args, classifier, 1), seed), "curve": [],
                            "time_per_iteration_s": None, "time_per_iteration_cpu_s": None, "policy_entropy": None,
                            "policy_max_prob": None}
                 else:
-                    run = train(args, name, ROWS[name], velocity, classifier, seed, logger, checkpoint)
+                    run = train(args, name, setting, velocity, classifier, seed, logger, checkpoint)
                 checkpoint.finish(f"{name}/seed{seed}", run)
+            elif setting is not None:
+                restore_policy_folder(args, checkpoint, name, seed)
             results[name]["runs"].append(run)
-    rows = {name: {"setting": result["setting"], **{column: stats([run[column] for run in result["runs"]])
+    rows = {name: {"setting": result["setting"], **{column: stats([run.get(column) for run in result["runs"]])
                                                     for column in COLUMNS}}
             for name, result in results.items()}
     relative = relative_times(rows, "time_per_iteration_s")
@@ -380,7 +519,7 @@ def main() -> None:
           f"{metrics['seconds']:.0f} s")
     print(f"{'row':24s} {'cpu s/it':>8s} {'vs GRPO':>7s} {'wall s/it':>9s} {'task':>6s} {'other':>6s} {'latent':>7s} "
           f"{'feature':>7s} "
-          f"{'dup':>5s} {'p-ent':>6s}")
+          f"{'dup':>5s} {'p-ent':>6s} {'kl0':>6s}")
     for name, row in rows.items():
         def value(column, digits=3):
             mean = row[column]["mean"]
@@ -390,7 +529,7 @@ def main() -> None:
               f"{value('time_per_iteration_s', 2):>9s} "
               f"{value('task_reward'):>6s} {value('other_reward'):>6s} {value('latent_diversity'):>7s} "
               f"{value('feature_diversity'):>7s} {value('near_duplicate_rate'):>5s} "
-              f"{value('policy_entropy', 2):>6s}")
+              f"{value('policy_entropy', 2):>6s} {value('kl_to_start'):>6s}")
     print(f"wrote {args.out / 'metrics.json'}, table.md, samples.png, curves.png")
 
 

@@ -35,6 +35,18 @@ Block-Left success; mean and spread over seeds), ``rollouts.png`` (ID and Block-
 rollouts per method), ``route_mass.png``, ``training_curves.png``, ``reward_vs_kl.png`` (ID
 success against ``kl_to_start``, the path KL to the policy before post-training), TorchRL CSV
 logs and ``checkpoint.pt`` (every ``--checkpoint-every`` updates; ``--resume`` continues a killed run).
+Per seed, ``metrics.json`` holds ``methods.<method>.<metric>.per_seed`` (the seeds in ``seeds``) and
+``seconds_per_update.<method>``.
+
+Every finished run's policy is saved to ``policies/<method>_seed<seed>/`` (the SFT policy as
+``policies/sft_seed<seed>/``; ``torchrl_tmpo.trainers.save_policy``, built by
+``torchrl_tmpo.modules.chunk_flow_policy``), one line away from acting::
+
+    from tensordict import TensorDict
+    from torchrl_tmpo.trainers import load_policy
+    policy = load_policy("runs/wall_detour/policies/tmpo_recommended_seed0")
+    td = policy(TensorDict({"observation": observation}, [n]))  # observation [n, 2]; pointmaze: "policy_observation"
+    td["action"], td["vla_action", "chunk"]  # [n, 4, 2] executed actions, [n, 8, 2] the whole chunk
 """
 
 from __future__ import annotations

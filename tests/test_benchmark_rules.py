@@ -69,3 +69,6 @@ def test_goals_without_diversity_or_reference():
     assert goal["on_or_above_frontier"] and goal["beats_by_more_than_spread"] and goal["diversity_gap"] is None
     assert ratio_goal(None, 1.0, 0.9)["met"] is None
     assert ratio_goal(91.0, 100.0, 0.9)["met"] and not ratio_goal(89.0, 100.0, 0.9)["met"]
+    # a negative reference: within 10 % below it, not "0.9 x" (which would sit above it)
+    assert ratio_goal(-10.5, -10.0, 0.9)["met"] and not ratio_goal(-11.5, -10.0, 0.9)["met"]
+    assert ratio_goal(-10.5, -10.0, 0.9)["ratio"] is None

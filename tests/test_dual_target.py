@@ -272,6 +272,24 @@ def test_fetch_quick_run_writes_valid_metrics_plots_and_logs(tmp_path):
     logged = {str(path.relative_to(tmp_path)) for path in tmp_path.glob("**/scalars/**/*.csv")}
     for method in ("reward_max", "reward_max_kl", "tmpo", "tmpo_recommended"):
         assert any(f"{method}/seed0/reward.csv" in path for path in logged), sorted(logged)
+    # One saved policy per method and seed plus the SFT start; a loaded one has the saved weights and acts.
+    from safetensors.torch import load_file
+    from tensordict import TensorDict
+
+    from torchrl_tmpo.trainers import load_policy
+
+    policies = tmp_path / "policies"
+    assert sorted(p.name for p in policies.iterdir()) == sorted(f"{m}_seed0" for m in metrics["methods"])
+    policy = load_policy(policies / "tmpo_recommended_seed0")
+    saved = load_file(policies / "tmpo_recommended_seed0" / "model.safetensors")
+    assert all(torch.equal(saved[key], value) for key, value in policy.state_dict().items())
+    assert saved.keys() == policy.state_dict().keys()
+    net = policy.sampler.velocity_net  # the observation normalization fitted on the demonstrations came along
+    assert not torch.equal(net.observation_scale, torch.ones_like(net.observation_scale))
+    assert policy.saved_metadata["metrics"]["id_target_entropy"] == \
+        metrics["methods"]["tmpo_recommended"]["target_entropy"]["per_seed"][0]
+    td = policy(TensorDict({"observation": torch.zeros(3, 25)}, [3]))
+    assert td["action"].shape == (3, 4, 4) and td["vla_action", "chunk"].shape == (3, 8, 4)
 
 
 def test_fetch_quick_run_with_two_collector_workers_trains_and_records_them(tmp_path):
@@ -319,3 +337,6 @@ def test_fetch_killed_and_resumed_quick_run_ends_with_the_metrics_of_an_uninterr
     expected = json.loads((tmp_path / "uninterrupted" / "metrics.json").read_text())
     actual = json.loads((tmp_path / "resumed" / "metrics.json").read_text())
     assert _without_run_specifics(actual) == _without_run_specifics(expected)
+    saved = {run: sorted(p.name for p in (tmp_path / run / "policies").iterdir())
+             for run in ("uninterrupted", "resumed")}
+    assert saved["resumed"] == saved["uninterrupted"] == ["reward_max_seed0", "sft_seed0", "tmpo_seed0"]

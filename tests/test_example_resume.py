@@ -66,6 +66,17 @@ def test_killed_and_resumed_run_ends_with_the_metrics_of_an_uninterrupted_run(tm
     logs = {run: {path.relative_to(tmp_path / run).as_posix(): path.read_text()
                   for path in (tmp_path / run).glob("**/scalars/**/*.csv")} for run in ("uninterrupted", "resumed")}
     assert logs["resumed"] == logs["uninterrupted"]
+    if script in SAVES_POLICIES:  # every finished run's policy is there, with the uninterrupted run's weights
+        weights = {run: _saved_weights(tmp_path / run) for run in ("uninterrupted", "resumed")}
+        assert weights["resumed"] == weights["uninterrupted"] and weights["resumed"]
+
+
+SAVES_POLICIES = ("five_modes_flow.py", "wall_detour.py")
+
+
+def _saved_weights(out: Path) -> dict[str, bytes]:
+    """``policies/<run>/model.safetensors`` of an example's --out, by run folder."""
+    return {path.parent.name: path.read_bytes() for path in (out / "policies").glob("*/model.safetensors")}
 
 
 def test_seeds_run_as_separate_processes_and_merged_end_with_the_metrics_of_one_run(tmp_path):
@@ -90,3 +101,8 @@ def test_seeds_run_as_separate_processes_and_merged_end_with_the_metrics_of_one_
     actual = json.loads((tmp_path / "merged" / "metrics.json").read_text())
     assert len(actual["methods"]["tmpo_recommended"]["id_success"]["per_seed"]) == 2
     assert _without_run_specifics(actual) == _without_run_specifics(expected)
+    # The merged runs' policies are copied from the folders they ran in: 3 runs (SFT included) x 2 seeds.
+    merged_weights = _saved_weights(tmp_path / "merged")
+    assert sorted(merged_weights) == sorted(f"{name}_seed{seed}" for name in ("sft", "tmpo_recommended",
+                                                                            "reward_max_flow_sde") for seed in (0, 1))
+    assert merged_weights == _saved_weights(tmp_path / "together")

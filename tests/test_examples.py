@@ -44,8 +44,25 @@ def test_five_modes_flow_example_writes_metrics_and_plots(tmp_path):
         assert len(metrics[method]["mode_mass"]) == 5
         assert 0.0 <= metrics[method]["mode_entropy"] <= 1.0
         assert metrics[method]["history"]["update"][-1] == 6
+        assert metrics[method]["name"] == method and metrics[method]["seed"] == 0
+        assert metrics[method]["seconds_per_update"] > 0 and metrics[method]["kl_to_start"] is not None
     for name in ("samples.png", "mode_mass.png", "reward_vs_entropy.png"):
         assert (tmp_path / name).stat().st_size > 1000
+    # One saved policy per run plus the pre-trained start; a loaded one has the saved weights and samples.
+    import torch
+    from safetensors.torch import load_file
+
+    from torchrl_tmpo.trainers import load_policy
+
+    policies = tmp_path / "policies"
+    methods = ["tmpo", "tmpo_anchored", "tmpo_recommended", "reward_max", "reward_max_kl"]
+    assert sorted(p.name for p in policies.iterdir()) == sorted(f"{m}_seed0" for m in [*methods, "start"])
+    policy = load_policy(policies / "tmpo_seed0")
+    saved = load_file(policies / "tmpo_seed0" / "model.safetensors")
+    assert saved.keys() == policy.state_dict().keys()
+    assert all(torch.equal(saved[key], value) for key, value in policy.state_dict().items())
+    assert policy.saved_metadata["metrics"]["reward"] == metrics["tmpo"]["reward"]
+    assert policy.sample(batch_size=4)[0].shape == (4, 2)
 
 
 def test_five_modes_flow_runs_given_settings_including_the_outcome_density_policy(tmp_path):
@@ -57,6 +74,39 @@ def test_five_modes_flow_runs_given_settings_including_the_outcome_density_polic
     rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
     assert [row["setting"]["loss"] for row in rows] == ["tmpo", "reward_max"]
     assert all(len(row["mode_mass"]) == 5 for row in rows)
+    assert [row["name"] for row in rows] == ["sweep_0", "sweep_1"] and {row["seed"] for row in rows} == {0}
+    assert sorted(p.name for p in (tmp_path / "policies").iterdir()) == ["start_seed0", "sweep_0_seed0",
+                                                                          "sweep_1_seed0"]
+
+
+def test_five_modes_flow_runs_settings_named_by_a_json_object_and_saves_their_policies(tmp_path):
+    from torchrl_tmpo.modules import FlowSampler
+    from torchrl_tmpo.trainers import load_policy
+
+    settings = json.dumps({"rm_noise": {"loss": "reward_max", "kernel": "flow_noise"},
+                           "anchored": {"loss": "tmpo", "target": "anchored"}})
+    command = [sys.executable, str(ROOT / "examples" / "five_modes_flow.py"), "--out", str(tmp_path), "--seed", "3",
+               "--settings", settings, "--updates", "2", "--pretrain-updates", "10", "--steps", "4",
+               "--eval-samples", "100", "--eval-every", "1"]
+    subprocess.run(command, capture_output=True, text=True, check=True)
+    rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
+    assert [(row["name"], row["seed"]) for row in rows] == [("rm_noise", 3), ("anchored", 3)]
+    for row in rows:
+        for key in ("reward", "mode_entropy", "modes_kept", "kl_to_start", "seconds", "seconds_per_update"):
+            assert row[key] is not None, key
+    policies = tmp_path / "policies"
+    assert sorted(p.name for p in policies.iterdir()) == ["anchored_seed3", "rm_noise_seed3", "start_seed3"]
+    policy = load_policy(policies / "rm_noise_seed3")  # Flow-Noise: its noise head was trained and saved
+    assert isinstance(policy, FlowSampler) and policy.saved_metadata["method"] == "rm_noise"
+    assert policy.saved_metadata["metrics"]["mode_entropy"] == rows[0]["mode_entropy"]
+    assert policy.sample(batch_size=5)[0].shape == (5, 2)
+
+
+def test_five_modes_flow_refuses_a_settings_name_that_cannot_name_a_folder(tmp_path):
+    command = [sys.executable, str(ROOT / "examples" / "five_modes_flow.py"), "--out", str(tmp_path),
+               "--settings", '{"a/b": {"loss": "reward_max"}}']
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 2 and "the run name 'a/b'" in result.stderr
 
 
 def test_tree_toy_example_writes_metrics_and_branch_plot(tmp_path):
@@ -88,6 +138,24 @@ def test_wall_detour_quick_run_writes_valid_metrics_and_plots(tmp_path):
     for name in ("rollouts.png", "route_mass.png", "training_curves.png"):
         assert (tmp_path / name).stat().st_size > 1000
     assert list(tmp_path.glob("**/scalars/**/*.csv"))  # TorchRL's CSV logger wrote the curves
+    assert metrics["seeds"] == [0] and all(len(value) == 1 for value in metrics["seconds_per_update"].values())
+    # One saved policy per method and seed plus the SFT start; a loaded one has the saved weights and acts.
+    import torch
+    from safetensors.torch import load_file
+    from tensordict import TensorDict
+
+    from torchrl_tmpo.trainers import load_policy
+
+    policies = tmp_path / "policies"
+    assert sorted(p.name for p in policies.iterdir()) == sorted(f"{method}_seed0" for method in methods)
+    policy = load_policy(policies / "reward_max_flow_noise_seed0")  # with the Flow-Noise head's parameters
+    saved = load_file(policies / "reward_max_flow_noise_seed0" / "model.safetensors")
+    assert saved.keys() == policy.state_dict().keys()
+    assert all(torch.equal(saved[key], value) for key, value in policy.state_dict().items())
+    recorded = policy.saved_metadata["metrics"]
+    assert recorded["id_success"] == methods["reward_max_flow_noise"]["id_success"]["per_seed"][0]
+    td = policy(TensorDict({"observation": torch.zeros(3, 2)}, [3]))
+    assert td["action"].shape == (3, 4, 2) and td["vla_action", "chunk"].shape == (3, 8, 2)
 
 
 def test_readme_grouped_rollout_snippet_runs():
@@ -210,15 +278,45 @@ def _check_t2i_outputs(out: Path, rows: list[str], seeds: int):
             if trained:
                 assert all(value > 0.0 for value in row[column]["per_seed"]) and row[column]["std"] >= 0.0
         # The matching losses report the entropy of the policy's distribution over a group (0 ... log K).
-        matching = trained and row["setting"]["loss"] != "flow_grpo"
-        assert (row["policy_entropy"]["mean"] is not None) == matching, name
+        matching = trained and row["setting"]["loss"] in ("tmpo", "tmpo_recommended")
+        if not trained or matching or row["setting"]["loss"] == "reward_max":
+            assert (row["policy_entropy"]["mean"] is not None) == matching, name
         if matching:
             assert 0.0 <= row["policy_entropy"]["mean"] <= math.log(metrics["config"]["group_size"]) + 1e-6
+        # The path KL to the pre-trained model, on the evaluation samples: 0 for base itself.
+        assert all(math.isfinite(value) for value in row["kl_to_start"]["per_seed"]), name
+        if not trained:
+            assert row["kl_to_start"]["per_seed"] == [0.0] * seeds
     table = (out / "table.md").read_text().splitlines()
     assert [line.split("|")[1].strip() for line in table if line.startswith("| ") and "Method" not in line] == rows
     assert (out / "samples.png").stat().st_size > 1000 and (out / "curves.png").stat().st_size > 1000
     assert list(out.glob("**/scalars/**/*.csv"))  # TorchRL's CSV logger wrote the curves
+    _check_t2i_policies(out, metrics, seeds)
     return metrics
+
+
+def _check_t2i_policies(out: Path, metrics: dict, seeds: int):
+    """One saved policy per trained run (none for base), with its metadata; peft adapters with --lora."""
+    first = metrics["config"]["first_seed"]
+    trained = [name for name, row in metrics["rows"].items() if row["setting"] is not None]
+    expected = {f"{name}_seed{seed}" for name in trained for seed in range(first, first + seeds)}
+    folders = {path.name for path in (out / "policies").iterdir()} if (out / "policies").exists() else set()
+    assert folders == expected
+    for folder in folders:
+        saved = json.loads((out / "policies" / folder / "policy.json").read_text())
+        assert saved["builder"] == "torchrl_tmpo.experiments.t2i_digits:digit_flow_policy"
+        assert saved["config"]["lora_rank"] == metrics["config"]["lora"]
+        name = saved["metadata"]["method"]
+        assert folder == f"{name}_seed{saved['metadata']['seed']}"
+        assert saved["metadata"]["setting"] == metrics["rows"][name]["setting"]
+        assert saved["metadata"]["metrics"]["task_reward"] in metrics["rows"][name]["task_reward"]["per_seed"]
+        assert (out / "policies" / folder / "model.safetensors").is_file()
+        adapter = out / "policies" / folder / "adapter"
+        if metrics["config"]["lora"] is None:
+            assert not adapter.exists()
+        else:
+            assert {path.name for path in adapter.iterdir()} == {"adapter_config.json", "adapter_model.safetensors"}
+            assert json.loads((adapter / "adapter_config.json").read_text())["r"] == metrics["config"]["lora"]
 
 
 def test_t2i_digits_quick_run_writes_every_row_and_valid_files(tmp_path):
@@ -241,6 +339,61 @@ def test_t2i_digits_runs_the_sd3_transformer_with_lora_and_the_reward_mix(tmp_pa
     subprocess.run(command, capture_output=True, text=True, check=True)
     metrics = _check_t2i_outputs(tmp_path, rows, seeds=1)
     assert metrics["config"]["lora"] == 2 and metrics["config"]["reward"] == "mix"
+
+
+T2I_CUSTOM = {"collector": "coarse_to_fine", "loss": "trajectory_balance", "kl_budget": 0.03,
+              "replay": {"capacity": 20, "groups": 5}}
+
+
+def test_t2i_digits_runs_settings_rows_and_saves_policies_that_load_and_sample_alike(tmp_path):
+    import torch
+    from safetensors.torch import load_file
+
+    from torchrl_tmpo.trainers import load_checkpoint, load_policy
+
+    rows = ["base", "custom", "matching_kl_budget_trust_region"]
+    command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--model", "mlp",
+               "--out", str(tmp_path), "--rows", *rows, "--settings", json.dumps({"custom": T2I_CUSTOM})]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = _check_t2i_outputs(tmp_path, rows, seeds=1)
+    assert metrics["rows"]["custom"]["setting"] == T2I_CUSTOM
+    assert metrics["rows"]["matching_kl_budget_trust_region"]["setting"]["trust_region"] == 0.01
+    for name in ("custom", "matching_kl_budget_trust_region"):
+        assert len(metrics["rows"][name]["kl_to_start"]["per_seed"]) == 1
+    # The saved policy is the trained one: its weights, and its evaluation samples again.
+    folder = tmp_path / "policies" / "custom_seed0"
+    policy = load_policy(folder)
+    weights = load_file(folder / "model.safetensors")
+    assert weights.keys() == policy.state_dict().keys()
+    assert all(torch.equal(weights[name], value) for name, value in policy.state_dict().items())
+    assert policy.saved_metadata["setting"] == T2I_CUSTOM and policy.saved_metadata["seed"] == 0
+    config = metrics["config"]
+    prompts = torch.arange(10).repeat_interleave(config["eval_samples"])
+    images, _ = policy.sample(prompts, generator=torch.Generator().manual_seed(10_000))  # the seed's eval noise
+    assert images.shape == (len(prompts), 1, 8, 8) and torch.isfinite(images).all()
+    shown = images.reshape(10, config["eval_samples"], 1, 8, 8)[[2, 5, 8], :3]  # what samples.png shows
+    evaluated = torch.tensor(load_checkpoint(tmp_path / "checkpoint.pt")["finished"]["custom/seed0"]["samples"])
+    torch.testing.assert_close(shown, evaluated, rtol=0, atol=1e-5)
+
+
+def test_t2i_digits_refuses_a_setting_key_the_loss_does_not_know(tmp_path):
+    bad = {**T2I_CUSTOM, "kl_budjet": 0.1}
+    command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--model", "mlp",
+               "--out", str(tmp_path), "--rows", "custom", "--settings", json.dumps({"custom": bad})]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 2 and "kl_budjet" in result.stderr and "'custom'" in result.stderr, result.stderr
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_t2i_digits_with_lora_saves_the_peft_adapters(tmp_path):
+    rows = ["base", "tmpo_recommended"]
+    command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--lora", "2",
+               "--out", str(tmp_path), "--rows", *rows]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = _check_t2i_outputs(tmp_path, rows, seeds=1)  # checks the adapter folder too
+    assert metrics["rows"]["tmpo_recommended"]["kl_to_start"]["per_seed"][0] > -1.0
 
 
 def test_torchrl_agent_quick_run_writes_valid_metrics_curves_and_logs(tmp_path):

@@ -1,11 +1,21 @@
 """A standard TorchRL agent (ProbabilisticActor) in GroupedCollector and both losses, without glue.
 
 The README's "existing TorchRL agent" quickstart is executed from README.md itself, so it cannot drift.
+The last section runs ``examples/torchrl_agent.py`` once (quick): a custom ``--settings`` method, the
+per-seed metrics, the saved policies (loaded, they act on raw observations as the trained actor behind
+the env's ObservationNorm), and the refusal of bad settings.
 """
 
+import argparse
 import copy
 import functools
+import importlib.util
+import json
+import math
+import os
 import re
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -15,7 +25,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import distributions as D
-from torchrl.envs.utils import ExplorationType
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNormal
 
 import torchrl_tmpo.collectors
@@ -254,3 +264,138 @@ def test_a_deterministic_collection_warns_and_a_random_one_does_not(make_loss):
     assert len(found) == 1 and "ExplorationType.RANDOM" in str(found[0].message)
     assert out[next(key for key in out.keys() if key.startswith("loss_"))].item() == 0.0
     assert losses[ExplorationType.RANDOM][0] == []
+
+
+# ----------------------------------------------------------------------------- the example: settings, policies
+
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "torchrl_agent.py"
+CUSTOM = {"loss": "reward_max", "kl_to_ref_coeff": 0.1, "epochs": 1, "minibatches": 2,
+          "replay": {"capacity": 8, "groups": 2}}
+
+
+def _example(out, *extra):
+    command = [sys.executable, str(EXAMPLE), "--out", str(out), *extra]
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return subprocess.run(command, capture_output=True, text=True, env=environment)
+
+
+@pytest.fixture(scope="module")
+def example_run(tmp_path_factory):
+    """One quick run of the example: a built-in loss and a custom setting (KL term, own epochs, replay)."""
+    out = tmp_path_factory.mktemp("torchrl_agent")
+    result = _example(out, "--quick", "--iterations", "2", "--losses", "flow_grpo", "custom",
+                      "--settings", json.dumps({"custom": CUSTOM}))
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def test_a_custom_setting_runs_and_is_reported_per_seed(example_run):
+    _, metrics = example_run
+    losses = metrics["losses"]
+    assert list(losses) == ["flow_grpo", "custom"]
+    assert losses["custom"]["setting"] == CUSTOM and losses["flow_grpo"]["setting"] == {"loss": "reward_max"}
+    for summary in losses.values():
+        per_seed = summary["per_seed"]
+        assert sorted(per_seed) == ["kl_to_start", "policy_entropy", "seconds_per_iteration", "stochastic_return_after"]
+        assert all(len(values) == 1 for values in per_seed.values())
+        assert per_seed["stochastic_return_after"] == summary["stochastic"]["after"]["per_seed"]
+        assert summary["return_after"] == summary["stochastic"]["after"]
+        assert per_seed["kl_to_start"][0] > 0 and math.isfinite(per_seed["policy_entropy"][0])
+    start = metrics["pretrained"]
+    assert start["per_seed"]["kl_to_start"] == [0.0] and start["kl_to_start"]["mean"] == 0.0
+    assert start["per_seed"]["stochastic_return"] == losses["custom"]["stochastic"]["before"]["per_seed"]
+    assert start["return_after"] == start["stochastic"] and start["policy_entropy"]["per_seed"][0] > 0
+    assert metrics["config"]["settings"] == {"custom": CUSTOM}
+
+
+def test_the_policies_folder_holds_every_loss_and_the_pretrained_policy_per_seed(example_run):
+    out, metrics = example_run
+    folders = sorted(path.name for path in (out / "policies").iterdir())
+    assert folders == sorted(f"{name}_seed{seed}" for name in [*metrics["losses"], "pretrained"]
+                             for seed in metrics["seeds"])
+    document = json.loads((out / "policies" / "custom_seed0" / "policy.json").read_text())
+    assert document["builder"] == "torchrl_tmpo.modules:tanh_normal_mlp_actor"
+    assert sorted(document["metadata"]) == ["method", "metrics", "seed", "setting"]
+    assert document["metadata"]["setting"] == CUSTOM and document["metadata"]["seed"] == 0
+    metrics_saved = document["metadata"]["metrics"]
+    assert metrics_saved["kl_to_start"] == metrics["losses"]["custom"]["kl_to_start"]["per_seed"][0]
+
+
+@pytest.mark.parametrize("run, record", [("pretrained_seed0", "pretrain/seed0"), ("custom_seed0", "custom/seed0")])
+def test_a_loaded_policy_acts_on_raw_observations_as_the_trained_actor_behind_the_env(example_run, run, record):
+    from safetensors.torch import load_file
+    from torchrl.envs import ObservationNorm
+
+    from torchrl_tmpo.modules import tanh_normal_mlp_actor
+    from torchrl_tmpo.trainers import load_checkpoint, load_policy
+
+    out, _ = example_run
+    loaded = load_policy(out / "policies" / run)
+    saved = load_file(out / "policies" / run / "model.safetensors")
+    assert loaded.state_dict().keys() == saved.keys()
+    assert all(torch.equal(loaded.state_dict()[key], saved[key]) for key in saved)
+    # The in-process actor: the checkpoint's weights, behind the env's ObservationNorm.
+    state = load_checkpoint(out / "checkpoint.pt")
+    stats = state["cache"]["pretrain/seed0"]["observation_stats"]
+    weights = state["cache"][record]["actor"] if record.startswith("pretrain/") else state["finished"][record]["actor"]
+    actor = tanh_normal_mlp_actor(17, 6)
+    actor.load_state_dict(weights)
+    raw = torch.as_tensor(gymnasium.make("HalfCheetah-v5").observation_space.sample(), dtype=torch.float32)
+    raw = raw + torch.randn(32, 17, generator=torch.Generator().manual_seed(0))  # a fixed batch of raw observations
+    norm = ObservationNorm(loc=stats["loc"], scale=stats["scale"], in_keys=["observation"], standard_normal=True)
+    normalized = norm(TensorDict({"observation": raw.clone()}, [32]))["observation"]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        mode = loaded(TensorDict({"observation": raw}, [32]))["action"]
+        expected = actor(TensorDict({"observation": normalized}, [32]))["action"]
+    assert torch.equal(mode, expected)
+    assert mode.shape == (32, 6) and bool(torch.isfinite(mode).all()) and bool((mode.abs() <= 1).all())
+    with set_exploration_type(ExplorationType.RANDOM):
+        sample = loaded(TensorDict({"observation": raw}, [32]))["action"]
+    assert sample.shape == (32, 6) and bool((sample.abs() <= 1).all())
+
+
+def test_an_unknown_setting_key_is_refused_naming_it_before_anything_runs(tmp_path):
+    settings = {"typo": {"loss": "reward_max", "kl_to_ref_coef": 1.0}}
+    result = _example(tmp_path, "--quick", "--settings", json.dumps(settings))
+    assert result.returncode == 2, result.stderr[-3000:]
+    assert "setting 'typo': unknown setting key 'kl_to_ref_coef'" in result.stderr, result.stderr[-3000:]
+    assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def _example_module():
+    spec = importlib.util.spec_from_file_location("torchrl_agent_example", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("settings, losses, message", [
+    ({"ppo2": {"loss": "ppo", "beta": 1.0}}, None, r"setting 'ppo2': key 'beta' does not apply to loss 'ppo'"),
+    ({"fast": {"loss": "reward_max", "epochs": 0}}, None, r"setting 'fast': 'epochs' must be an integer >= 1, got 0"),
+    ({"slow": {"loss": "reward_max", "epochs": 2, "num_epochs": 2}}, None, r"both 'epochs' and 'num_epochs'"),
+    ({"r": {"loss": "tmpo_recommended", "replay": {"size": 8}}}, None, r"setting 'r': setting key 'replay' must be"),
+    ({"ppo": {"loss": "ppo"}}, None, r"--settings name 'ppo' is taken"),
+    ({"odd": {"loss": "sgd"}}, None, r"setting 'odd': unknown loss 'sgd'.*'loss': 'ppo'"),
+    ({"tm": {"loss": "tmpo", "beta": 1.0}}, None, r"setting 'tm': loss 'tmpo' needs setting key\(s\) \['standardize'\]"),
+    (None, ["flow_grpo", "nope"], r"--losses: unknown loss 'nope'"),
+], ids=["ppo-key", "bad-epochs", "both-epochs", "bad-replay", "taken-name", "unknown-loss", "missing-key",
+        "unknown-name"])
+def test_bad_settings_and_names_are_refused_naming_the_key(settings, losses, message):
+    example = _example_module()
+    args = argparse.Namespace(losses=losses, beta=0.1, kl_budget=0.03, trust_region=0.01, kl_coeff=0.04)
+    with pytest.raises((ValueError, TypeError), match=message):
+        example.resolve_settings(args, None if settings is None else json.dumps(settings))
+
+
+def test_settings_resolve_to_the_named_losses_and_the_custom_ones():
+    example = _example_module()
+    args = argparse.Namespace(losses=None, beta=0.1, kl_budget=0.03, trust_region=0.01, kl_coeff=0.5)
+    assert list(example.resolve_settings(args, None)) == ["matching", "flow_grpo", "ppo"]
+    args.losses = None
+    resolved = example.resolve_settings(args, json.dumps({"custom": CUSTOM}))
+    assert resolved == {"custom": CUSTOM} and args.losses == ["custom"]
+    args.losses = ["flow_grpo_kl", "custom", "ppo"]
+    resolved = example.resolve_settings(args, json.dumps({"custom": CUSTOM}))
+    assert resolved == {"flow_grpo_kl": {"loss": "reward_max", "kl_to_ref_coeff": 0.5}, "custom": CUSTOM,
+                        "ppo": {"loss": "ppo"}}

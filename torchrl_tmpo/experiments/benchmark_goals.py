@@ -67,12 +67,17 @@ def frontier_goal(candidate: Mapping[str, Any], baseline: Mapping[str, Any]) -> 
 
 
 def ratio_goal(value: float | None, reference: float | None, ratio: float) -> dict[str, Any]:
-    """Whether ``value`` reaches ``ratio`` times ``reference`` (e.g. a return within 10 % of PPO's: 0.9).
+    """Whether ``value`` is within ``1 - ratio`` of ``reference`` from below (a return within 10 % of PPO's: 0.9).
+
+    The bound is ``reference - (1 - ratio) * |reference|``, which is ``ratio * reference`` for a positive
+    reference and stays a "within 10 %" bound for a negative one; ``ratio`` in the result is
+    ``value / reference`` (None where the reference is not positive).
 
     Examples:
         >>> ratio_goal(285.6, 421.6, 0.9)["met"], round(ratio_goal(285.6, 421.6, 0.9)["ratio"], 3)
         (False, 0.677)
     """
-    if value is None or reference is None or reference == 0:
+    if value is None or reference is None:
         return {"met": None, "ratio": None, "required_ratio": ratio}
-    return {"met": value >= ratio * reference, "ratio": value / reference, "required_ratio": ratio}
+    return {"met": value >= reference - (1.0 - ratio) * abs(reference),
+            "ratio": value / reference if reference > 0 else None, "required_ratio": ratio}

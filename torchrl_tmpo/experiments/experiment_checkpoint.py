@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -116,6 +117,7 @@ class ExperimentCheckpoint:
         self.path = Path(directory) / self.filename
         self.every, self.logger, self.stop_after_saves = every, logger, stop_after_saves
         self._saves = 0
+        self.merged_from: list[Path] = []  # the folders merge() read, where copy_merged looks
         self.state: dict[str, Any] = {"finished": {}, "cache": {}, "progress": None}
         self.resumed = False
         if resume and self.path.is_file():
@@ -223,8 +225,55 @@ class ExperimentCheckpoint:
             added.append(run)
         for name, value in other["cache"].items():
             self.state["cache"].setdefault(name, value)
+        self.merged_from.append(Path(directory))
         self._save()
         return added
+
+    def copy_merged(self, relative: str | os.PathLike) -> Path | None:
+        """``relative`` (a file or folder beside the checkpoint), copied from a merged experiment if missing.
+
+        What a finished run wrote beside its checkpoint (e.g. its saved policy,
+        ``policies/tmpo_seed1``) stays in the ``--out`` it ran in; :meth:`merge` brings its
+        results, this brings the files: from the first folder merged (in merge order) that has
+        them, copied under a temporary name and then renamed into place.
+
+        Args:
+            relative: the path inside the experiment's folder (``directory`` of the constructor).
+
+        Returns:
+            The path here, or None when neither this experiment nor a merged one has it.
+
+        Examples:
+            >>> import tempfile
+            >>> first, second = Path(tempfile.mkdtemp()), Path(tempfile.mkdtemp())
+            >>> ExperimentCheckpoint(second).finish("tmpo/seed1", {"success": 0.7})
+            >>> (second / "policies" / "tmpo_seed1").mkdir(parents=True)
+            >>> _ = (second / "policies" / "tmpo_seed1" / "policy.json").write_text("{}")
+            >>> merged = ExperimentCheckpoint(first)
+            >>> merged.merge(second)
+            ['tmpo/seed1']
+            >>> merged.copy_merged("policies/tmpo_seed1") == first / "policies" / "tmpo_seed1"
+            True
+            >>> (first / "policies" / "tmpo_seed1" / "policy.json").read_text(), merged.copy_merged("missing")
+            ('{}', None)
+        """
+        target = self.path.parent / relative
+        if target.exists():
+            return target
+        for source in (folder / relative for folder in self.merged_from):
+            if not source.exists():
+                continue
+            target.parent.mkdir(parents=True, exist_ok=True)
+            partial = target.with_name(f".{target.name}.partial")
+            if partial.is_dir():
+                shutil.rmtree(partial)
+            if source.is_dir():
+                shutil.copytree(source, partial)
+            else:
+                shutil.copy2(source, partial)
+            os.replace(partial, target)
+            return target
+        return None
 
     def _save(self) -> None:
         if self.logger is not None:

@@ -7,6 +7,14 @@ scripted demonstrations of both strategies, post-trained under each method with 
 and with LEFT blocked. ``examples/wall_detour.py`` and ``examples/dual_target.py`` are this module
 with their task's command-line defaults.
 
+Every finished run's policy is saved with :func:`torchrl_tmpo.trainers.save_policy` to
+``<out>/policies/<method>_seed<seed>/`` (the SFT policy of each seed as ``sft_seed<seed>``), built
+by :func:`torchrl_tmpo.modules.chunk_flow_policy`; ``load_policy`` of that folder acts::
+
+    policy = load_policy("runs/wall_detour/policies/tmpo_recommended_seed0")
+    td = policy(TensorDict({"observation": observation}, [n]))  # observation [n, observation_dim]
+    td["action"], td["vla_action", "chunk"]                      # [n, H', A] executed, [n, H, A] the chunk
+
 What ``args`` (the example's parsed command line) must hold: ``out``, ``methods``,
 ``method_settings``, ``seeds``, ``first_seed``, ``iterations``, ``groups``, ``group_size``,
 ``horizon``, ``execute``, ``max_steps``, ``flow_steps``, ``noise_level``, ``lr``, ``demos``,
@@ -35,10 +43,11 @@ from torchrl_tmpo.experiments.method_grid import run_method_grid
 from torchrl_tmpo.experiments.method_loss import method_loss, method_replay_buffer
 from torchrl_tmpo.experiments.script import save_figure, script_config, seed_statistics, write_json
 from torchrl_tmpo.metrics import route_coverage
-from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowNoise, FlowSampler, FlowSDE, NoiseHead
+from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, chunk_flow_policy
 from torchrl_tmpo.objectives import fit_flow_matching
 from torchrl_tmpo.objectives.functional import path_scores
 from torchrl_tmpo.tasks.protocol import StrategyTask
+from torchrl_tmpo.trainers.saved_policy import save_policy
 
 __all__ = [
     "REWARD_MAX_KL_COEFF",
@@ -60,6 +69,9 @@ REWARD_MAX_KL_EPOCHS = 4
 SCRIPT_SETTING_KEYS = ("kernel", "num_epochs", "group_size", "replay")
 EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes never reuse a training seed
 PATHS_DRAWN = 24  # rollouts per panel of the paths figure
+VELOCITY_HIDDEN = 128  # the ChunkVelocity's width
+POLICIES_FOLDER = "policies"  # <out>/policies/<method>_seed<seed>: the saved final policies
+START_NAME = "sft"
 
 
 def add_coverage_arguments(parser: argparse.ArgumentParser, *, methods: Sequence[str], defaults: Mapping[str, Any],
@@ -118,7 +130,7 @@ def fit_sft_velocity(task: StrategyTask, args: argparse.Namespace, seed: int,
         data = task.demonstrations(args.demos, horizon=args.horizon, seed=seed,
                                    max_steps=max(args.max_steps, task.max_steps))
         observation_dim = data["cond", "observation"].shape[-1]
-        net = ChunkVelocity(args.horizon, task.action_dim, observation_dim=observation_dim, hidden=128)
+        net = ChunkVelocity(args.horizon, task.action_dim, observation_dim=observation_dim, hidden=VELOCITY_HIDDEN)
         if task.normalize_observations:
             net.set_observation_normalization(data["cond", "observation"])
         generator = torch.Generator().manual_seed(seed)
@@ -132,24 +144,51 @@ def fit_sft_velocity(task: StrategyTask, args: argparse.Namespace, seed: int,
     fitted = checkpoint.cache(f"sft/seed{seed}", fit)
     # Checkpoints of 0.7 dual-target runs cached the weights alone: the task knows the size.
     observation_dim = fitted.get("observation_dim", getattr(task, "observation_dim", None))
-    net = ChunkVelocity(args.horizon, task.action_dim, observation_dim=observation_dim, hidden=128)
+    net = ChunkVelocity(args.horizon, task.action_dim, observation_dim=observation_dim, hidden=VELOCITY_HIDDEN)
     net.load_state_dict(fitted["weights"])
     return net
 
 
+def _policy_config(task: StrategyTask, args: argparse.Namespace, net: ChunkVelocity, seed: int,
+                   kernel: str) -> dict[str, Any]:
+    """The keyword arguments of :func:`~torchrl_tmpo.modules.chunk_flow_policy` (JSON data) of a run's policy."""
+    key = task.observation_key
+    return {"horizon": args.horizon, "action_dim": task.action_dim, "observation_dim": net.observation_loc.numel(),
+            "execute_horizon": args.execute, "hidden": VELOCITY_HIDDEN, "kernel": kernel,
+            "noise_level": args.noise_level, "noise_hidden": 64, "sigma_min": 0.02, "sigma_max": 0.3,
+            "flow_steps": args.flow_steps, "observation_key": list(key) if isinstance(key, tuple) else key,
+            "seed": seed}
+
+
 def make_chunk_policy(task: StrategyTask, args: argparse.Namespace, net: ChunkVelocity, seed: int,
                       kernel: str = "flow_sde") -> ActionChunkPolicy:
-    """A copy of ``net`` sampled with the Flow-SDE (``"flow_sde"``) or Flow-Noise (``"flow_noise"``) kernel."""
-    event_shape = (args.horizon, task.action_dim)
-    if kernel == "flow_sde":
-        transition = FlowSDE(args.noise_level)
-    elif kernel == "flow_noise":
-        transition = FlowNoise(NoiseHead(event_shape, hidden=64), sigma_min=0.02, sigma_max=0.3)
-    else:
-        raise ValueError(f"kernel must be one of ('flow_sde', 'flow_noise'), got {kernel!r}.")
-    sampler = FlowSampler(copy.deepcopy(net), transition, event_shape=event_shape, num_steps=args.flow_steps)
-    return ActionChunkPolicy(sampler, execute_horizon=args.execute, observation_key=task.observation_key,
-                             generator=torch.Generator().manual_seed(seed))
+    """A copy of ``net`` sampled with the Flow-SDE (``"flow_sde"``) or Flow-Noise (``"flow_noise"``) kernel.
+
+    Built by :func:`~torchrl_tmpo.modules.chunk_flow_policy` (the builder the saved policies name),
+    its noise generator seeded with ``seed``.
+    """
+    return chunk_flow_policy(**_policy_config(task, args, net, seed, kernel), velocity_net=copy.deepcopy(net))
+
+
+def _run_metrics(task: StrategyTask, result: Mapping[str, Any]) -> dict[str, Any]:
+    """A run's results, flat: ``id_success``, ``id_route_mass``, ``block_left_kl_to_start``, ..."""
+    metrics = {}
+    for split in ("id", "block_left"):
+        for key, value in result[split].items():
+            if value is None or isinstance(value, (int, float)) or key == task.names.coverage:
+                metrics[f"{split}_{key}"] = value
+    if "seconds_per_update" in result:
+        metrics["seconds_per_update"] = result["seconds_per_update"]
+    return metrics
+
+
+def _save_run_policy(task: StrategyTask, args: argparse.Namespace, policy: ActionChunkPolicy, config: dict,
+                     name: str, seed: int, setting: Mapping[str, Any], result: Mapping[str, Any]) -> None:
+    """Writes ``<out>/policies/<name>_seed<seed>/`` (``save_policy``: weights and how to rebuild them)."""
+    save_policy(args.out / POLICIES_FOLDER / f"{name}_seed{seed}", policy,
+                builder="torchrl_tmpo.modules:chunk_flow_policy", config=config,
+                metadata={"method": name, "seed": seed, "setting": dict(setting), "task": task.name,
+                          "metrics": _run_metrics(task, result)})
 
 
 def _collector_arguments(task: StrategyTask, args: argparse.Namespace, group_size: int | None) -> dict:
@@ -231,7 +270,8 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
            logger: CSVLogger, checkpoint: ExperimentCheckpoint) -> tuple:
     names = task.names
     torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
-    policy = make_chunk_policy(task, args, net, seed, setting.get("kernel", "flow_sde"))
+    kernel = setting.get("kernel", "flow_sde")
+    policy = make_chunk_policy(task, args, net, seed, kernel)
     start_policy = copy.deepcopy(policy)  # what kl_to_start measures against
     loss_module = method_loss(setting, policy, script_keys=SCRIPT_SETTING_KEYS)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
@@ -251,7 +291,7 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
                                    description=f"{name} seed {seed}", progress_postfix=postfix,
                                    replay_buffer=method_replay_buffer(setting, seed))
     data.shutdown()
-    return policy, curve, start_policy
+    return policy, curve, start_policy, _policy_config(task, args, net, seed, kernel)
 
 
 def _diverged(task: StrategyTask, error: str) -> dict:
@@ -271,6 +311,7 @@ def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
         names.right: seed_statistics([r["id"][names.coverage][1] for r in runs]),
         names.entropy: seed_statistics([r["id"][names.entropy] for r in runs]),
         "block_left_success": seed_statistics([r["block_left"]["success"] for r in runs]),
+        "mean_reward": seed_statistics([r["id"].get("mean_reward") for r in runs]),
         "kl_to_start": seed_statistics([r["id"].get("kl_to_start", 0.0) for r in runs]),
         "diverged": sum(1 for r in runs if r.get("diverged")),
     }
@@ -357,25 +398,34 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
     started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
 
     def start_results(seed: int, net: ChunkVelocity) -> dict:
-        return {**evaluate_splits(task, args, make_chunk_policy(task, args, net, seed), seed), "curve": []}
+        policy = make_chunk_policy(task, args, net, seed)
+        result = {**evaluate_splits(task, args, policy, seed), "curve": []}
+        _save_run_policy(task, args, policy, _policy_config(task, args, net, seed, "flow_sde"), START_NAME, seed,
+                         start_setting, result)
+        return result
 
     def method_results(name: str, seed: int, net: ChunkVelocity) -> dict:
         train_started = time.perf_counter()
         try:
-            policy, curve, start_policy = _train(task, args, name, args.method_settings[name], net, seed, logger,
-                                                 checkpoint)
+            policy, curve, start_policy, config = _train(task, args, name, args.method_settings[name], net, seed,
+                                                         logger, checkpoint)
         except ValueError as error:
             if "non-finite" not in str(error):
                 raise
             print(f"{name} seed {seed} diverged: {error}", flush=True)
             return _diverged(task, str(error))
         seconds_per_update = (time.perf_counter() - train_started) / args.iterations
-        return {**evaluate_splits(task, args, policy, seed, start_policy), "curve": curve,
-                "seconds_per_update": seconds_per_update}
+        result = {**evaluate_splits(task, args, policy, seed, start_policy), "curve": curve,
+                  "seconds_per_update": seconds_per_update}
+        # Saved before the run is finished in the checkpoint: a finished run has its policy folder.
+        _save_run_policy(task, args, policy, config, name, seed, args.method_settings[name], result)
+        return result
 
-    runs = run_method_grid(checkpoint, range(args.first_seed, args.first_seed + args.seeds), args.methods,
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    runs = run_method_grid(checkpoint, seeds, args.methods,
                            prepare_seed=lambda seed: fit_sft_velocity(task, args, seed, checkpoint),
-                           evaluate_start=start_results, train_and_evaluate=method_results)
+                           evaluate_start=start_results, train_and_evaluate=method_results, start_name=START_NAME)
+    _gather_policies(task, args, checkpoint, runs, seeds, start_setting)
     results = {name: {"setting": args.method_settings.get(name), "runs": seed_runs}
                for name, seed_runs in runs.items()}
     results["sft"]["setting"] = dict(start_setting)
@@ -384,6 +434,7 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
     _plot(task, args.out, results)
     metrics = {
         "config": script_config(args),
+        "seeds": seeds,  # the seed of each per_seed entry, in order
         "seconds": time.perf_counter() - started,
         "seconds_per_run": {name: [run.get("seconds") for run in r["runs"]] for name, r in results.items()},
         "seconds_per_update": {name: [run.get("seconds_per_update") for run in r["runs"]]
@@ -395,6 +446,26 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
                  metrics["methods"], table_width)
     print(f"wrote {args.out / 'metrics.json'} and plots")
     return metrics
+
+
+def _gather_policies(task: StrategyTask, args: argparse.Namespace, checkpoint: ExperimentCheckpoint,
+                     runs: Mapping[str, list[dict]], seeds: Sequence[int], start_setting: Mapping[str, Any]) -> None:
+    """Makes ``<out>/policies`` hold every finished run's policy: runs merged from other folders bring theirs.
+
+    A missing SFT policy (a checkpoint from before policies were saved) is rebuilt from the cached
+    SFT weights; a missing post-trained one cannot be, and is reported. Diverged runs have none.
+    """
+    for name, seed_runs in runs.items():
+        for seed, result in zip(seeds, seed_runs):
+            if result.get("diverged") or checkpoint.copy_merged(Path(POLICIES_FOLDER, f"{name}_seed{seed}")):
+                continue
+            if name == START_NAME:
+                net = fit_sft_velocity(task, args, seed, checkpoint)
+                _save_run_policy(task, args, make_chunk_policy(task, args, net, seed),
+                                 _policy_config(task, args, net, seed, "flow_sde"), name, seed, start_setting, result)
+            else:
+                print(f"no saved policy for {name} seed {seed}: it finished before policies were saved, and no "
+                      f"--merge-from folder holds {POLICIES_FOLDER}/{name}_seed{seed}", flush=True)
 
 
 def _print_table(task: StrategyTask, title: str, methods: Mapping[str, Mapping[str, Any]], width: int) -> None:

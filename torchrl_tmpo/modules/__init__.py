@@ -1,6 +1,6 @@
 """Stochastic flow/diffusion policies: transition kernels, sampler, velocity networks; TorchRL policies as actors."""
 
-from torchrl_tmpo.modules.action_chunk_policy import ActionChunkPolicy
+from torchrl_tmpo.modules.action_chunk_policy import CHUNK_POLICY_KERNELS, ActionChunkPolicy, chunk_flow_policy
 from torchrl_tmpo.modules.class_conditioning import ClassPromptEmbedding
 from torchrl_tmpo.modules.class_mlp_velocity import ClassConditionalMLPVelocity
 from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity, latent_image_ids, pack_latents, unpack_latents
@@ -12,6 +12,12 @@ from torchrl_tmpo.modules.lora import (
     adapters_disabled,
     add_lora_adapters,
     lora_parameters,
+)
+from torchrl_tmpo.modules.mlp_actor import (
+    ObservationNormalization,
+    episode_kl,
+    pre_tanh_normal,
+    tanh_normal_mlp_actor,
 )
 from torchrl_tmpo.modules.outcome_density_flow import OutcomeDensityFlow
 from torchrl_tmpo.modules.transition_kernels import (
@@ -29,6 +35,7 @@ from torchrl_tmpo.modules.velocity_nets import ChunkVelocity, MLPVelocity, sinus
 __all__ = [
     "ActionChunkPolicy",
     "AdapterDisabledReference",
+    "CHUNK_POLICY_KERNELS",
     "ChunkVelocity",
     "ClassConditionalMLPVelocity",
     "ClassPromptEmbedding",
@@ -43,15 +50,20 @@ __all__ = [
     "MLPVelocity",
     "MomentGuard",
     "NoiseHead",
+    "ObservationNormalization",
     "OutcomeDensityFlow",
     "TransitionKernel",
     "adapters_disabled",
     "add_lora_adapters",
+    "chunk_flow_policy",
+    "episode_kl",
     "gaussian_log_prob",
     "latent_image_ids",
     "lora_parameters",
     "pack_latents",
+    "pre_tanh_normal",
     "sinusoidal_time_embedding",
+    "tanh_normal_mlp_actor",
     "time_grid",
     "unpack_latents",
     "vp_alpha_bar",

@@ -1,7 +1,13 @@
-"""ActionChunkPolicy: a flow policy that acts in TorchRL envs with action chunks."""
+"""ActionChunkPolicy: a flow policy that acts in TorchRL envs with action chunks.
+
+:func:`chunk_flow_policy` builds the experiments' chunk policy (a :class:`ChunkVelocity` sampled
+with the Flow-SDE or the Flow-Noise kernel) from plain data, so that a saved one is rebuilt by
+:func:`torchrl_tmpo.trainers.load_policy`.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -10,10 +16,14 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 from torchrl.data.vla.schema import ACTION_CHUNK_KEY
 
-from torchrl_tmpo.checks import check_integer
+from torchrl_tmpo.checks import check_choice, check_integer
 from torchrl_tmpo.modules.flow_sampler import FlowSampler
+from torchrl_tmpo.modules.transition_kernels import FlowNoise, FlowSDE, NoiseHead
+from torchrl_tmpo.modules.velocity_nets import ChunkVelocity
 
-__all__ = ["ActionChunkPolicy", "GENERATOR_STATE_KEY"]
+__all__ = ["ActionChunkPolicy", "CHUNK_POLICY_KERNELS", "GENERATOR_STATE_KEY", "chunk_flow_policy"]
+
+CHUNK_POLICY_KERNELS = ("flow_sde", "flow_noise")  # the kernels chunk_flow_policy builds
 
 GENERATOR_STATE_KEY = "generator_state"  # the entry of ActionChunkPolicy.generator_state_dict()
 
@@ -176,3 +186,96 @@ class ActionChunkPolicy(TensorDictModuleBase):
 
     def transition_moments(self, transitions: TensorDictBase) -> tuple[Tensor, Tensor]:
         return self.sampler.transition_moments(transitions)
+
+
+def chunk_flow_policy(
+    horizon: int,
+    action_dim: int,
+    observation_dim: int,
+    *,
+    execute_horizon: int,
+    hidden: int = 256,
+    num_blocks: int = 2,
+    time_dim: int = 32,
+    kernel: str = "flow_sde",
+    noise_level: float = 0.5,
+    noise_hidden: int = 64,
+    sigma_min: float = 0.02,
+    sigma_max: float = 0.3,
+    flow_steps: int = 4,
+    observation_key: NestedKey | Sequence[str] = "observation",
+    seed: int | None = None,
+    velocity_net: ChunkVelocity | None = None,
+) -> ActionChunkPolicy:
+    """An :class:`ActionChunkPolicy` over a :class:`ChunkVelocity`, built from plain data.
+
+    The strategy-coverage experiments' policy (``examples/wall_detour.py``,
+    ``examples/dual_target.py``), and the builder their saved policies name: every argument but
+    ``velocity_net`` is JSON data, so ``torchrl_tmpo.trainers.load_policy`` rebuilds the module
+    from ``policy.json`` and loads its weights (the velocity network's observation-normalization
+    buffers and a Flow-Noise head's parameters included: they are in the ``state_dict``).
+
+    Args:
+        horizon: H, actions per chunk.
+        action_dim: A.
+        observation_dim: size of the observation the policy reads.
+
+    Keyword Args:
+        execute_horizon: H', actions executed per query (``1 <= H' <= H``).
+        hidden, num_blocks, time_dim: the :class:`ChunkVelocity`'s width, residual blocks and
+            time-embedding size.
+        kernel: ``"flow_sde"`` (:class:`FlowSDE` at ``noise_level``) or ``"flow_noise"``
+            (:class:`FlowNoise` with a :class:`NoiseHead` of width ``noise_hidden``, the std
+            bounded to ``[sigma_min, sigma_max]``).
+        noise_level: the Flow-SDE ``a`` (unused by ``"flow_noise"``).
+        noise_hidden, sigma_min, sigma_max: the Flow-Noise head (unused by ``"flow_sde"``).
+        flow_steps: denoising steps per chunk (all stochastic).
+        observation_key: the entry the policy reads (a nested key may be given as a list, as
+            JSON stores a tuple).
+        seed: seeds the policy's own noise generator (``None``: torch's global RNG).
+        velocity_net: a trained :class:`ChunkVelocity` to use (not copied) instead of a freshly
+            initialized one; its sizes must match ``horizon``, ``action_dim`` and
+            ``observation_dim``. Building the kernel draws from the global RNG first either way.
+
+    Returns:
+        The policy: ``policy(td)`` writes the executed actions ``[*B, H', A]`` at ``"action"``
+        and the chunk ``[*B, H, A]`` at ``("vla_action", "chunk")``.
+
+    Raises:
+        ValueError: an unknown ``kernel``, a size below 1, or a ``velocity_net`` of other sizes
+            (the mismatched argument is named).
+
+    Examples:
+        >>> policy = chunk_flow_policy(4, 2, 3, execute_horizon=2, hidden=16, kernel="flow_noise", seed=0)
+        >>> td = policy(TensorDict({"observation": torch.zeros(5, 3)}, [5]))
+        >>> td["action"].shape, td["vla_action", "chunk"].shape
+        (torch.Size([5, 2, 2]), torch.Size([5, 4, 2]))
+        >>> trained = ChunkVelocity(4, 2, observation_dim=3, hidden=16)
+        >>> policy = chunk_flow_policy(4, 2, 3, execute_horizon=2, hidden=16, velocity_net=trained)
+        >>> policy.sampler.velocity_net is trained
+        True
+    """
+    sizes = {"horizon": horizon, "action_dim": action_dim, "observation_dim": observation_dim, "hidden": hidden,
+             "flow_steps": flow_steps}
+    sizes = {name: check_integer(name, value, minimum=1) for name, value in sizes.items()}
+    kernel = check_choice("kernel", kernel, CHUNK_POLICY_KERNELS)
+    event_shape = (sizes["horizon"], sizes["action_dim"])
+    if kernel == "flow_sde":
+        transition = FlowSDE(noise_level)
+    else:
+        transition = FlowNoise(NoiseHead(event_shape, hidden=noise_hidden), sigma_min=sigma_min, sigma_max=sigma_max)
+    if velocity_net is None:
+        velocity_net = ChunkVelocity(sizes["horizon"], sizes["action_dim"], observation_dim=sizes["observation_dim"],
+                                     hidden=sizes["hidden"], num_blocks=num_blocks, time_dim=time_dim)
+    else:
+        given = {"horizon": velocity_net.horizon, "action_dim": velocity_net.action_dim,
+                 "observation_dim": velocity_net.observation_loc.numel()}
+        for name, value in given.items():
+            if value != sizes[name]:
+                raise ValueError(f"velocity_net has {name}={value}, but the policy is built with {name}={sizes[name]}.")
+    if isinstance(observation_key, list):  # JSON's form of a nested key
+        observation_key = tuple(observation_key)
+    sampler = FlowSampler(velocity_net, transition, event_shape=event_shape, num_steps=sizes["flow_steps"])
+    generator = None if seed is None else torch.Generator().manual_seed(seed)
+    return ActionChunkPolicy(sampler, execute_horizon=execute_horizon, observation_key=observation_key,
+                             generator=generator)
