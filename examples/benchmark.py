@@ -335,6 +335,8 @@ def cell(summary: dict, key: str, digits: int) -> str:
     entry = summary.get(key)
     if not entry or entry.get("mean") is None:
         return "-"
+    if abs(entry["mean"]) >= 1e4:  # a diverged run's KL: the magnitude is what matters
+        return f"{entry['mean']:.2e} ± {entry['std']:.2e}"
     return f"{entry['mean']:.{digits}f} ± {entry['std']:.{digits}f}"
 
 
