@@ -192,8 +192,9 @@ def child_command(task: str, seed: int, settings: dict[str, dict], out: Path, ar
         if task == "fetch":
             command += ["--sim", "fetch"]
     elif task == "t2i_digits":
+        # one pre-trained base for every child (it does not depend on the seed)
         command = script + ["--seeds", "1", "--first-seed", str(seed), "--rows", "base", *names,
-                            "--settings", settings_json]
+                            "--settings", settings_json, "--cache", str(out.parent / "cache")]
     else:  # halfcheetah
         command = script + ["--seeds", "1", "--first-seed", str(seed), "--losses", *names, "--settings", settings_json]
     return command + (["--quick"] if args.quick else []) + resume

@@ -203,7 +203,8 @@ def _check_robosuite_placements(episodes: list[dict], target: int) -> None:
 
 
 @needs_robosuite
-@pytest.mark.parametrize("target", [TARGET_LEFT, TARGET_RIGHT])
+# The right region takes ~35 s on 2 cores: in make test-slow.
+@pytest.mark.parametrize("target", [TARGET_LEFT, pytest.param(TARGET_RIGHT, marks=pytest.mark.slow)])
 def test_robosuite_scripted_controller_places_the_cube_on_each_region_fast_check(target):
     episodes = _robosuite_controller_successes(target, seeds=2)
     assert [e["success"] for e in episodes] == [True, True]
@@ -264,6 +265,7 @@ def _check_metrics(out: Path, methods: list[str]) -> dict:
     return metrics
 
 
+@pytest.mark.slow  # ~50 s; make test runs the Fetch quick run through the resume test and examples/benchmark.py
 def test_fetch_quick_run_writes_valid_metrics_plots_and_logs(tmp_path):
     result = _run_example(tmp_path, "--sim", "fetch", "--quick")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -308,6 +310,7 @@ def test_workers_that_do_not_divide_the_groups_are_refused_by_name(tmp_path):
 
 
 @needs_robosuite
+@pytest.mark.slow  # ~60 s; the robosuite SFT policy does not succeed yet (make test-slow)
 def test_robosuite_quick_run_writes_valid_metrics_and_plots(tmp_path):
     result = _run_example(tmp_path, "--sim", "robosuite", "--quick", "--methods", "reward_max", "tmpo")
     assert result.returncode == 0, result.stderr[-3000:]

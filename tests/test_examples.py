@@ -191,6 +191,7 @@ def _frontier_families_run(tmp_path, families):
     return frontier, json.loads((tmp_path / "metrics.json").read_text())
 
 
+@pytest.mark.slow  # ~40 s (make test-slow); the selection rule itself is tested in test_benchmark_rules.py
 def test_frontier_quick_run_of_some_families_sweeps_those_and_predicts_the_budget_fixed_points(tmp_path):
     families = ["reward_max", "matching_anchored", "matching_kl_budget"]
     frontier, metrics = _frontier_families_run(tmp_path, families)

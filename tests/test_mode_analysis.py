@@ -7,6 +7,7 @@ policy gradient with advantage ``q_i - 1/K``. For a free-shape density (the hist
 policy) the p-term is not zero: it pulls down what the policy already favours.
 """
 
+import pytest
 import torch
 
 from torchrl_tmpo.collectors import IndependentGroupCollector
@@ -34,6 +35,7 @@ def _mean_squared_z(samples: torch.Tensor) -> float:
     return float(((mean[keep] / standard_error[keep]) ** 2).mean())
 
 
+@pytest.mark.slow  # ~30 s (make test-slow)
 def test_p_term_averages_to_zero_for_fixed_std_flow_sde_paths():
     torch.manual_seed(0)
     sampler = FlowSampler(MLPVelocity(2, hidden=8, time_dim=4), FlowSDE(0.7), event_shape=(2,), num_steps=4,
