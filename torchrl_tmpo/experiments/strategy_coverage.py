@@ -317,15 +317,19 @@ def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
     }
 
 
-def _plot(task: StrategyTask, out: Path, results: dict) -> None:
-    import matplotlib
+def _figure(*grid: int, figsize: tuple[float, float], squeeze: bool = True):
+    """A figure and its axes without pyplot's global state (a library does not choose the backend)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    figure = Figure(figsize=figsize)
+    return figure, figure.subplots(*grid, squeeze=squeeze)
+
+
+def _plot(task: StrategyTask, out: Path, results: dict) -> None:
 
     names, methods = task.names, list(results)
     colors = {0: "0.6", 1: "tab:blue", 2: "tab:orange"}  # none, LEFT, RIGHT
-    fig, axes = plt.subplots(2, len(methods), figsize=(3.1 * len(methods), 6.0), squeeze=False)
+    fig, axes = _figure(2, len(methods), figsize=(3.1 * len(methods), 6.0), squeeze=False)
     for column, method in enumerate(methods):
         first_seed = results[method]["runs"][0]
         for row, split in enumerate(("id", "block_left")):
@@ -343,7 +347,7 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
     fig.suptitle(f"paths ({task.name}; blue LEFT, orange RIGHT, grey failed)", fontsize=9)
     save_figure(fig, out / names.paths_figure, dpi=120)
 
-    fig, axis = plt.subplots(figsize=(1.6 * len(methods) + 2, 3.2))
+    fig, axis = _figure(figsize=(1.6 * len(methods) + 2, 3.2))
     left = [results[m]["summary"][names.left]["mean"] for m in methods]
     right = [results[m]["summary"][names.right]["mean"] for m in methods]
     spread = [results[m]["summary"][names.left]["std"] for m in methods]
@@ -353,7 +357,7 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
     axis.legend(), axis.tick_params(axis="x", labelsize=7)
     save_figure(fig, out / names.share_figure, dpi=120)
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig, axes = _figure(1, 2, figsize=(9, 3.2))
     for method in (m for m in methods if results[m]["runs"][0]["curve"]):  # the start has no training curve
         shares = torch.tensor([[row[names.left] for row in run["curve"]] for run in results[method]["runs"]])
         rewards = torch.tensor([[row["reward"] for row in run["curve"]] for run in results[method]["runs"]])
@@ -362,7 +366,7 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
     axes[0].set_xlabel("update"), axes[1].set_xlabel("update"), axes[1].legend(fontsize=7)
     save_figure(fig, out / "training_curves.png", dpi=120)
 
-    fig, axis = plt.subplots(figsize=(6, 4.2))
+    fig, axis = _figure(figsize=(6, 4.2))
     for method in methods:
         stats = results[method]["summary"]
         kl, success = stats["kl_to_start"], stats["id_success"]
