@@ -32,6 +32,10 @@ children other ``--out`` folders finished (seeds run as separate processes, then
     python examples/benchmark.py --tasks wall_detour --out runs/benchmark --merge-from runs/benchmark_seed*
     python examples/benchmark.py --quick --out runs/benchmark_quick                    # every task, a smoke run
 
+Wall time on 2 cores (2 children at a time unless said): WallDetour 32 min; T2I digits 39 min (cores
+shared with another run); HalfCheetah 15 min of tuning, then ~10 min per reported seed with one worker;
+the five-mode toy and Fetch about 70 and 110 min (estimated from their examples' run times).
+
 Writes ``metrics.json`` (one record per run: task, row, split, seed, setting, reward, diversity,
 Block-Left success where it applies, KL to the start, seconds per update, the saved policy's
 folder; per task the tuning sweep, the chosen coefficient, mean and spread per row and each goal as
