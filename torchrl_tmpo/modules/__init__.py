@@ -22,11 +22,13 @@ from torchrl_tmpo.modules.mlp_actor import (
 from torchrl_tmpo.modules.outcome_density_flow import OutcomeDensityFlow
 from torchrl_tmpo.modules.transition_kernels import (
     DDIM,
+    FLOW_TRANSITION_KERNELS,
     EulerODE,
     FlowNoise,
     FlowSDE,
     NoiseHead,
     TransitionKernel,
+    flow_transition_kernel,
     gaussian_log_prob,
     vp_alpha_bar,
 )
@@ -46,6 +48,8 @@ __all__ = [
     "EulerODE",
     "FlowNoise",
     "FlowSDE",
+    "FLOW_TRANSITION_KERNELS",
+    "flow_transition_kernel",
     "FlowSampler",
     "MLPVelocity",
     "MomentGuard",

@@ -18,7 +18,7 @@ from torchrl.data.vla.schema import ACTION_CHUNK_KEY
 
 from torchrl_tmpo.checks import check_choice, check_integer
 from torchrl_tmpo.modules.flow_sampler import FlowSampler
-from torchrl_tmpo.modules.transition_kernels import FlowNoise, FlowSDE, NoiseHead
+from torchrl_tmpo.modules.transition_kernels import flow_transition_kernel
 from torchrl_tmpo.modules.velocity_nets import ChunkVelocity
 
 __all__ = ["ActionChunkPolicy", "CHUNK_POLICY_KERNELS", "GENERATOR_STATE_KEY", "chunk_flow_policy"]
@@ -260,10 +260,8 @@ def chunk_flow_policy(
     sizes = {name: check_integer(name, value, minimum=1) for name, value in sizes.items()}
     kernel = check_choice("kernel", kernel, CHUNK_POLICY_KERNELS)
     event_shape = (sizes["horizon"], sizes["action_dim"])
-    if kernel == "flow_sde":
-        transition = FlowSDE(noise_level)
-    else:
-        transition = FlowNoise(NoiseHead(event_shape, hidden=noise_hidden), sigma_min=sigma_min, sigma_max=sigma_max)
+    transition = flow_transition_kernel(kernel, event_shape, noise_level=noise_level, noise_hidden=noise_hidden,
+                                        sigma_min=sigma_min, sigma_max=sigma_max)
     if velocity_net is None:
         velocity_net = ChunkVelocity(sizes["horizon"], sizes["action_dim"], observation_dim=sizes["observation_dim"],
                                      hidden=sizes["hidden"], num_blocks=num_blocks, time_dim=time_dim)

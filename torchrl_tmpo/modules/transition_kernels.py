@@ -40,6 +40,8 @@ __all__ = [
     "gaussian_log_prob",
     "vp_alpha_bar",
     "NoiseHead",
+    "FLOW_TRANSITION_KERNELS",
+    "flow_transition_kernel",
 ]
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -303,3 +305,40 @@ class DDIM(TransitionKernel):
             std = self.eta * torch.sqrt(variance.clamp_min(0))
         direction = torch.sqrt((1 - a_next - std**2).clamp_min(0)) * model_output
         return torch.sqrt(a_next) * x0 + direction, std
+
+
+FLOW_TRANSITION_KERNELS = ("flow_sde", "memoryless", "flow_noise")
+
+
+def flow_transition_kernel(
+    kernel: str,
+    event_shape: tuple[int, ...],
+    *,
+    noise_level: float = 0.7,
+    noise_hidden: int = 64,
+    sigma_min: float = 0.02,
+    sigma_max: float = 0.3,
+) -> TransitionKernel:
+    """A stochastic flow kernel by name, as the policy constructors build it from plain data.
+
+    Args:
+        kernel: ``"flow_sde"`` (:class:`FlowSDE` at ``noise_level``), ``"memoryless"``
+            (``FlowSDE.memoryless()``, ``a = sqrt(2)``) or ``"flow_noise"`` (:class:`FlowNoise` with a
+            :class:`NoiseHead` of width ``noise_hidden`` over ``event_shape``, the std in
+            ``[sigma_min, sigma_max]``; its head draws its initial weights from the global RNG).
+        event_shape: the shape of one sample (read by ``"flow_noise"`` only).
+
+    Raises:
+        ValueError: an unknown ``kernel`` (the known names are listed).
+
+    Examples:
+        >>> type(flow_transition_kernel("flow_noise", (4, 2))).__name__, flow_transition_kernel("flow_sde", (2,)).noise_level
+        ('FlowNoise', 0.7)
+    """
+    if kernel == "flow_sde":
+        return FlowSDE(noise_level)
+    if kernel == "memoryless":  # the reference's final sample forgets its initial noise
+        return FlowSDE.memoryless()
+    if kernel == "flow_noise":
+        return FlowNoise(NoiseHead(tuple(event_shape), hidden=noise_hidden), sigma_min=sigma_min, sigma_max=sigma_max)
+    raise ValueError(f"kernel must be one of {FLOW_TRANSITION_KERNELS}, got {kernel!r}.")

@@ -11,7 +11,7 @@ from torch import nn
 from torchrl_tmpo.checks import check_choice, check_integer
 from torchrl_tmpo.modules.flow_sampler import FlowSampler
 from torchrl_tmpo.modules.outcome_density_flow import OutcomeDensityFlow
-from torchrl_tmpo.modules.transition_kernels import FlowNoise, FlowSDE, NoiseHead
+from torchrl_tmpo.modules.transition_kernels import flow_transition_kernel
 from torchrl_tmpo.modules.velocity_nets import MLPVelocity
 
 __all__ = ["TOY_FLOW_KERNELS", "toy_flow_policy"]
@@ -73,12 +73,9 @@ def toy_flow_policy(
     event_dim = check_integer("event_dim", event_dim, minimum=1)
     num_steps = check_integer("num_steps", num_steps, minimum=1)
     kernel = check_choice("kernel", kernel, TOY_FLOW_KERNELS)
-    if kernel == "flow_sde":
-        transition = FlowSDE(noise_level)
-    elif kernel == "memoryless":  # a = sqrt(2): the reference's final sample forgets its initial noise
-        transition = FlowSDE.memoryless()
-    elif kernel == "flow_noise":
-        transition = FlowNoise(NoiseHead((event_dim,), hidden=noise_hidden), sigma_min=sigma_min, sigma_max=sigma_max)
+    if kernel != "outcome_density":  # built first either way: a Flow-Noise head draws from the global RNG
+        transition = flow_transition_kernel(kernel, (event_dim,), noise_level=noise_level, noise_hidden=noise_hidden,
+                                            sigma_min=sigma_min, sigma_max=sigma_max)
     if velocity_net is None:
         velocity_net = MLPVelocity(event_dim, hidden=check_integer("hidden", hidden, minimum=1), time_dim=time_dim)
     if kernel == "outcome_density":
