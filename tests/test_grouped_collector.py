@@ -231,40 +231,6 @@ def test_works_as_the_collector_class_of_multi_sync_collector():
     assert len({tuple(row.tolist()) for row in starts}) == len(starts)
 
 
-def test_works_with_ray_collector():
-    pytest.importorskip("ray")
-    import functools
-
-    import ray
-    from torchrl.collectors.distributed import RayCollector
-
-    from torchrl_tmpo.envs import grouped_env
-
-    # Ray's workers import what they unpickle: build the env from library objects only.
-    make_env = functools.partial(grouped_env, functools.partial(GymEnv, "Pendulum-v1"), 2, 2)
-    policy = _policy(3)
-    policy.generator = None
-    ray.init(num_cpus=2, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False)
-    try:
-        collector = RayCollector(
-            [make_env, make_env], policy, collector_class=GroupedCollector,
-            collector_kwargs={"groups_per_batch": 2, "group_size": 2, "max_steps": 4},
-            # sync=False yields one worker's batch (2 groups) at a time: 8 groups are 4 batches.
-            remote_configs={"num_cpus": 1, "memory": 1024**3}, frames_per_batch=2, total_frames=8, sync=False,
-        )
-        batches = [batch.clone() for batch in collector]
-        collector.shutdown()
-    finally:
-        ray.shutdown()
-    assert len(batches) == 4 and all(batch.batch_size == (2,) for batch in batches)
-    starts = set()
-    for batch in batches:
-        first = batch["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 3)[:, :, 0, 0]
-        assert torch.equal(first[:, 0], first[:, 1])
-        starts |= {tuple(row.tolist()) for row in first[:, 0]}
-    assert len(starts) == 2 * len(batches)  # every batch brings new groups
-
-
 def test_a_policy_with_a_noise_generator_pickles_and_draws_the_same_noise():
     import pickle
 

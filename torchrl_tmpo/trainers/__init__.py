@@ -15,23 +15,41 @@ from torchrl_tmpo.trainers.checkpoint import (
     save_checkpoint,
     set_random_state,
 )
+from torchrl_tmpo.trainers.distributed import (
+    DistributedRun,
+    close_distributed,
+    distributed_loss,
+    gather_objects,
+    init_distributed,
+    rank_seed,
+    shard_contexts,
+    unwrap_loss,
+)
 from torchrl_tmpo.trainers.loop import total_loss, train_step
 from torchrl_tmpo.trainers.replay import group_replay_buffer, replay_train_step
 from torchrl_tmpo.trainers.saved_policy import load_policy, save_policy
 
 __all__ = [
     "CheckpointError",
+    "DistributedRun",
     "atomic_file",
+    "close_distributed",
+    "distributed_loss",
+    "gather_objects",
     "group_replay_buffer",
+    "init_distributed",
     "load_checkpoint",
     "load_policy",
     "random_state",
+    "rank_seed",
     "replay_train_step",
     "save_checkpoint",
     "save_policy",
     "set_random_state",
+    "shard_contexts",
     "total_loss",
     "train_step",
+    "unwrap_loss",
 ]
 
 # Moved in 0.8 (CHANGELOG "Changed"): still importable from here, with a DeprecationWarning.

@@ -45,7 +45,9 @@ def train_step(
     the behaviour moments that the first forward caches in the batch, before any update).
     After the epochs, the loss's ``after_batch()`` hook runs once when it has one (the
     per-batch controllers of this library's losses, e.g. ``FlowGRPOLoss(kl_target=...)``);
-    any other loss module (TorchRL's included) is trained the same way without it.
+    any other loss module (TorchRL's included) is trained the same way without it. A loss wrapped in
+    ``DistributedDataParallel`` (:func:`~torchrl_tmpo.trainers.distributed_loss`) steps on the
+    gradient averaged over the ranks, and its inner loss's ``after_batch()`` runs.
 
     Args:
         loss_module: e.g. :class:`~torchrl_tmpo.objectives.TrajectoryMatchingLoss`.
@@ -87,7 +89,9 @@ def train_step(
         else:
             grad_norm = torch.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
         optimizer.step()
-    after_batch = getattr(loss_module, "after_batch", None)
+    # Under DistributedDataParallel the hook lives on the wrapped loss.
+    inner = loss_module.module if isinstance(loss_module, torch.nn.parallel.DistributedDataParallel) else loss_module
+    after_batch = getattr(inner, "after_batch", None)
     if callable(after_batch):
         after_batch()
     out = losses.detach()
