@@ -28,7 +28,17 @@ other (as in the example's loop); it is computed within each round from that rou
 ``(collect_one_process + update_only) / (collect_2_workers + update_only)``, like every
 per-round ratio of the harness.
 
-    python benchmarks/bench_dual_target_workers.py [--rounds 7] [--threads 1] [--out results.json] [--smoke]
+    python benchmarks/bench_dual_target_workers.py [--device cuda] [--rounds 7] [--threads 1] [--out results.json]
+                                                   [--smoke]
+
+``--device`` (default: cuda when there is one, else cpu) is where the trained policy, its
+reference and the update run, and where the in-process collector queries the policy (each
+query moves the observations there and the chunk back, ``timing.PolicyOnDevice``; the batch is
+moved to the device inside each timed update). The simulators stay on the CPU, and so do the
+workers' policies: on a GPU device the two workers collect with a CPU copy of the policy,
+whose shared weights are refreshed from the device weights before each 2-worker batch (that
+device-to-host copy is timed with the batch; on the CPU the workers read the trained weights
+themselves, as before). On CUDA the clock synchronizes the device (benchmarks/timing.py).
 
 ``--threads`` pins torch's intra-op threads of this process and of each worker (default 1;
 the example trains with one). ``--smoke`` runs G = 2, K = 2, L = 8 and one round unless
@@ -53,11 +63,23 @@ from tensordict import TensorDictBase
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
 from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS
+from torchrl_tmpo.experiments.device import add_device_arguments
 from torchrl_tmpo.tasks import dual_target_task
 from torchrl_tmpo.tasks.dual_target.fetch import dual_target_fetch_env
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 from torchrl_tmpo.trainers import train_step
-from timing import MIN_ROUNDS, add_arguments, emit, machine, measure, pin_threads, summarize, target  # ./timing.py
+from timing import (  # ./timing.py
+    MIN_ROUNDS,
+    PolicyOnDevice,
+    add_arguments,
+    device_clock,
+    emit,
+    machine,
+    measure,
+    pin_threads,
+    summarize,
+    target,
+)
 
 
 TASK = "fetch"
@@ -113,9 +135,27 @@ def one_process_call(batches: Iterator[TensorDictBase], record: dict) -> None:
     _count(next(batches), record)
 
 
-def workers_call(batches: Iterator[TensorDictBase], record: dict) -> None:
-    """One batch of the multi-process collector (its weight sync to the workers included)."""
+def workers_call(batches: Iterator[TensorDictBase], record: dict,
+                 refresh: Callable[[], object] | None = None) -> None:
+    """One batch of the multi-process collector (its weight sync to the workers included).
+
+    ``refresh``: first copies the trained (device) weights into the workers' CPU policy.
+    """
+    if refresh is not None:
+        refresh()
     _count(next(batches), record)
+
+
+@torch.no_grad()
+def copy_weights(source: torch.nn.Module, target: torch.nn.Module) -> None:
+    """Copies ``source``'s parameters and buffers into ``target``'s, in place (across devices)."""
+    for mine, theirs in zip(target.state_dict().values(), source.state_dict().values()):
+        mine.copy_(theirs)
+
+
+def update_call(loss, optimizer, batch: TensorDictBase, device: torch.device) -> None:
+    """One update on ``batch``, moved to the device first (no copy on the batch's own device)."""
+    train_step(loss, optimizer, batch.to(device), num_epochs=1)
 
 
 def shares_parameters(policy: torch.nn.Module, parameters: list[torch.nn.Parameter]) -> bool:
@@ -148,13 +188,20 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
     groups, slots = settings["groups"], settings["group_size"]
     if groups % WORKERS:
         raise SystemExit(f"G = {groups} groups must split evenly over {WORKERS} workers.")
+    device = args.device
     policy = make_policy(settings)
+    # The workers' policy: the trained one on the CPU; a CPU copy refreshed before each batch on a GPU.
+    worker_policy, refresh = policy, None
+    if device.type != "cpu":
+        worker_policy = copy.deepcopy(policy)
+        policy.to(device)
+        refresh = functools.partial(copy_weights, policy, worker_policy)
     records = {name: {"env_steps": 0, "calls": 0} for name in ("collect_one_process", "collect_2_workers")}
     with contextlib.ExitStack() as cleanup:  # callbacks run in reverse order, each even if another raised
         # 1. One process: the example's env (task.make_env) and collector.
         env = task.make_env(groups * slots, max_steps=settings["max_steps"], group_size=slots)
         cleanup.callback(env.close, raise_if_closed=False)  # the collector may have closed it
-        single = GroupedCollector(env, policy, **collector_options(settings, groups))
+        single = GroupedCollector(env, PolicyOnDevice(policy, device), **collector_options(settings, groups))
         cleanup.callback(single.shutdown)
         single_batches = iter(single)
 
@@ -163,7 +210,7 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
         # shuts its weight-sync scheme down with itself.
         options = collector_options(settings, groups)
         workers = MultiSyncGroupedCollector(
-            env_factory((groups // WORKERS) * slots, settings["max_steps"]), policy, num_workers=WORKERS,
+            env_factory((groups // WORKERS) * slots, settings["max_steps"]), worker_policy, num_workers=WORKERS,
             num_threads=args.threads, **options,
         )
         cleanup.callback(workers.shutdown)
@@ -176,10 +223,11 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
 
         candidates: dict[str, Callable[[], object]] = {
             "collect_one_process": functools.partial(one_process_call, single_batches, records["collect_one_process"]),
-            "collect_2_workers": functools.partial(workers_call, worker_batches, records["collect_2_workers"]),
-            "update_only": functools.partial(train_step, loss, optimizer, batch, num_epochs=1),
+            "collect_2_workers": functools.partial(workers_call, worker_batches, records["collect_2_workers"],
+                                                   refresh),
+            "update_only": functools.partial(update_call, loss, optimizer, batch, device),
         }
-        result = measure(candidates, args.rounds, warmup=args.warmup, ratios={
+        result = measure(candidates, args.rounds, warmup=args.warmup, clock=device_clock(device), ratios={
             "collection_speedup_one_over_2_workers": ("collect_one_process", "collect_2_workers"),
             "end_to_end_update_speedup": (("collect_one_process", "update_only"), ("collect_2_workers", "update_only")),
             "collection_share_one_process": ("collect_one_process", ("collect_one_process", "update_only")),
@@ -192,11 +240,16 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
             "torch_threads_while_timing": torch_threads_while_timing}
 
 
-def main() -> None:
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_arguments(parser)
+    add_device_arguments(parser)
     parser.set_defaults(rounds=None)  # resolved below: --smoke means one round unless --rounds is given
-    args = parser.parse_args()
+    return parser
+
+
+def main() -> None:
+    args = make_parser().parse_args()
     args.rounds = args.rounds if args.rounds is not None else (1 if args.smoke else MIN_ROUNDS)
     pin_threads(args.threads)
     if not HAS_GYMNASIUM_ROBOTICS:
@@ -211,7 +264,10 @@ def main() -> None:
                                      "rarely succeed, so nearly all run the full max_steps (the worst case for "
                                      "collection)",
                            "weight_sync": "MultiSyncGroupedCollector: SharedMemWeightSyncScheme(atomic=False), "
-                                          "synced before every 2-worker batch (update_at_each_batch)",
+                                          "synced before every 2-worker batch (update_at_each_batch)"
+                                          + ("" if args.device.type == "cpu" else
+                                             f", from a CPU copy refreshed from the {args.device} weights first"),
+                           "policy_device": {"update_and_one_process": str(args.device), "workers": "cpu"},
                            "end_to_end": "per round: (collect_one_process + update_only) / (collect_2_workers + "
                                          "update_only), collection and update run one after the other"}}
     measured = run(args, settings)

@@ -22,7 +22,13 @@ is what the machine gives two processes (about 2 on two idle cores, less on a lo
 smaller machine); the collector's scaling is judged against it, so that a machine limit is
 not read as a collector limit.
 
-    python benchmarks/bench_grouped.py [--rounds 7] [--threads 1] [--out results.json] [--smoke]
+    python benchmarks/bench_grouped.py [--device cuda] [--rounds 7] [--threads 1] [--out results.json] [--smoke]
+
+``--device`` (default: cuda when there is one, else cpu) is where the policy of the in-process
+candidates runs (all five alike): the simulators stay on the CPU, and every query moves the
+observations to the device and the chunk back (``timing.PolicyOnDevice``; on CUDA the clock
+synchronizes the device). The worker-scaling part keeps every policy on the CPU, beside its
+worker's simulators, on any ``--device`` (it measures process scaling, not the device).
 
 ``--threads`` sets torch's intra-op threads of this process (default 1: the policy is a small
 MLP on a batch of G x K, and two threads on a 2-core machine that runs anything else slow
@@ -50,10 +56,21 @@ from torchrl.envs.transforms import MultiAction
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_tmpo.collectors import GroupedCollector
-from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS
+from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, register_gymnasium_robotics
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
+from torchrl_tmpo.experiments.device import add_device_arguments
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
-from timing import add_arguments, emit, machine, measure, pin_threads, summarize, target  # benchmarks/timing.py
+from timing import (  # benchmarks/timing.py
+    PolicyOnDevice,
+    add_arguments,
+    device_clock,
+    emit,
+    machine,
+    measure,
+    pin_threads,
+    summarize,
+    target,
+)
 
 GROUPS, SLOTS, HORIZON, EXECUTE, MAX_STEPS = 2, 4, 4, 4, 40
 SMOKE_MAX_STEPS = 8
@@ -83,8 +100,14 @@ class StepCounter(gymnasium.Wrapper):
         return self.env.step(action)
 
 
+def make_env(env_id: str) -> gymnasium.Env:
+    """``gymnasium.make(env_id)`` after registering gymnasium-robotics' envs in this process (workers too)."""
+    register_gymnasium_robotics()
+    return gymnasium.make(env_id)
+
+
 def make_counted(env_id: str) -> gymnasium.Env:
-    return StepCounter(gymnasium.make(env_id))
+    return StepCounter(make_env(env_id))
 
 
 def serial_env(env_id: str) -> SerialEnv:
@@ -93,8 +116,8 @@ def serial_env(env_id: str) -> SerialEnv:
 
 def group_env_factory(env_id: str, counted: bool = True) -> functools.partial:
     """Builds the G x K gymnasium envs as one TorchRL env (picklable: importable callables only)."""
-    make_env = functools.partial(make_counted if counted else gymnasium.make, env_id)
-    return functools.partial(GymnasiumGroupEnv, make_env, GROUPS * SLOTS)
+    return functools.partial(GymnasiumGroupEnv, functools.partial(make_counted if counted else make_env, env_id),
+                             GROUPS * SLOTS)
 
 
 def counted_call(run):
@@ -147,7 +170,7 @@ def raw_runner(env_id: str, observation_key: str, policy, max_steps: int):
 
 
 def env_dims(env_id: str, observation_key: str) -> tuple[int, int]:
-    probe = gymnasium.make(env_id)
+    probe = make_env(env_id)
     dims = probe.observation_space[observation_key].shape[0], probe.action_space.shape[0]
     probe.close()
     return dims
@@ -162,7 +185,8 @@ def rate_ratio(time_ratio: dict, work_factor: float) -> dict:
 
 
 def bench_env(env_id: str, observation_key: str, args, max_steps: int) -> dict:
-    policy = make_policy(*env_dims(env_id, observation_key))
+    """The five in-process candidates on one env, the policy on ``args.device``."""
+    policy = PolicyOnDevice(make_policy(*env_dims(env_id, observation_key)), args.device)
     runners = {"grouped": grouped_runner(serial_env(env_id), policy, max_steps),
                "stock": stock_runner(serial_env(env_id), policy, max_steps),
                "grouped_group_env": grouped_runner(group_env_factory(env_id)(), policy, max_steps),
@@ -175,7 +199,8 @@ def bench_env(env_id: str, observation_key: str, args, max_steps: int) -> dict:
                  "group_env.grouped_over_raw": ("grouped_group_env", "raw"),
                  "group_env.grouped_over_grouped_serial_env": ("grouped_group_env", "grouped")}
         result = measure({name: call for name, (call, _) in calls.items()}, args.rounds, warmup=args.warmup,
-                         ratios={name: (b, a) for name, (a, b) in pairs.items()})  # t_b / t_a
+                         ratios={name: (b, a) for name, (a, b) in pairs.items()},  # t_b / t_a
+                         clock=device_clock(args.device))
     finally:
         for _, close in runners.values():
             close()
@@ -193,7 +218,7 @@ def _calibration_process(connection, kind: str, env_id: str, observation_key: st
     """A process with no collector: on each "run", one worker batch's raw loop, or the torch loop."""
     torch.set_num_threads(1)
     if kind == "raw_gym":
-        envs = [gymnasium.make(env_id) for _ in range(GROUPS * SLOTS)]
+        envs = [make_env(env_id) for _ in range(GROUPS * SLOTS)]
         policy = make_policy(*env_dims(env_id, observation_key))
         work = functools.partial(raw_loop, envs, observation_key, policy, max_steps)
     else:
@@ -311,10 +336,15 @@ def bench_scaling(env_id: str, observation_key: str, args, max_steps: int) -> di
             "ratios": scaling}
 
 
-def main() -> None:
+def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_arguments(parser)
-    args = parser.parse_args()
+    add_device_arguments(parser)
+    return parser
+
+
+def main() -> None:
+    args = make_parser().parse_args()
     pin_threads(args.threads)
     if not HAS_GYMNASIUM_ROBOTICS:
         raise SystemExit("bench_grouped needs gymnasium-robotics (pip install 'torchrl-tmpo[robotics]').")
@@ -323,6 +353,7 @@ def main() -> None:
               "settings": {"groups": GROUPS, "slots_per_group": SLOTS, "horizon": HORIZON, "execute": EXECUTE,
                            "max_steps": max_steps, "scaling_workers": list(SCALING_WORKERS),
                            "torch_loop": TORCH_LOOP,
+                           "policy_device": {"in_process": str(args.device), "worker_scaling": "cpu"},
                            "note": "envs are built once; each timed call collects one batch; env steps counted at "
                                    "the simulators"}}
     for name, (env_id, observation_key) in ENVS.items():

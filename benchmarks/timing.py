@@ -14,6 +14,12 @@ Why each piece is there (a verdict must not flip with the thread count or the ma
   per-round ratios, which cancels the drifts that hit a round as a whole.
 * A target is ``met`` when the median per-round ratio is on the right side of its threshold;
   ``iqr_clear`` says whether the whole IQR is (a verdict the noise cannot flip).
+* Devices: every script takes ``--device`` (``torchrl_tmpo.experiments.device``; cuda when
+  there is one, else cpu) and the report's ``machine`` records it (the CUDA device's name, or
+  the CPU's) with the ``--dtype`` of the run (``float32`` for scripts without one). CUDA runs
+  asynchronously: :func:`device_clock` synchronizes the device before every clock reading, so
+  a timed call includes the kernels it queued. :class:`PolicyOnDevice` runs a policy on the
+  device beside simulators that stay on the CPU.
 
 Not a script: ``from timing import ...`` in the scripts next to it.
 """
@@ -30,8 +36,11 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 MIN_ROUNDS = 7  # fewer rounds give a smoke run, not a verdict
 
@@ -58,12 +67,119 @@ def pin_threads(threads: int) -> int:
 
 
 def machine(args: argparse.Namespace) -> dict:
-    """Where and how the numbers were taken (load average: others' work on the machine)."""
+    """Where and how the numbers were taken (load average: others' work on the machine).
+
+    Reads ``args.device`` and ``args.dtype`` when the script has them (``--device`` /
+    ``--dtype`` of ``torchrl_tmpo.experiments.device``); a script without them ran on the CPU
+    in float32.
+    """
     return {"torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
             "load_average_1_5_15_min_at_start": [round(x, 2) for x in os.getloadavg()],
             "rounds": args.rounds, "warmup": args.warmup, "smoke": args.smoke,
             "verdict": "smoke run: numbers mean nothing" if args.smoke or args.rounds < MIN_ROUNDS else "full",
+            **device_info(getattr(args, "device", None), getattr(args, "dtype", None)),
             "torch": torch.__version__, "python": platform.python_version(), "platform": platform.platform()}
+
+
+def device_info(device: torch.device | str | None, dtype: str | None = None) -> dict:
+    """``{"device", "device_name", "dtype", ...}`` of a run: the CUDA device's name, memory and
+    capability (and torch's CUDA version), or the CPU's model name.
+
+    Args:
+        device: where the networks ran (``None``: the CPU).
+        dtype: the ``--dtype`` of the run (``None``: ``"float32"``, no autocast).
+    """
+    device = torch.device("cpu" if device is None else device)
+    info = {"device": str(device), "dtype": dtype or "float32"}
+    if device.type == "cuda":
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        properties = torch.cuda.get_device_properties(index)
+        info.update({"device_name": torch.cuda.get_device_name(index),
+                     "device_memory_gib": round(properties.total_memory / 2**30, 1),
+                     "cuda_capability": f"{properties.major}.{properties.minor}", "cuda": torch.version.cuda,
+                     "device_count": torch.cuda.device_count()})
+    else:
+        info["device_name"] = _cpu_name()
+    return info
+
+
+def _cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as handle:
+            for line in handle:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "cpu"
+
+
+def synchronize(device: torch.device | str | None) -> None:
+    """Waits for the kernels queued on a CUDA device (nothing on the CPU)."""
+    if device is not None and torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _synchronized_clock(device: torch.device) -> float:
+    torch.cuda.synchronize(device)
+    return time.perf_counter()
+
+
+def device_clock(device: torch.device | str | None) -> Callable[[], float]:
+    """The clock to time work on ``device``: ``time.perf_counter``, after a synchronize on CUDA.
+
+    CUDA kernels run asynchronously, so without the synchronize a timed call would measure
+    the launches, not the work. Pass it as :func:`measure`'s ``clock``.
+
+    Examples:
+        >>> device_clock("cpu") is time.perf_counter
+        True
+    """
+    if device is None or torch.device(device).type != "cuda":
+        return time.perf_counter
+    return partial(_synchronized_clock, torch.device(device))
+
+
+class PolicyOnDevice(TensorDictModuleBase):
+    """A policy run on ``device`` for an env on another (the simulators stay on the CPU).
+
+    Each call moves the policy's inputs (``in_keys``) to ``device``, runs the policy there and
+    writes its outputs (``out_keys``) back into the env's TensorDict, on that TensorDict's own
+    device (the copies are part of the timed work, as in any GPU-policy / CPU-simulator loop).
+    On the TensorDict's own device the same path runs, without copies.
+    The chunk-policy attributes the collectors read (``execute_horizon``, the keys, the noise
+    ``generator``) are the wrapped policy's.
+
+    Args:
+        policy: an ``ActionChunkPolicy`` (moved to ``device``).
+        device: where the policy runs.
+    """
+
+    def __init__(self, policy: TensorDictModuleBase, device: torch.device | str) -> None:
+        super().__init__()
+        self.device = torch.device(device)
+        self.policy = policy.to(self.device)
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
+
+    execute_horizon = property(lambda self: self.policy.execute_horizon)
+    action_key = property(lambda self: self.policy.action_key)
+    chunk_key = property(lambda self: self.policy.chunk_key)
+    transitions_key = property(lambda self: self.policy.transitions_key)
+    sampler = property(lambda self: self.policy.sampler)
+
+    @property
+    def generator(self) -> torch.Generator | None:
+        return self.policy.generator
+
+    @generator.setter
+    def generator(self, value: torch.Generator | None) -> None:
+        self.policy.generator = value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        home = tensordict.device if tensordict.device is not None else torch.device("cpu")
+        out = self.policy(tensordict.select(*self.in_keys).to(self.device))
+        return tensordict.update(out.select(*self.out_keys).to(home))
 
 
 def summarize(values: Sequence[float]) -> dict:

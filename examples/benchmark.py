@@ -31,6 +31,10 @@ children other ``--out`` folders finished (seeds run as separate processes, then
         --out runs/benchmark_seed$s --merge-from runs/benchmark_seed0 & done; wait
     python examples/benchmark.py --tasks wall_detour --out runs/benchmark --merge-from runs/benchmark_seed*
     python examples/benchmark.py --quick --out runs/benchmark_quick                    # every task, a smoke run
+    python examples/benchmark.py --tasks t2i_digits --device cuda --dtype bfloat16 --logger tensorboard
+
+``--device``, ``--logger`` and (to the T2I children) ``--dtype`` are passed to every child: each
+child logs its curves under its own ``--out`` (``<out>/<task>/seed<S>``).
 
 Wall time on 2 cores (2 children at a time unless said): WallDetour 32 min; T2I digits 39 min (cores
 shared with another run); HalfCheetah 15 min of tuning, then ~10 min per reported seed with one worker;
@@ -63,6 +67,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from torchrl_tmpo.experiments import add_device_arguments, add_logger_argument  # noqa: E402
 from torchrl_tmpo.experiments import save_figure, script_config, seed_statistics, write_json  # noqa: E402
 from torchrl_tmpo.experiments.benchmark_goals import frontier_goal, ratio_goal  # noqa: E402
 from torchrl_tmpo.experiments.child_process import run_child_script  # noqa: E402
@@ -123,6 +128,8 @@ def parse_args() -> argparse.Namespace:
                         help="first copy the children these --out folders finished (seeds run as separate processes)")
     parser.add_argument("--quick", action="store_true",
                         help="a smoke run: seed 0, two swept coefficients, each example's --quick budget")
+    add_device_arguments(parser, dtype=True)  # passed to the children (--dtype: to the T2I children only)
+    add_logger_argument(parser)  # the children's logger
     args = parser.parse_args()
     args.seeds = args.seeds if args.seeds is not None else ([0] if args.quick else list(REPORT_SEEDS))
     if TUNING_SEED in args.seeds:
@@ -182,7 +189,10 @@ def report_settings(task: str, chosen: dict) -> dict[str, dict]:
 
 
 def child_command(task: str, seed: int, settings: dict[str, dict], out: Path, args) -> list[str]:
-    script = [sys.executable, str(EXAMPLES / TASKS[task]["script"]), "--out", str(out)]
+    script = [sys.executable, str(EXAMPLES / TASKS[task]["script"]), "--out", str(out),
+              "--device", str(args.device), "--logger", args.logger]
+    if task == "t2i_digits":
+        script += ["--dtype", args.dtype]
     resume = ["--resume"] if args.resume else []
     names, settings_json = list(settings), json.dumps(settings)
     if task == "five_modes":

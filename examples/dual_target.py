@@ -31,7 +31,8 @@ Writes ``metrics.json`` (per method: ``id_success``, ``left_share`` / ``right_sh
 successful ID episodes, ``target_entropy`` (normalized binary entropy of the shares),
 ``block_left_success``; mean, spread and per-seed values), ``target_choice.png``,
 ``paths.png`` (end-effector paths seen from above, ID and blocked, per method),
-``training_curves.png``, ``reward_vs_kl.png``, TorchRL CSV logs and ``checkpoint.pt`` (every
+``training_curves.png``, ``reward_vs_kl.png``, the training curves (``--logger``: TorchRL's
+CSV logs by default, or TensorBoard, W&B or MLflow, offline) and ``checkpoint.pt`` (every
 ``--checkpoint-every`` updates; ``--resume`` continues a killed run). Per seed, ``metrics.json`` holds
 ``methods.<method>.<metric>.per_seed`` (the seeds in ``seeds``) and ``seconds_per_update.<method>``.
 
@@ -76,8 +77,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=None,
                         help="MultiSyncCollector worker processes that collect the training batches (each G / "
                              "workers groups); 1 collects in this process. Default 2 for fetch (1.89x faster "
-                             "updates on 2 cores: benchmarks/bench_dual_target_workers.py), 1 for robosuite "
-                             "and --quick")
+                             "updates on 2 cores: benchmarks/bench_dual_target_workers.py), 1 for robosuite, "
+                             "--quick and a --device other than cpu (the workers collect on the CPU)")
     coverage.add_coverage_arguments(parser, methods=METHODS, defaults=DEFAULTS, checkpoint_every=10)
     args = parser.parse_args(argv)
     coverage.resolve_coverage_arguments(parser, args, dual_target_task(args.sim), METHODS)
@@ -94,7 +95,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if args.sim == "robosuite":
             args.max_steps = min(args.max_steps, 20)
     if args.workers is None:
-        args.workers = 2 if args.sim == "fetch" and not args.quick else 1
+        args.workers = 2 if args.sim == "fetch" and not args.quick and args.device.type == "cpu" else 1
+    if args.workers > 1 and args.device.type != "cpu":
+        parser.error(f"--workers {args.workers} collects in CPU worker processes: with --device {args.device} "
+                     "use --workers 1")
     if args.workers < 1 or args.groups % args.workers:
         parser.error(f"--workers ({args.workers}) must divide --groups ({args.groups}): each worker collects whole groups")
     return args

@@ -40,13 +40,18 @@ mode mass's total-variation distance to each.
     python examples/five_modes_flow.py --sweep --out runs/five_modes_sweep
     python examples/five_modes_flow.py --settings '[{"loss": "reward_max", "kernel": "outcome_density"}]'
     python examples/five_modes_flow.py --settings '{"rm_noise": {"loss": "reward_max", "kernel": "flow_noise"}}'
+    python examples/five_modes_flow.py --device cuda --logger tensorboard --out runs/five_modes_gpu
 
 ``--settings`` takes a JSON list of settings (runs named ``sweep_0``, ``sweep_1``, ...) or a JSON
 object name -> setting (runs named by its keys).
 
 Writes ``metrics.json`` (``sweep.json`` with ``--sweep`` or ``--settings``), ``samples.png``,
-``mode_mass.png`` and ``reward_vs_entropy.png`` to ``--out``, and ``checkpoint.pt`` every
-``--checkpoint-every`` updates: ``--resume`` continues a killed run where it stopped. Each run's
+``mode_mass.png`` and ``reward_vs_entropy.png`` to ``--out``, the curves (``--logger``: TorchRL's
+CSV logs by default, or TensorBoard, W&B or MLflow, offline; per update ``<run>/seed<seed>/reward``
+(the batch's mean reward) and ``loss``, per evaluation ``eval_reward`` and ``eval_mode_entropy``),
+and ``checkpoint.pt`` every ``--checkpoint-every`` updates: ``--resume`` continues a killed run
+where it stopped. ``--device`` places the velocity network, the samplers, their noise and the
+batches (default: cuda when available). Each run's
 record holds its ``name``, ``seed``, ``reward`` (mean reward), ``mode_entropy``, ``modes_kept``,
 ``kl_to_start``, ``seconds`` and ``seconds_per_update``.
 
@@ -87,7 +92,9 @@ from torchrl_tmpo.objectives.trajectory_matching import RECOMMENDED_BETA  # noqa
 from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, method_loss, save_figure  # noqa: E402
 from torchrl_tmpo.experiments import method_replay_buffer  # noqa: E402
 from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION  # noqa: E402
+from torchrl_tmpo.experiments import add_device_arguments, add_logger_argument, make_logger  # noqa: E402
 from torchrl_tmpo.experiments import script_config, write_json  # noqa: E402
+from torchrl_tmpo.experiments.device import seeded_generator, to_device  # noqa: E402
 from torchrl_tmpo.toys import toy_flow_policy  # noqa: E402
 from torchrl_tmpo.trainers import replay_train_step, save_policy, train_step  # noqa: E402
 
@@ -151,6 +158,8 @@ def parse_args() -> argparse.Namespace:
                         help='run these settings instead: a JSON list such as \'[{"loss": "tmpo", '
                              '"target": "anchored", "kernel": "outcome_density"}]\' (runs sweep_0, sweep_1, ...) '
                              'or a JSON object name -> setting such as \'{"rm": {"loss": "reward_max"}}\'')
+    add_device_arguments(parser)
+    add_logger_argument(parser)
     ExperimentCheckpoint.add_arguments(parser, every=50)
     args = parser.parse_args()
     if args.settings is not None:
@@ -184,9 +193,10 @@ def named_settings(settings: list | dict) -> list[tuple[str, str, dict]]:
 def pretrain(args) -> MLPVelocity:
     """Flow-matching BC on N(0, broad_std^2 I): the shared starting policy."""
     torch.manual_seed(args.seed)
-    net = MLPVelocity(event_dim=2, hidden=128)
-    fit_flow_matching(net, lambda n: args.broad_std * torch.randn(n, 2), updates=args.pretrain_updates,
-                      progress=True)
+    net = MLPVelocity(event_dim=2, hidden=128).to(args.device)
+    # The data is drawn on the CPU (the same points on every device) and fitted on --device.
+    fit_flow_matching(net, lambda n: to_device(args.broad_std * torch.randn(n, 2), args.device),
+                      updates=args.pretrain_updates, progress=True)
     return net
 
 
@@ -197,8 +207,8 @@ def policy_config(kernel: str, args, reduction: str) -> dict:
 
 
 def make_sampler(net: MLPVelocity, kernel: str, args, reduction: str):
-    """A copy of ``net`` under ``kernel`` (``torchrl_tmpo.toys.TOY_FLOW_KERNELS``)."""
-    return toy_flow_policy(**policy_config(kernel, args, reduction), velocity_net=copy.deepcopy(net))
+    """A copy of ``net`` under ``kernel`` (``torchrl_tmpo.toys.TOY_FLOW_KERNELS``), on ``--device``."""
+    return toy_flow_policy(**policy_config(kernel, args, reduction), velocity_net=copy.deepcopy(net)).to(args.device)
 
 
 def save_run_policy(args, sampler, name: str, setting: dict, result: dict) -> None:
@@ -253,15 +263,17 @@ def evaluate(sampler: FlowSampler, reward: FivePeakReward, args, generator, star
 
 
 def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, checkpoint: ExperimentCheckpoint,
-               run: str) -> dict:
+               run: str, logger, name: str) -> dict:
+    """One run (``run`` in the checkpoint), logged as ``<name>/seed<seed>/<key>``."""
     torch.manual_seed(args.seed + 1)
     sampler = make_sampler(net, setting.get("kernel", "flow_sde"), args, setting.get("score_reduction", "sum"))
     start_sampler = copy.deepcopy(sampler)  # what kl_to_start measures against
     loss = make_loss(setting, sampler, args)
     optimizer = torch.optim.Adam(loss.parameters(), lr=args.lr)
-    replay_buffer = method_replay_buffer(setting, seed=args.seed + 5)
-    generator = torch.Generator().manual_seed(args.seed + 2)
-    eval_generator = torch.Generator().manual_seed(args.seed + 3)
+    replay_buffer = method_replay_buffer(setting, seed=args.seed + 5, device=args.device)
+    generator = seeded_generator(args.seed + 2, args.device)  # the samplers draw their noise on their device
+    eval_generator = seeded_generator(args.seed + 3, args.device)
+    logged = f"{name}/seed{args.seed}"
     group_size = setting.get("group_size", args.group_size)
     num_groups = max(1, args.groups * args.group_size // group_size)  # same samples per update
     history = {"update": [], "mode_mass": [], "reward": [], "mode_entropy": []}
@@ -286,13 +298,17 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
                 history[key].append(result[key])
             if update in (0, args.updates // 3, args.updates):
                 snapshots[update] = result["samples"]
+            logger.log_scalar(f"{logged}/eval_reward", result["reward"], step=update)
+            logger.log_scalar(f"{logged}/eval_mode_entropy", result["mode_entropy"], step=update)
         if update == args.updates:
             break
         batch = next(batches)
         if replay_buffer is None:
-            train_step(loss, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
+            out = train_step(loss, optimizer, batch, num_epochs=setting.get("num_epochs", 1))
         else:  # the fresh groups and groups replayed from past batches
-            replay_train_step(loss, optimizer, batch, replay_buffer, num_epochs=setting.get("num_epochs", 1))
+            out = replay_train_step(loss, optimizer, batch, replay_buffer, num_epochs=setting.get("num_epochs", 1))
+        logger.log_scalar(f"{logged}/reward", batch["trajectories", "episode_reward"].mean().item(), step=update)
+        logger.log_scalar(f"{logged}/loss", out["loss"].item(), step=update)
         checkpoint.save_progress(run, update + 1, {
             **({} if replay_buffer is None else {"replay_buffer": replay_buffer.state_dict()}),
             "loss": loss.state_dict(), "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
@@ -304,7 +320,7 @@ def post_train(setting: dict, net: MLPVelocity, reward: FivePeakReward, args, ch
                      "seconds_per_update": seconds / max(args.updates, 1), "history": history, "snapshots": snapshots}
 
 
-def run_once(checkpoint: ExperimentCheckpoint, run: str, setting: dict, net, reward, args,
+def run_once(checkpoint: ExperimentCheckpoint, run: str, setting: dict, net, reward, args, logger,
              name: str | None = None) -> dict:
     """``post_train`` unless the checkpoint holds the run's results already; the policy goes to ``policies/``.
 
@@ -314,7 +330,7 @@ def run_once(checkpoint: ExperimentCheckpoint, run: str, setting: dict, net, rew
     name = name or run
     folder = Path(POLICIES_FOLDER, f"{name}_seed{args.seed}")
     if (result := checkpoint.finished(run)) is None:
-        sampler, result = post_train(setting, net, reward, args, checkpoint, run)
+        sampler, result = post_train(setting, net, reward, args, checkpoint, run, logger, name)
         save_run_policy(args, sampler, name, setting, result)
         checkpoint.finish(run, result)
     elif checkpoint.copy_merged(folder) is None:
@@ -392,9 +408,10 @@ def fixed_point_beta(setting: dict) -> float | None:
 def reference_draw(kernel: str, net: MLPVelocity, reward: FivePeakReward, args) -> tuple[torch.Tensor, torch.Tensor]:
     """Rewards and modes ``[N, M]`` of the starting policy: ``M`` completions of each of ``N`` initial noises."""
     sampler = make_sampler(net, kernel, args, "sum")
-    generator = torch.Generator().manual_seed(args.seed + 4)
+    generator = seeded_generator(args.seed + 4, args.device)
     num_noises, completions = args.reference_noises, args.completions_per_noise
-    initial = torch.randn(num_noises, 2, generator=generator, dtype=sampler.times.dtype)  # the toy's 2-D event
+    initial = torch.randn(num_noises, 2, generator=generator, dtype=sampler.times.dtype,  # the toy's 2-D event
+                          device=sampler.times.device)
     rewards, modes = [], []
     for noise in initial.repeat_interleave(completions, dim=0).split(REFERENCE_CHUNK):  # row n * M + m: noise n
         samples, _ = sampler.sample(batch_size=len(noise), noise=noise, generator=generator)
@@ -498,7 +515,8 @@ def main() -> None:
     args = parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     reward = FivePeakReward.ring()
-    checkpoint = ExperimentCheckpoint.from_args(args, args.out)
+    logger = make_logger(args, args.out, "five_modes_flow")
+    checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     net = MLPVelocity(event_dim=2, hidden=128)
     net.load_state_dict(checkpoint.cache("pretrained", lambda: pretrain(args).state_dict()))
     save_run_policy(args, make_sampler(net, DEFAULT_KERNEL, args, "sum"), START_NAME,
@@ -508,7 +526,7 @@ def main() -> None:
         entries = named_settings(json.loads(args.settings) if args.settings else sweep_settings())
         rows, reference_draws = [], {}
         for run, name, setting in entries:
-            result = run_once(checkpoint, run, setting, net, reward, args, name)
+            result = run_once(checkpoint, run, setting, net, reward, args, logger, name)
             result.pop("snapshots")
             score_against_predictions(result, predicted_fixed_points(setting, reference_draws, net, reward, args))
             rows.append(result)
@@ -523,6 +541,7 @@ def main() -> None:
             reference = best_reward_max.get(row["setting"].get("kernel", "flow_sde"), float("nan"))
             row["keeps_modes_at_90pct_reward"] = row["modes_kept"] == 5 and row["reward"] >= 0.9 * reference
         write_json(args.out / "sweep.json", {"config": config, "rows": rows})
+        logger.shutdown()
         plot_reward_vs_entropy(rows, args.out, lambda row: describe(row["setting"]))
         winners = [describe(r["setting"]) for r in rows if r["keeps_modes_at_90pct_reward"]]
         print(f"reward-max reward per kernel {best_reward_max}; settings keeping all 5 modes at >= 90% of it: "
@@ -534,7 +553,7 @@ def main() -> None:
     runs = comparison_runs(args.methods, args.kernels)
     results, reference_draws = {}, {}
     for run, (method, kernel, setting) in runs.items():
-        results[run] = run_once(checkpoint, run, setting, net, reward, args)
+        results[run] = run_once(checkpoint, run, setting, net, reward, args, logger)
         results[run].update(method=method, kernel=kernel)
         score_against_predictions(results[run], predicted_fixed_points(setting, reference_draws, net, reward, args))
     plot_comparison(results, reward, args.out)
@@ -550,6 +569,7 @@ def main() -> None:
                     for run, (method, run_kernel, _) in runs.items() if run_kernel == kernel},
     } for kernel in args.kernels}
     write_json(args.out / "metrics.json", metrics)
+    logger.shutdown()
     print(f"five modes on a ring, heights {[round(h, 2) for h in reward.heights.tolist()]}, {args.updates} updates, "
           f"groups {args.groups} x {args.group_size}")
     for run, result in results.items():

@@ -21,6 +21,9 @@ reported on seeds 0-2. Each task runs its example script (``examples/wall_detour
     python examples/frontier.py --out runs/frontier                  # both tasks, ~60 min on 2 cores
     python examples/frontier.py --task five_modes --out runs/frontier
     python examples/frontier.py --quick --out runs/frontier_quick    # a smoke run
+    python examples/frontier.py --device cuda --logger tensorboard --out runs/frontier_gpu
+
+``--device`` and ``--logger`` are passed to every child (each logs its curves under its own ``--out``).
 
 Writes ``metrics.json`` (one record per run: task, family, setting, seed, split, reward, diversity,
 Block-Left success, wall time; per-setting mean and spread over the reported seeds; the chosen
@@ -46,6 +49,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from torchrl_tmpo.experiments import add_device_arguments, add_logger_argument  # noqa: E402
 from torchrl_tmpo.experiments import save_figure, script_config, seed_statistics, write_json  # noqa: E402
 from torchrl_tmpo.experiments.child_process import run_child_script  # noqa: E402
 from torchrl_tmpo.experiments.selection_rule import reward_floor, select_setting  # noqa: E402
@@ -118,6 +122,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--quick", action="store_true", help="smoke run: one seed per split, two values per family")
     parser.add_argument("--lr-five-modes", type=float, default=3e-3,
                         help="learning rate of every five-mode run (chosen on the tuning seeds)")
+    add_device_arguments(parser)  # passed to the children
+    add_logger_argument(parser)  # the children's logger
     args = parser.parse_args()
     args.tasks = list(TASKS) if args.task == "all" else [args.task]
     if args.families is not None:
@@ -148,7 +154,8 @@ def grid(task: str, quick: bool, families: list[str] | None = None) -> dict[str,
 
 
 def child_command(args, task: str, seed: int, settings: dict[str, dict], out: Path) -> list[str]:
-    command = [sys.executable, str(EXAMPLES / TASKS[task]["script"]), "--out", str(out)]
+    command = [sys.executable, str(EXAMPLES / TASKS[task]["script"]), "--out", str(out),
+               "--device", str(args.device), "--logger", args.logger]
     if args.resume:
         command.append("--resume")
     if task == "wall_detour":

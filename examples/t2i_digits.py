@@ -44,13 +44,20 @@ trains peft adapters only, with the adapter-disabled model as the reference.
     python examples/t2i_digits.py --out runs/t2i_digits                     # 3 seeds, ~12 min (one thread)
     python examples/t2i_digits.py --quick --out runs/t2i_digits_quick       # < 2 min
     python examples/t2i_digits.py --model sd3-tiny --lora 4 --reward mix --out runs/t2i_sd3_lora
+    python examples/t2i_digits.py --device cuda --dtype bfloat16 --logger tensorboard --out runs/t2i_digits_bf16
     python examples/t2i_digits.py --quick --rows base matching_kl_budget mine \
         --settings '{"mine": {"collector": "coarse_to_fine", "loss": "tmpo_recommended", "beta": 3.0}}'
 
 Writes ``metrics.json`` (per row: wall-clock and CPU time per iteration, task and other reward, latent and feature
 diversity, near-duplicate rate, policy entropy, ``kl_to_start``; mean, spread and per-seed values), ``table.md``,
-``samples.png`` (3 prompts x rows x 3 samples), ``curves.png``, TorchRL CSV logs and
-``checkpoint.pt`` (``--resume`` continues a killed run). ``kl_to_start`` is the path KL (nats per
+``samples.png`` (3 prompts x rows x 3 samples), ``curves.png``, the curves (``--logger``: TorchRL's
+CSV logs by default, or TensorBoard, W&B or MLflow, offline; per update ``<row>/seed<seed>/reward``,
+``loss`` and, where the loss reports them, ``policy_entropy``, ``policy_max_prob``, ``kl_to_ref``) and
+``checkpoint.pt`` (``--resume`` continues a killed run). ``--device`` places the policy, the reference,
+the classifier and the batches (default: cuda when available; the pre-training, cached under
+``--cache`` and shared by every device, runs on the CPU); ``--dtype bfloat16`` (or ``float16``)
+autocasts the diffusers transformer only: the sampler's log-densities and the losses' group
+statistics stay float32. ``kl_to_start`` is the path KL (nats per
 image) of the trained policy to the pre-trained one, ``mean(s_trained - s_base)`` over the evaluation
 samples (``s``: the sum of a sample's transition log-densities; 0 for ``base``).
 
@@ -78,25 +85,27 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
-from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
+from torchrl.record.loggers import Logger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo.collectors import CoarseToFineScheduler, FixedScheduler, IndependentGroupCollector  # noqa: E402
 from torchrl_tmpo.collectors import RandomWindowScheduler, TreeCollector  # noqa: E402
 from torchrl_tmpo.rewards import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitCorrectnessReward  # noqa: E402
-from torchrl_tmpo.rewards import ScheduledRewardMix, StrokeReward, load_digits_images  # noqa: E402
+from torchrl_tmpo.rewards import ScheduledRewardMix, StrokeReward  # noqa: E402
 from torchrl_tmpo.rewards import load_or_train_digit_classifier  # noqa: E402
 from torchrl_tmpo.metrics import diversity_summary  # noqa: E402
-from torchrl_tmpo.modules import AdapterDisabledReference, lora_parameters  # noqa: E402
-from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION, fit_flow_matching  # noqa: E402
+from torchrl_tmpo.modules import AdapterDisabledReference, DiffusersVelocity, lora_parameters  # noqa: E402
+from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION  # noqa: E402
 from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
 from torchrl_tmpo.experiments import method_loss, method_replay_buffer  # noqa: E402
+from torchrl_tmpo.experiments import add_device_arguments, add_logger_argument, make_logger  # noqa: E402
 from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
-from torchrl_tmpo.experiments.t2i_digits import DIGIT_POLICY_BUILDER, digit_flow_policy, digit_velocity  # noqa: E402
+from torchrl_tmpo.experiments.device import autocast_dtype, seeded_generator  # noqa: E402
+from torchrl_tmpo.experiments.t2i_digits import DIGIT_POLICY_BUILDER, digit_flow_policy  # noqa: E402
 from torchrl_tmpo.experiments.t2i_digits import save_lora_adapter  # noqa: E402
+from torchrl_tmpo.experiments.digit_base_model import pretrained_digit_velocity  # noqa: E402
 from torchrl_tmpo.toys import GaussianStepActor  # noqa: E402
-from torchrl_tmpo.trainers import atomic_file, replay_train_step, save_policy, train_step  # noqa: E402
+from torchrl_tmpo.trainers import replay_train_step, save_policy, train_step  # noqa: E402
 
 # Flow-GRPO + KL: the setting examples/frontier.py chose on WallDetour's tuning seeds (KL coefficient 10,
 # 4 optimizer epochs per batch; docs/findings.md, section 7). Not re-tuned for images.
@@ -182,10 +191,15 @@ def parse_args() -> argparse.Namespace:
                          eval_samples=(16, "evaluation samples per prompt"),
                          threads=(1, "torch threads (small models: 1 is fastest)"))
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, 2 updates, short pre-training")
+    add_device_arguments(parser, dtype=True)
+    add_logger_argument(parser)
     ExperimentCheckpoint.add_arguments(parser, every=5)
     args = parser.parse_args()
     if args.lora is not None and args.model == "mlp":
         parser.error("--lora adapts a diffusers transformer: use --model flux-tiny or sd3-tiny.")
+    if autocast_dtype(args.dtype) is not None and args.model == "mlp":
+        parser.error(f"--dtype {args.dtype} autocasts the diffusers transformer: use --model flux-tiny or sd3-tiny "
+                     "(the MLP runs in float32).")
     try:
         args.settings = {} if args.settings is None else json.loads(args.settings)
     except json.JSONDecodeError as error:
@@ -223,27 +237,12 @@ def cache_dir(args) -> Path:
 
 
 def pretrained_velocity(args) -> torch.nn.Module:
-    """Flow matching on the digits (label -> image) at first use, then read from ``--cache``."""
-    name = f"t2i_digits_{args.model}_updates{args.pretrain_updates}_batch{args.pretrain_batch}_v1.pt"
-    path = cache_dir(args) / name
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        velocity = digit_velocity(args.model)  # a fresh network, initialized from the seeded global RNG
-        if path.exists():
-            velocity.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-            return velocity
-        data = load_digits_images()
-        generator = torch.Generator().manual_seed(0)
+    """Flow matching on the digits (label -> image) at first use, then read from ``--cache``.
 
-        def batch(size: int) -> TensorDict:
-            index = torch.randint(len(data.labels), (size,), generator=generator)
-            return TensorDict({"x": data.images[index], "cond": data.labels[index]}, [size])
-
-        fit_flow_matching(velocity, batch, updates=args.pretrain_updates, batch_size=args.pretrain_batch,
-                          lr=2e-3, progress=True)
-    with atomic_file(path) as file:
-        torch.save(velocity.state_dict(), file)
-    return velocity
+    On the CPU whatever ``--device``: the cache is shared by every run of the model (and device).
+    """
+    return pretrained_digit_velocity(cache_dir(args), args.model, updates=args.pretrain_updates,
+                                     batch_size=args.pretrain_batch)
 
 
 def make_rewards(args, classifier, total_iterations: int) -> dict:
@@ -269,7 +268,11 @@ def make_policy(args, velocity: torch.nn.Module, seed: int):
     adapters disabled. The losses that anchor read it, and ``kl_to_start`` is measured against it.
     """
     torch.manual_seed(seed)
-    policy = digit_flow_policy(**policy_config(args), velocity=copy.deepcopy(velocity))
+    # Built on the CPU (the same initial adapters on every device), then moved to --device.
+    policy = digit_flow_policy(**policy_config(args), velocity=copy.deepcopy(velocity)).to(args.device)
+    for module in policy.modules():  # --dtype: the transformer under autocast (not saved with the policy)
+        if isinstance(module, DiffusersVelocity):
+            module.autocast_dtype = args.dtype
     if args.lora is not None:
         return policy, lora_parameters(policy), AdapterDisabledReference(policy)
     return policy, list(policy.parameters()), copy.deepcopy(policy).requires_grad_(False)
@@ -308,9 +311,12 @@ def restore_policy_folder(args, checkpoint: ExperimentCheckpoint, name: str, see
 
 def make_collector(args, setting: dict, policy, reward, seed: int):
     """All ten prompts every iteration (groups in order), K images per prompt."""
-    prompts = torch.arange(DIGIT_NUM_CLASSES)
+    prompts = torch.arange(DIGIT_NUM_CLASSES, device=args.device)
+    # The tree draws its noise on its generator's device, then moves it: a CPU generator gives the same noise on
+    # every device. Independent samples are drawn by the policy itself, from a generator on its device.
     generator = torch.Generator().manual_seed(1000 * seed + 17)
     if setting["collector"] == "independent":
+        generator = seeded_generator(1000 * seed + 17, args.device)
         collector = IndependentGroupCollector(policy, reward, group_size=args.group_size, contexts=prompts,
                                               total_groups=args.iterations * len(prompts), generator=generator)
     else:
@@ -343,8 +349,8 @@ def evaluate(args, policy, rewards: dict, seed: int, start_policy=None) -> dict:
 
     ``kl_to_start``: the path KL to ``start_policy`` on these samples (None: the policy is the start, 0).
     """
-    prompts = torch.arange(DIGIT_NUM_CLASSES).repeat_interleave(args.eval_samples)
-    images, transitions = policy.sample(prompts, generator=torch.Generator().manual_seed(10_000 + seed))
+    prompts = torch.arange(DIGIT_NUM_CLASSES, device=args.device).repeat_interleave(args.eval_samples)
+    images, transitions = policy.sample(prompts, generator=seeded_generator(10_000 + seed, args.device))
     kl = 0.0 if start_policy is None else kl_to_start(policy, transitions, start_policy)
     correctness = rewards["correctness"].score(images, prompts)
     stroke = rewards["stroke"].score(images)
@@ -359,7 +365,7 @@ def evaluate(args, policy, rewards: dict, seed: int, start_policy=None) -> dict:
             "kl_to_start": kl, "samples": shown.tolist()}
 
 
-def train(args, name: str, setting: dict, velocity, classifier, seed: int, logger: CSVLogger,
+def train(args, name: str, setting: dict, velocity, classifier, seed: int, logger: Logger,
           checkpoint: ExperimentCheckpoint) -> dict:
     run = f"{name}/seed{seed}"
     policy, trainable, reference = make_policy(args, velocity, seed)
@@ -367,7 +373,7 @@ def train(args, name: str, setting: dict, velocity, classifier, seed: int, logge
     optimizer = torch.optim.Adam(trainable, lr=args.lr)
     rewards = make_rewards(args, classifier, args.iterations)
     data = make_collector(args, setting, policy, rewards["training"], seed)
-    replay = method_replay_buffer(setting, seed)
+    replay = method_replay_buffer(setting, seed, device=args.device)
     trust_region = getattr(loss_module, "trust_region", None) is not None
     num_epochs = setting.get("num_epochs", 1)
     curve, times, start = [], [], 0
@@ -482,10 +488,10 @@ def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
-    logger = CSVLogger(exp_name="t2i_digits", log_dir=str(args.out))
+    logger = make_logger(args, args.out, "t2i_digits")
     checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     started = time.perf_counter()
-    classifier = load_or_train_digit_classifier(cache_dir(args))
+    classifier = load_or_train_digit_classifier(cache_dir(args)).to(args.device)  # the rewards score on --device
     velocity = pretrained_velocity(args)
     results = {name: {"setting": row_setting(args, name), "runs": []} for name in args.rows}
     for seed in range(args.first_seed, args.first_seed + args.seeds):
@@ -515,6 +521,7 @@ def main() -> None:
                "duplicate_threshold": DUPLICATE_THRESHOLD, "rows": rows,
                "time_per_iteration_vs_flow_grpo": relative, "time_per_iteration_cpu_vs_flow_grpo": relative_cpu}
     write_json(args.out / "metrics.json", metrics, indent=2)
+    logger.shutdown()
     print(f"T2I digits ({args.model}), reward {args.reward}, {args.seeds} seed(s), {args.iterations} iterations, "
           f"{metrics['seconds']:.0f} s")
     print(f"{'row':24s} {'cpu s/it':>8s} {'vs GRPO':>7s} {'wall s/it':>9s} {'task':>6s} {'other':>6s} {'latent':>7s} "

@@ -24,7 +24,7 @@ The base model is the digits' pre-trained flow (``pretrained_digit_velocity``, c
 rank 0 trains it at first use, the others wait for it). Default: 20 iterations of the benchmark's one
 default (``matching_kl_budget``, a coarse-to-fine tree of K = 8 images per prompt); about 2 min with 2
 CPU processes. Writes ``metrics.json`` (config, per-iteration reward and loss averaged over all
-ranks, final task reward and feature diversity), ``curves.png``, TorchRL CSV logs, ``checkpoint.pt`` and
+ranks, final task reward and feature diversity), ``curves.png``, the logs of ``--logger`` (TorchRL CSV by default; rank 0 only), ``checkpoint.pt`` and
 the policy in ``OUT/policies/<method>_seed<seed>/``::
 
     policy = load_policy("runs/t2i_torchrun/policies/matching_kl_budget_seed0"); images, _ = policy.sample(torch.arange(10))
@@ -44,11 +44,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 import torch.distributed as dist  # noqa: E402
-from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
 
 from torchrl_tmpo.collectors import CoarseToFineScheduler, IndependentGroupCollector, TreeCollector  # noqa: E402
 from torchrl_tmpo.experiments import add_script_arguments, method_loss, save_figure, script_config  # noqa: E402
 from torchrl_tmpo.experiments import write_json  # noqa: E402
+from torchrl_tmpo.experiments import add_logger_argument, make_logger  # noqa: E402
 from torchrl_tmpo.experiments.device import add_device_arguments  # noqa: E402
 from torchrl_tmpo.experiments.digit_base_model import pretrained_digit_velocity  # noqa: E402
 from torchrl_tmpo.experiments.t2i_digits import DIGIT_POLICY_BUILDER, digit_flow_policy  # noqa: E402
@@ -89,6 +89,7 @@ def parse_args() -> argparse.Namespace:
                          eval_samples=(16, "evaluation samples per prompt"), checkpoint_every=5,
                          threads=(1, "torch threads per process"))
     add_device_arguments(parser)
+    add_logger_argument(parser)
     parser.add_argument("--quick", action="store_true", help="a smoke run: 2 updates, short pre-training")
     args = parser.parse_args()
     if args.quick:
@@ -180,7 +181,7 @@ def main() -> None:
         for rank, collector in collectors.items():
             collector.load_state_dict(state["collectors"][rank])
         curve, start = state["curve"], state["iteration"]
-    logger = CSVLogger(exp_name="t2i_digits_torchrun", log_dir=str(args.out)) if run.is_main else None
+    logger = make_logger(args, args.out, "t2i_digits_torchrun") if run.is_main else None
     streams = {rank: iter(collector) for rank, collector in collectors.items()}
     started = time.perf_counter()
     for iteration in range(start, args.iterations):

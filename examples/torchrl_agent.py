@@ -69,6 +69,7 @@ more than in images); a benchmark sweeps it through ``--settings``.
 
     python examples/torchrl_agent.py --out runs/torchrl_agent            # 3 seeds x 3 losses, ~30 min on 2 cores
     python examples/torchrl_agent.py --quick --out runs/torchrl_agent_quick
+    python examples/torchrl_agent.py --device cuda --logger tensorboard --out runs/torchrl_agent_gpu
 
 Writes ``metrics.json`` (per loss: its ``setting``; return before / after post-training with the
 stochastic policy and with its mode, mean and spread over seeds and per seed; ``kl_to_start``
@@ -77,8 +78,14 @@ values of ``stochastic_return_after``, ``kl_to_start``, ``policy_entropy`` and
 ``seconds_per_iteration``; ``return_after``, the stochastic return after (the same entry as
 ``stochastic.after``); and, beside ``losses``, a ``pretrained`` row, the same for the pre-trained
 policy, whose ``kl_to_start`` is 0), ``return_curves.png`` (training-batch return per loss, mean and spread
-over seeds, and the pre-training curve), TorchRL CSV logs, ``checkpoint.pt`` (every
+over seeds, and the pre-training curve), the curves (``--logger``: TorchRL's CSV logs by default, or
+TensorBoard, W&B or MLflow, offline; ``pretrain/seed<seed>/return`` per pre-training batch,
+``<loss>/seed<seed>/return`` and ``loss`` per post-training batch), ``checkpoint.pt`` (every
 ``--checkpoint-every`` iterations; ``--resume`` continues a killed run), and the policies.
+``--device`` places the actor, the critic, the losses and the batches (default: cuda when available);
+the MuJoCo envs and their ``ObservationNorm`` stay on the CPU (TorchRL's ``Collector`` and
+``rollout`` cast between the two; the grouped collector's policy acts through
+``torchrl_tmpo.experiments.device.act_on_device``).
 
 Both diagnostics are measured on the evaluation episodes of the policy itself (its stochastic
 rollouts from the ``--eval-episodes`` fixed resets), from the pre-tanh ``Normal(loc, scale)`` of
@@ -132,7 +139,7 @@ from torchrl.envs.utils import set_exploration_type  # noqa: E402
 from torchrl.modules import MLP, ProbabilisticActor, ValueOperator  # noqa: E402
 from torchrl.objectives import ClipPPOLoss  # noqa: E402
 from torchrl.objectives.value import GAE  # noqa: E402
-from torchrl.record.loggers.csv import CSVLogger  # noqa: E402
+from torchrl.record.loggers import Logger  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION  # noqa: E402
@@ -142,7 +149,9 @@ from torchrl_tmpo.modules import DistributionActor, ObservationNormalization, ep
 from torchrl_tmpo.modules import pre_tanh_normal, tanh_normal_mlp_actor  # noqa: E402
 from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, method_loss  # noqa: E402
 from torchrl_tmpo.experiments import method_replay_buffer, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import add_device_arguments, add_logger_argument, make_logger  # noqa: E402
 from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
+from torchrl_tmpo.experiments.device import act_on_device, same_device, to_device  # noqa: E402
 from torchrl_tmpo.trainers import save_policy, total_loss  # noqa: E402
 from torchrl_tmpo.trainers.saved_policy import POLICY_FILE  # noqa: E402
 
@@ -261,6 +270,8 @@ def parse_args() -> argparse.Namespace:
                          beta=(0.1, "matching's inverse temperature on raw returns"),
                          eval_episodes=(64, "evaluation episodes (fixed resets)"))
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, a few short iterations")
+    add_device_arguments(parser)
+    add_logger_argument(parser)
     ExperimentCheckpoint.add_arguments(parser, every=10)
     args = parser.parse_args()
     if args.seeds is None:
@@ -309,12 +320,23 @@ def actor_dims(state_dict: dict) -> tuple[int, int]:
     return loc.numel(), last_bias.numel() // 2
 
 
-def trained_actor(state_dict: dict) -> ProbabilisticActor:
-    """An actor of the training layout (identity normalization) with these weights; torch's generator untouched."""
+def trained_actor(state_dict: dict, device: torch.device | str = "cpu") -> ProbabilisticActor:
+    """An actor of the training layout (identity normalization) with these weights, on ``device``; torch's
+    generator untouched."""
     with torch.random.fork_rng():
         actor = tanh_normal_mlp_actor(*actor_dims(state_dict), list(NUM_CELLS))
     actor.load_state_dict(state_dict)
-    return actor
+    return actor.to(device)
+
+
+def on_cpu(device: torch.device) -> bool:
+    return same_device(device, "cpu")
+
+
+def collector_devices(args) -> dict:
+    """TorchRL ``Collector``'s device arguments: the policy and the batches on ``--device``, the env on the CPU."""
+    return {} if on_cpu(args.device) else {"policy_device": args.device, "env_device": "cpu",
+                                           "storing_device": args.device}
 
 
 def actor_config(actor: ProbabilisticActor, observation_stats: dict) -> dict:
@@ -362,11 +384,13 @@ def make_loss(setting: dict, actor, critic):
 def make_collector(args, setting: dict, env, actor, seed: int, batches: int):
     envs = args.groups * args.group_size
     if grouped(setting):
-        return GroupedCollector(env, actor, groups_per_batch=args.groups, group_size=args.group_size,
+        # Off the CPU the actor samples on --device from the env's CPU data (the collector's own wrapper, made here).
+        policy = actor if on_cpu(args.device) else act_on_device(DistributionActor(actor), args.device)
+        return GroupedCollector(env, policy, groups_per_batch=args.groups, group_size=args.group_size,
                                 max_steps=args.max_steps, total_groups=batches * args.groups, seed=seed)
     # G x K whole episodes per batch; each batch starts from seeded resets (set_seed before it).
     return Collector(env, actor, frames_per_batch=envs * args.max_steps, total_frames=batches * envs * args.max_steps,
-                     reset_at_each_iter=True, auto_register_policy_transforms=False)
+                     reset_at_each_iter=True, auto_register_policy_transforms=False, **collector_devices(args))
 
 
 def batch_return(batch) -> tuple[float, int]:
@@ -378,12 +402,14 @@ def batch_return(batch) -> tuple[float, int]:
 
 
 def update(loss_fn, advantage, optimizer, batch, *, epochs: int, minibatches: int, max_grad_norm: float,
-           replay_buffer=None):
+           replay_buffer=None, device: torch.device | str = "cpu"):
     """``epochs`` passes of ``minibatches`` gradient steps (over groups, or over frames for PPO).
 
-    With a ``replay_buffer`` (grouped losses): the fresh batch's caches are written first, then
-    groups replayed from past batches are appended and the passes run over all of them.
+    The batch is first moved to ``device`` (the loss's). With a ``replay_buffer`` (grouped losses):
+    the fresh batch's caches are written first, then groups replayed from past batches are appended
+    and the passes run over all of them.
     """
+    batch = to_device(batch, device)
     if advantage is not None:
         with torch.no_grad():
             advantage(batch)
@@ -421,10 +447,13 @@ def evaluate(args, actor, observation_stats: dict, seed: int, reference) -> dict
         env.set_seed(seed)
         with torch.random.fork_rng(), set_exploration_type(exploration):
             torch.manual_seed(seed)
-            rollout = env.rollout(args.max_steps, actor, break_when_any_done=False)
+            # Off the CPU, TorchRL casts the env's CPU data to the actor's device and the actions back.
+            rollout = env.rollout(args.max_steps, actor, break_when_any_done=False,
+                                  **({} if on_cpu(args.device) else {"auto_cast_to_device": True}))
         out[mode] = rollout["next", "reward"].sum(-2).mean().item()
         if mode == "stochastic":
-            observation = rollout["observation"]  # [episodes, T, dim]: the (normalized) states the actions saw
+            # [episodes, T, dim]: the (normalized) states the actions saw, on the actor's device
+            observation = to_device(rollout["observation"], args.device)
             out["kl_to_start"] = episode_kl(actor, reference, observation).mean().item()
             out["policy_entropy"] = pre_tanh_normal(actor, observation).entropy().sum(-1).mean().item()
     env.close()
@@ -434,7 +463,7 @@ def evaluate(args, actor, observation_stats: dict, seed: int, reference) -> dict
 # ----------------------------------------------------------------------------- pre-training and post-training
 
 
-def pretrain(args, seed: int, logger: CSVLogger, checkpoint: ExperimentCheckpoint) -> dict:
+def pretrain(args, seed: int, logger: Logger, checkpoint: ExperimentCheckpoint) -> dict:
     """A short ClipPPOLoss + GAE run (once per seed, then from the checkpoint)."""
     def fit() -> dict:
         torch.manual_seed(seed)
@@ -442,17 +471,19 @@ def pretrain(args, seed: int, logger: CSVLogger, checkpoint: ExperimentCheckpoin
         env = make_env(args, envs, seed=1_000_000 + 10_000 * seed)
         observation_stats = {"loc": env.transform[-1].loc.clone(), "scale": env.transform[-1].scale.clone()}
         actor, critic = make_agent(env)
+        actor.to(args.device), critic.to(args.device)
         loss_fn, advantage = make_ppo(actor, critic)
         optimizer = torch.optim.Adam(loss_fn.parameters(), lr=3e-4)
         collector = Collector(env, actor, frames_per_batch=envs * args.max_steps,
                               total_frames=args.pretrain_iterations * envs * args.max_steps, reset_at_each_iter=True,
-                              auto_register_policy_transforms=False)
+                              auto_register_policy_transforms=False, **collector_devices(args))
         curve = []
         collector.set_seed(2_000_000 + 10_000 * seed)
         progress = tqdm(collector, total=args.pretrain_iterations, desc=f"PPO pre-training seed {seed}", leave=False,
                         disable=None)
         for iteration, batch in enumerate(progress):
-            update(loss_fn, advantage, optimizer, batch, epochs=10, minibatches=8, max_grad_norm=args.max_grad_norm)
+            update(loss_fn, advantage, optimizer, batch, epochs=10, minibatches=8, max_grad_norm=args.max_grad_norm,
+                   device=args.device)
             curve.append(batch_return(batch)[0])
             logger.log_scalar(f"pretrain/seed{seed}/return", curve[-1], step=iteration)
             collector.set_seed(2_000_000 + 10_000 * seed + (iteration + 1) * envs)
@@ -463,7 +494,7 @@ def pretrain(args, seed: int, logger: CSVLogger, checkpoint: ExperimentCheckpoin
     return checkpoint.cache(f"pretrain/seed{seed}", fit)
 
 
-def train(args, name: str, pretrained: dict, seed: int, logger: CSVLogger, checkpoint: ExperimentCheckpoint):
+def train(args, name: str, pretrained: dict, seed: int, logger: Logger, checkpoint: ExperimentCheckpoint):
     run = f"{name}/seed{seed}"
     setting = args.method_settings[name]
     is_grouped = grouped(setting)
@@ -473,9 +504,10 @@ def train(args, name: str, pretrained: dict, seed: int, logger: CSVLogger, check
     env = make_env(args, args.groups * args.group_size, pretrained["observation_stats"])
     actor, critic = make_agent(env)
     actor.load_state_dict(pretrained["actor"]), critic.load_state_dict(pretrained["critic"])
+    actor.to(args.device), critic.to(args.device)
     loss_fn, advantage = make_loss(setting, actor, critic)
     # Its own generator, seeded per seed: the draws do not touch torch's global one.
-    replay_buffer = method_replay_buffer(setting, seed=3_000_000 + seed) if is_grouped else None
+    replay_buffer = method_replay_buffer(setting, seed=3_000_000 + seed, device=args.device) if is_grouped else None
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=args.lr)
     curve, start = [], 0
     if (saved := checkpoint.progress(run)) is not None:
@@ -508,7 +540,7 @@ def train(args, name: str, pretrained: dict, seed: int, logger: CSVLogger, check
     started = time.perf_counter()
     for iteration, batch in enumerate(progress, start):
         losses = update(loss_fn, advantage, optimizer, batch, epochs=epochs, minibatches=minibatches,
-                        max_grad_norm=args.max_grad_norm, replay_buffer=replay_buffer)
+                        max_grad_norm=args.max_grad_norm, replay_buffer=replay_buffer, device=args.device)
         episode_return, env_steps = batch_return(batch)
         row = {"return": episode_return, "env_steps": env_steps, "loss": total_loss(losses).item(),
                "seconds": time.perf_counter() - started}
@@ -569,7 +601,7 @@ def main() -> None:
     args = parse_args()
     torch.set_num_threads(1)  # small networks: one thread is faster than two fighting over two cores (and the env)
     args.out.mkdir(parents=True, exist_ok=True)
-    logger = CSVLogger(exp_name="torchrl_agent", log_dir=str(args.out))
+    logger = make_logger(args, args.out, "torchrl_agent")
     checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
@@ -579,7 +611,8 @@ def main() -> None:
     for seed in seeds:
         pretrained = pretrain(args, seed, logger, checkpoint)
         pretraining.append(pretrained["curve"])
-        start_actor = trained_actor(pretrained["actor"])  # the pre-trained policy: the reference of kl_to_start
+        # the pre-trained policy: the reference of kl_to_start
+        start_actor = trained_actor(pretrained["actor"], args.device)
         if (evaluation := checkpoint.finished(f"pretrained/seed{seed}")) is None or "kl_to_start" not in evaluation:
             evaluation = evaluate(args, start_actor, pretrained["observation_stats"], EVALUATION_SEED + seed,
                                   reference=start_actor)
@@ -637,6 +670,7 @@ def main() -> None:
                "pretrain_env_steps": args.pretrain_iterations * args.pretrain_envs * args.max_steps,
                "pretrained": start_row, "losses": losses}
     write_json(args.out / "metrics.json", metrics, indent=2)
+    logger.shutdown()
     post_steps = args.iterations * args.groups * args.group_size * args.max_steps
     print(f"{args.env}, T = {args.max_steps}, {args.seeds} seed(s), {metrics['pretrain_env_steps']} PPO pre-training "
           f"env steps, then {post_steps} post-training env steps per loss; {metrics['seconds']:.0f} s")

@@ -7,10 +7,16 @@ progress-conditioned ``CoarseToFineScheduler`` and once with TreeGRPO's
 ``RandomWindowScheduler``, from the same start and budget.
 
     python examples/tree_toy.py --out runs/tree_toy
+    python examples/tree_toy.py --out runs/tree_toy_bf16 --device cuda --dtype bfloat16 --logger tensorboard
 
 Writes ``metrics.json``, ``branch_levels.png`` (where branches were placed over training)
-and ``curves.png`` to ``--out``, and ``checkpoint.pt`` every ``--checkpoint-every``
-iterations: ``--resume`` continues a killed run where it stopped.
+and ``curves.png`` to ``--out``, the curves (``--logger``: TorchRL's CSV logs by default, or
+TensorBoard, W&B or MLflow, offline; per update ``<scheduler>/seed<seed>/reward`` (the batch's
+mean leaf reward), ``loss`` and ``nfe``, per evaluation ``eval_reward`` and ``eval_mode_entropy``),
+and ``checkpoint.pt`` every ``--checkpoint-every`` iterations: ``--resume`` continues a killed
+run where it stopped. ``--device`` places the velocity network, the sampler and the batches (the
+tree's noise is drawn on the CPU, so a seed gives the same noise on every device); ``--dtype
+bfloat16`` autocasts the velocity network only (the sampler's log-densities and the loss stay float32).
 """
 
 from __future__ import annotations
@@ -34,7 +40,9 @@ from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity  # noqa: E402
 from torchrl_tmpo.objectives import fit_flow_matching  # noqa: E402
 from torchrl_tmpo.metrics import modes_kept  # noqa: E402
 from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
+from torchrl_tmpo.experiments import add_device_arguments, add_logger_argument, make_logger  # noqa: E402
 from torchrl_tmpo.experiments import script_config, write_json  # noqa: E402
+from torchrl_tmpo.experiments.device import AutocastModule, autocast_dtype, seeded_generator, to_device  # noqa: E402
 from torchrl_tmpo.trainers import train_step  # noqa: E402
 
 MODE_RADIUS = 0.35
@@ -45,6 +53,8 @@ def parse_args() -> argparse.Namespace:
     add_script_arguments(parser, out=Path("runs/tree_toy"), iterations=150,
                          trees=(4, "contexts (trees) per iteration"), steps=10, branch_factor=3, levels=3, beta=1.0,
                          lr=1e-3, pretrain_updates=1500, eval_every=25, eval_samples=2000, seed=0)
+    add_device_arguments(parser, dtype=True)
+    add_logger_argument(parser)
     ExperimentCheckpoint.add_arguments(parser, every=25)
     return parser.parse_args()
 
@@ -58,16 +68,23 @@ def schedulers(args) -> dict:
 
 @torch.no_grad()
 def evaluate(sampler: FlowSampler, reward: FivePeakReward, args) -> dict:
-    samples, _ = sampler.sample(batch_size=args.eval_samples, generator=torch.Generator().manual_seed(args.seed + 9))
+    samples, _ = sampler.sample(batch_size=args.eval_samples, generator=seeded_generator(args.seed + 9, args.device))
     mass = mode_mass(reward.mode_of(samples, MODE_RADIUS), reward.num_modes)
     return {"mode_mass": mass.tolist(), "mode_entropy": normalized_entropy(mass).item(),
             "reward": reward(samples).mean().item()}
 
 
-def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args,
+def velocity_net(net: MLPVelocity, args) -> torch.nn.Module:
+    """A copy of ``net`` on ``--device``, under ``--dtype``'s autocast (float32: the copy itself)."""
+    net = copy.deepcopy(net).to(args.device)
+    return net if autocast_dtype(args.dtype) is None else AutocastModule(net, args.dtype)
+
+
+def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args, logger,
           checkpoint: ExperimentCheckpoint) -> dict:
     torch.manual_seed(args.seed)
-    sampler = FlowSampler(copy.deepcopy(net), FlowSDE(0.7), event_shape=(2,), num_steps=args.steps)
+    sampler = FlowSampler(velocity_net(net, args), FlowSDE(0.7), event_shape=(2,), num_steps=args.steps)
+    sampler.to(args.device)
     collector = TreeCollector(sampler, None, reward_fn=reward, branch_factor=args.branch_factor, scheduler=scheduler,
                               groups_per_batch=args.trees, total_groups=args.iterations * args.trees,
                               generator=torch.Generator().manual_seed(args.seed + 1))
@@ -84,15 +101,22 @@ def train(name: str, scheduler, net: MLPVelocity, reward: FivePeakReward, args,
         checkpoint.restore_random_state(name)
     progress = tqdm(collector, total=args.iterations, initial=start, desc=name, leave=False, disable=None)
     for iteration, groups in enumerate(progress, start):
+        run = f"{name}/seed{args.seed}"
         if iteration % args.eval_every == 0:
             result = evaluate(sampler, reward, args)
             history["eval_iteration"].append(iteration)
             for key, value in result.items():
                 history[key].append(value)
+            logger.log_scalar(f"{run}/eval_reward", result["reward"], step=iteration)
+            logger.log_scalar(f"{run}/eval_mode_entropy", result["mode_entropy"], step=iteration)
+        groups = to_device(groups, args.device)
         history["iteration"].append(iteration)
         history["branch_levels"].append(groups["branch_levels"][0].tolist())
         history["nfe"].append(int(groups["nfe"].sum()))
-        train_step(loss, optimizer, groups)
+        out = train_step(loss, optimizer, groups)
+        for key, value in (("reward", groups["trajectories", "episode_reward"].mean().item()),
+                           ("loss", out["loss"].item()), ("nfe", history["nfe"][-1])):
+            logger.log_scalar(f"{run}/{key}", value, step=iteration)
         checkpoint.save_progress(name, iteration + 1, {"loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
                                                        "collector": collector.state_dict(), "history": history})
     final = evaluate(sampler, reward, args)
@@ -128,12 +152,15 @@ def main() -> None:
     args = parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     reward = FivePeakReward.ring()
-    checkpoint = ExperimentCheckpoint.from_args(args, args.out)
+    logger = make_logger(args, args.out, "tree_toy")
+    checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
 
     def pretrain() -> dict:
         torch.manual_seed(args.seed)
-        net = MLPVelocity(event_dim=2, hidden=128)
-        fit_flow_matching(net, lambda n: 0.8 * torch.randn(n, 2), updates=args.pretrain_updates, progress=True)
+        net = MLPVelocity(event_dim=2, hidden=128).to(args.device)
+        # The data is drawn on the CPU (the same points on every device) and fitted on --device.
+        fit_flow_matching(net, lambda n: to_device(0.8 * torch.randn(n, 2), args.device),
+                          updates=args.pretrain_updates, progress=True)
         return net.state_dict()
 
     net = MLPVelocity(event_dim=2, hidden=128)
@@ -141,11 +168,12 @@ def main() -> None:
     results = {}
     for name, scheduler in schedulers(args).items():
         if (result := checkpoint.finished(name)) is None:
-            result = train(name, scheduler, net, reward, args, checkpoint)
+            result = train(name, scheduler, net, reward, args, logger, checkpoint)
             checkpoint.finish(name, result)
         results[name] = result
     plot(results, args)
     write_json(args.out / "metrics.json", {"config": script_config(args), **results})
+    logger.shutdown()
     print(f"tree toy: {args.trees} trees x {args.branch_factor}^{args.levels} leaves, {args.iterations} iterations")
     for name, result in results.items():
         print(f"  {name:<15} mode mass {[round(m, 3) for m in result['mode_mass']]}  kept {result['modes_kept']}/5  "

@@ -29,12 +29,14 @@ After training, each policy is evaluated in distribution (ID) and with LEFT bloc
     python examples/wall_detour.py --out runs/wall_detour            # 3 seeds x 5 methods, ~14 min
     python examples/wall_detour.py --quick --out runs/wall_detour_quick
     python examples/wall_detour.py --env pointmaze --out runs/wall_detour_pointmaze
+    python examples/wall_detour.py --device cuda --logger tensorboard --out runs/wall_detour_gpu
 
 Writes ``metrics.json`` (per method: ID success, LEFT/RIGHT mass, normalized route entropy,
 Block-Left success; mean and spread over seeds), ``rollouts.png`` (ID and Block-Left
 rollouts per method), ``route_mass.png``, ``training_curves.png``, ``reward_vs_kl.png`` (ID
-success against ``kl_to_start``, the path KL to the policy before post-training), TorchRL CSV
-logs and ``checkpoint.pt`` (every ``--checkpoint-every`` updates; ``--resume`` continues a killed run).
+success against ``kl_to_start``, the path KL to the policy before post-training), the training
+curves (``--logger``: TorchRL's CSV logs by default, or TensorBoard, W&B or MLflow, offline) and
+``checkpoint.pt`` (every ``--checkpoint-every`` updates; ``--resume`` continues a killed run).
 Per seed, ``metrics.json`` holds ``methods.<method>.<metric>.per_seed`` (the seeds in ``seeds``) and
 ``seconds_per_update.<method>``.
 

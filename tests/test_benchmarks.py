@@ -1,15 +1,21 @@
 """The benchmark harness (benchmarks/timing.py) and smoke runs of the scripts (no timing asserted).
 
-The harness tests use a fake clock; the script runs (slow: ``make test-slow``) use ``--smoke``
-configurations and check only the shape of the JSON they print.
+The harness tests use a fake clock; the script runs (slow: ``make test-slow``) use ``--smoke
+--device cpu`` configurations and check only the shape of the JSON they print (and that it
+names the device and dtype it ran with). The ``--device`` parsing and the FLUX-size
+transformer's shape are checked in-process (cheap: no benchmark runs).
 """
 
+import argparse
+import importlib
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -90,11 +96,7 @@ def test_targets_judge_the_median_and_say_whether_the_iqr_is_clear():
 def test_benchmark_prints_one_json_document_with_its_ratios(script, ratio_path, tmp_path):
     if script in ("bench_grouped.py", "bench_dual_target_workers.py"):
         pytest.importorskip("gymnasium_robotics")
-    out = tmp_path / "report.json"
-    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--smoke", "--rounds", "2",
-                             "--threads", "1", "--out", str(out)], capture_output=True, text=True, check=True)
-    report = json.loads(result.stdout)
-    assert json.loads(out.read_text()) == report
+    report = _smoke(script, tmp_path, "--rounds", "2", "--threads", "1")
     assert report["machine"]["torch_threads"] == 1 and report["machine"]["rounds"] == 2
     ratio = report
     for key in ratio_path:
@@ -104,3 +106,122 @@ def test_benchmark_prints_one_json_document_with_its_ratios(script, ratio_path, 
         if isinstance(value, dict):
             assert isinstance(value["met"], bool) and isinstance(value["measured_median"], float)
     assert all(isinstance(met, bool) for met in report["targets_met"].values()) and report["targets_met"]
+
+
+def _smoke(script: str, tmp_path: Path, *options: str) -> dict:
+    """``script --smoke --device cpu --out ... options``: its JSON, checked to name the device and dtype."""
+    out = tmp_path / "report.json"
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--smoke", "--device", "cpu",
+                             "--out", str(out), *options], capture_output=True, text=True, check=True)
+    report = json.loads(result.stdout)
+    assert json.loads(out.read_text()) == report
+    assert report["machine"]["device"] == "cpu" and report["machine"]["device_name"]
+    assert report["machine"]["dtype"] in ("float32", "bfloat16", "float16")
+    return report
+
+
+@pytest.mark.slow
+def test_the_flux_size_smoke_runs_the_flux_size_path_under_bf16_autocast(tmp_path):
+    pytest.importorskip("diffusers")
+    report = _smoke("bench_tree.py", tmp_path, "--rounds", "2", "--config", "flux_size", "--dtype", "bfloat16")
+    assert report["config"] == ["flux_size"] and "mlp" not in report and "flux_tiny" not in report
+    model = report["flux_size"]["model"]
+    assert model["class"] == "FluxTransformer2DModel" and model["autocast_dtype"] == "bfloat16"
+    assert report["machine"]["dtype"] == "bfloat16"
+    assert set(report["targets_met"]) == {f"flux_size.{key}" for key in
+                                          ("speedup_tree_over_independent", "collector_over_bare_model",
+                                           "speedup_unique_over_per_leaf_scoring")}
+
+
+@pytest.mark.slow
+def test_bench_lora_prints_one_json_document_naming_the_device(tmp_path):
+    pytest.importorskip("diffusers")
+    report = _smoke("bench_lora.py", tmp_path)
+    assert [(row["model"], row["mode"]) for row in report["rows"]] == [("flux", "full"), ("flux", "lora"),
+                                                                      ("sd3", "full"), ("sd3", "lora")]
+    for row in report["rows"]:
+        assert row["device"] == "cpu" and row["peak_device_memory_mib"] is None
+        assert {"median", "q1", "q3", "iqr"} <= set(row["seconds_per_update"])
+
+
+# Every script of ours takes --device (bench_loss.py parses its own: it is checked by its smoke run above).
+PARSERS = {"bench_tree": None, "bench_grouped": "gymnasium", "bench_dual_target_workers": "gymnasium",
+           "bench_lora": None}
+
+
+def _parser(name: str) -> argparse.ArgumentParser:
+    if PARSERS[name]:
+        pytest.importorskip(PARSERS[name])
+    return importlib.import_module(name).make_parser()
+
+
+@pytest.mark.parametrize("name", list(PARSERS))
+@pytest.mark.parametrize("device", ["no-such-device", "cuda:99"])
+def test_a_bad_device_is_refused_naming_the_flag_and_the_value(name, device, capsys):
+    with pytest.raises(SystemExit) as error:
+        _parser(name).parse_args(["--device", device])
+    assert error.value.code == 2
+    message = capsys.readouterr().err
+    assert "--device" in message and repr(device) in message
+
+
+@pytest.mark.parametrize("name", list(PARSERS))
+def test_the_device_defaults_to_cuda_when_there_is_one(name):
+    args = _parser(name).parse_args([])
+    assert args.device == torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    assert _parser(name).parse_args(["--device", "cpu"]).device == torch.device("cpu")
+
+
+def test_the_flux_size_config_builds_the_documented_transformer():
+    diffusers = pytest.importorskip("diffusers")
+    import bench_tree
+
+    full = bench_tree.MODELS["flux_size"]
+    with torch.device("meta"):  # its shape, without 0.6 GB of weights
+        transformer = bench_tree.flux_transformer(full)
+    config = transformer.config
+    assert isinstance(transformer, diffusers.FluxTransformer2DModel)
+    assert (config.attention_head_dim, config.num_attention_heads, config.num_layers, config.num_single_layers) \
+        == (128, 8, 2, 4)
+    assert (config.in_channels, config.joint_attention_dim, config.pooled_projection_dim) == (64, 4096, 768)
+    assert tuple(config.axes_dims_rope) == (16, 56, 56) and full["latent"] == [16, 32, 32]
+    parameters = sum(p.numel() for p in transformer.parameters())
+    assert parameters == bench_tree.FLUX_SIZE_PARAMETERS and f"{parameters:,}" in bench_tree.__doc__
+    # The smoke model: the same builder, shrunk (1 + 2 blocks, width 32), cheap on a CPU.
+    smoke_spec = bench_tree.SMOKE_MODELS["flux_size"]
+    smoke = bench_tree.flux_transformer(smoke_spec)
+    assert isinstance(smoke, diffusers.FluxTransformer2DModel)
+    assert smoke.config.in_channels == 4 * smoke_spec["latent"][0]
+    assert {key: smoke.config[key] for key in smoke_spec["transformer"]} == \
+        {**smoke_spec["transformer"], "axes_dims_rope": tuple(smoke_spec["transformer"]["axes_dims_rope"])}
+    assert sum(p.numel() for p in smoke.parameters()) < 200_000
+
+
+def test_machine_records_the_device_and_dtype():
+    args = argparse.Namespace(rounds=7, warmup=1, smoke=False, device=torch.device("cpu"), dtype="bfloat16")
+    info = timing.machine(args)
+    assert (info["device"], info["dtype"], info["verdict"]) == ("cpu", "bfloat16", "full") and info["device_name"]
+    plain = timing.machine(argparse.Namespace(rounds=7, warmup=1, smoke=False))  # a script without --device
+    assert (plain["device"], plain["dtype"]) == ("cpu", "float32")
+
+
+def test_the_clock_synchronizes_only_on_cuda():
+    assert timing.device_clock("cpu") is time.perf_counter and timing.device_clock(None) is time.perf_counter
+    if torch.cuda.is_available():
+        clock = timing.device_clock("cuda")
+        assert clock is not time.perf_counter and isinstance(clock(), float)
+
+
+def test_policy_on_device_writes_the_policy_outputs_into_the_env_data():
+    from tensordict import TensorDict
+
+    from conftest import make_chunk_policy
+
+    policy = make_chunk_policy()
+    wrapped = timing.PolicyOnDevice(policy, "cpu")
+    assert (wrapped.execute_horizon, wrapped.action_key, wrapped.generator) == \
+        (policy.execute_horizon, policy.action_key, policy.generator)
+    td = TensorDict({"observation": torch.randn(3, 3), "other": torch.zeros(3)}, [3], device="cpu")
+    out = wrapped(td)
+    assert out is td and td["action"].shape == (3, 2, 1) and td["other"].shape == (3,)
+    assert td[policy.transitions_key].batch_size == (3, 2)

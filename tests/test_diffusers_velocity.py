@@ -224,3 +224,50 @@ def test_custom_cond_keys():
     x, t = torch.randn(BATCH, 4, 4, 4), torch.rand(BATCH)
     with torch.no_grad():
         torch.testing.assert_close(net(x, t, renamed), default_net(x, t, cond))
+
+
+# bfloat16 autocast against float32, relative L2 error of the velocity: measured on CPU (torch 2.13) at most
+# 2.2e-2 (the digits' flux-tiny, 5 seeds x 16 latents; sd3-tiny 9.4e-3; these tiny transformers below 1e-2),
+# float16 at most 2.7e-3. The bounds leave about 2x.
+AUTOCAST_RELATIVE_TOLERANCE = {torch.bfloat16: 5e-2, torch.float16: 1e-2}
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bfloat16", "float16"])
+@pytest.mark.parametrize("make_transformer", [tiny_flux, tiny_sd3], ids=["flux", "sd3"])
+def test_autocast_velocity_is_float32_finite_and_close_to_the_float32_one(make_transformer, dtype):
+    net = DiffusersVelocity(make_transformer())
+    x, t, cond = torch.randn(BATCH, net.latent_channels, 4, 4), torch.tensor([0.9, 0.3]), make_cond()
+    full = net(x, t, cond)
+    net.autocast_dtype = dtype
+    half = net(x, t, cond)
+    assert half.dtype == torch.float32 and torch.isfinite(half).all()
+    relative = ((half - full).norm() / full.norm()).item()
+    assert 0.0 < relative < AUTOCAST_RELATIVE_TOLERANCE[dtype], relative  # it did run in half precision
+    half.square().mean().backward()  # and trains: the gradient reaches the float32 parameters
+    assert net.transformer.proj_out.weight.grad.dtype == torch.float32
+
+
+def test_digit_transformers_under_bfloat16_autocast_stay_close_to_float32():
+    from torchrl_tmpo.experiments.t2i_digits import digit_velocity
+
+    for model in ("flux-tiny", "sd3-tiny"):
+        torch.manual_seed(0)
+        net = digit_velocity(model)
+        x, t, labels = torch.randn(16, 1, 8, 8), torch.rand(16), torch.arange(16) % 10
+        full = net(x, t, labels)
+        net.autocast_dtype = "bfloat16"  # the --dtype name
+        half = net(x, t, labels)
+        assert net.autocast_dtype is torch.bfloat16 and half.dtype == torch.float32
+        relative = ((half - full).norm() / full.norm()).item()
+        assert relative < AUTOCAST_RELATIVE_TOLERANCE[torch.bfloat16], (model, relative)
+
+
+def test_autocast_dtype_is_not_saved_and_refuses_other_dtypes():
+    net = DiffusersVelocity(tiny_sd3(), autocast_dtype=torch.bfloat16)
+    plain = DiffusersVelocity(tiny_sd3())
+    assert net.state_dict().keys() == plain.state_dict().keys()
+    for no_autocast in (torch.float32, "float32", None):
+        net.autocast_dtype = no_autocast
+        assert net.autocast_dtype is None
+    with pytest.raises(ValueError, match="autocast_dtype"):
+        DiffusersVelocity(tiny_sd3(), autocast_dtype=torch.float64)

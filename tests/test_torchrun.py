@@ -9,6 +9,8 @@ updates.
 """
 
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -25,9 +27,17 @@ COMMON = ["--method", "matching_beta", "--pretrain-updates", "30", "--eval-sampl
 
 
 def _run(command: list[str], out: Path, cache: Path, *extra: str) -> None:
-    result = subprocess.run([*command, str(SCRIPT), "--out", str(out), "--cache", str(cache), *COMMON, *extra],
-                            capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert result.returncode == 0, result.stderr[-3000:]
+    # A session of its own: on a timeout the whole group goes (torchrun's workers too), none is left waiting.
+    process = subprocess.Popen([*command, str(SCRIPT), "--out", str(out), "--cache", str(cache), *COMMON, *extra],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                               start_new_session=True)
+    try:
+        _, stderr = process.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.communicate()
+        raise
+    assert process.returncode == 0, stderr[-3000:]
 
 
 def _weights(out: Path) -> dict[str, torch.Tensor]:

@@ -19,6 +19,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from tqdm import tqdm
 
+from torchrl_tmpo.experiments.device import to_device
 from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 from torchrl_tmpo.trainers.loop import train_step
 from torchrl_tmpo.trainers.replay import replay_train_step
@@ -50,6 +51,7 @@ def train_with_checkpoints(
     description: str | None = None,
     progress_postfix: Callable[[Mapping[str, float], float], Mapping[str, Any]] | None = None,
     replay_buffer=None,
+    device: torch.device | str | None = None,
 ) -> list[dict[str, float]]:
     """Trains ``loss_module`` on every batch of ``collector``, resuming ``run`` from ``checkpoint``.
 
@@ -87,6 +89,9 @@ def train_with_checkpoints(
             each update then trains on the fresh groups plus groups replayed from it
             (:func:`~torchrl_tmpo.trainers.replay_train_step`), and the buffer's state (its groups
             and its sampler's generator) is checkpointed with the run. None: on-policy updates.
+        device: move each collected batch to this device before the update (the loss module's,
+            ``--device``; a collector for a CPU simulator yields CPU batches); ``batch_metrics``
+            then reads the moved batch. None, or the batch's own device: the batch as collected.
 
     Returns:
         The curve: one row per update, those restored from the checkpoint included.
@@ -122,6 +127,8 @@ def train_with_checkpoints(
     progress = tqdm(collector, total=iterations, initial=start, desc=description or run, leave=False, disable=None)
     for iteration, batch in enumerate(progress, start):
         update_started = time.perf_counter()
+        if device is not None:
+            batch = to_device(batch, device)
         if replay_buffer is None:
             losses = train_step(loss_module, optimizer, batch, num_epochs=num_epochs)
         else:

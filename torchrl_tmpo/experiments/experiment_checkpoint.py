@@ -51,7 +51,8 @@ class ExperimentCheckpoint:
     state, curves so far) and :meth:`finish` with its results; :meth:`cache` stores values
     shared by runs (pre-trained weights). Each save also records the global random states
     and the logger's position (a TorchRL ``Logger``; a ``CSVLogger``'s files are cut back to
-    that position on resume). With ``resume=True`` the last checkpoint is loaded: finished
+    that position on resume; the other loggers get their saved state back, not their files: what
+    ``--resume`` does to each is in :mod:`torchrl_tmpo.experiments.experiment_logger`). With ``resume=True`` the last checkpoint is loaded: finished
     runs return their results from :meth:`finished`, and the interrupted run gets its state
     back from :meth:`progress`, after which it calls :meth:`restore_random_state` once it has
     rebuilt its objects (building modules draws from the global generator).

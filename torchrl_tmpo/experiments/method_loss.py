@@ -13,6 +13,7 @@ import copy
 from collections.abc import Collection, Mapping
 from typing import Any
 
+import torch
 from torch import nn
 from torchrl.data import ReplayBuffer
 
@@ -184,7 +185,8 @@ def method_loss(
 _REPLAY_KEYS = ("capacity", "groups")
 
 
-def method_replay_buffer(setting: Mapping[str, Any], seed: int) -> ReplayBuffer | None:
+def method_replay_buffer(setting: Mapping[str, Any], seed: int, *,
+                         device: torch.device | str = "cpu") -> ReplayBuffer | None:
     """The replay buffer a method setting asks for with its ``replay`` key, or None (on-policy).
 
     ``setting["replay"] = {"capacity": C, "groups": n}``: a buffer of the last ``C`` collected
@@ -195,6 +197,9 @@ def method_replay_buffer(setting: Mapping[str, Any], seed: int) -> ReplayBuffer 
     Args:
         setting: the method setting.
         seed: seeds the buffer's sampler.
+
+    Keyword Args:
+        device: where the groups are stored (the batches' device: ``--device``).
 
     Raises:
         ValueError: ``replay`` is not a dict with exactly the keys ``capacity`` and ``groups``.
@@ -209,4 +214,4 @@ def method_replay_buffer(setting: Mapping[str, Any], seed: int) -> ReplayBuffer 
         return None
     if not isinstance(replay, Mapping) or sorted(replay) != sorted(_REPLAY_KEYS):
         raise ValueError(f"setting key 'replay' must be a dict with the keys {list(_REPLAY_KEYS)}, got {replay!r}.")
-    return group_replay_buffer(replay["capacity"], replay["groups"], seed=seed)
+    return group_replay_buffer(replay["capacity"], replay["groups"], seed=seed, device=device)

@@ -16,6 +16,9 @@ from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS
 
 __all__ = ["add_script_arguments", "save_figure", "script_config", "seed_statistics", "write_json"]
 
+# What script_config leaves out: how a run is executed and where it logs, not what it computes.
+EXECUTION_ARGUMENTS = (*CHECKPOINT_ARGUMENTS, "logger")
+
 
 def add_script_arguments(parser: argparse.ArgumentParser, **arguments: Any) -> None:
     """Adds ``--<name>`` for each keyword, in order; the type is the default's.
@@ -44,15 +47,20 @@ def add_script_arguments(parser: argparse.ArgumentParser, **arguments: Any) -> N
 def script_config(args: argparse.Namespace) -> dict[str, Any]:
     """A script's arguments as JSON-ready data, without the ones that only steer execution.
 
-    Paths become strings; ``--resume`` and the checkpoint cadence are left out, so that a
-    resumed run records the same configuration as an uninterrupted one.
+    Paths and devices become strings (``--device`` is recorded: the numbers of a GPU run differ
+    from a CPU run's); ``--resume``, the checkpoint cadence and ``--logger`` (where the curves
+    are logged) are left out, so that a resumed run, or one logged elsewhere, records the same
+    configuration as an uninterrupted one.
 
     Examples:
-        >>> script_config(argparse.Namespace(out=Path("runs/x"), seed=0, resume=True))
+        >>> import torch
+        >>> script_config(argparse.Namespace(out=Path("runs/x"), seed=0, resume=True, logger="csv"))
         {'out': 'runs/x', 'seed': 0}
+        >>> script_config(argparse.Namespace(device=torch.device("cpu"), dtype="float32"))
+        {'device': 'cpu', 'dtype': 'float32'}
     """
-    return {key: str(value) if isinstance(value, Path) else value
-            for key, value in vars(args).items() if key not in CHECKPOINT_ARGUMENTS}
+    return {key: str(value) if isinstance(value, (Path, torch.device)) else value
+            for key, value in vars(args).items() if key not in EXECUTION_ARGUMENTS}
 
 
 def write_json(path: str | os.PathLike, data: Any, *, indent: int = 1) -> Path:

@@ -18,8 +18,15 @@ by :func:`torchrl_tmpo.modules.chunk_flow_policy`; ``load_policy`` of that folde
 What ``args`` (the example's parsed command line) must hold: ``out``, ``methods``,
 ``method_settings``, ``seeds``, ``first_seed``, ``iterations``, ``groups``, ``group_size``,
 ``horizon``, ``execute``, ``max_steps``, ``flow_steps``, ``noise_level``, ``lr``, ``demos``,
-``sft_updates``, ``eval_batches``, ``workers`` (1: collect in this process) and the checkpoint
-arguments of :meth:`~torchrl_tmpo.experiments.ExperimentCheckpoint.add_arguments`.
+``sft_updates``, ``eval_batches``, ``workers`` (1: collect in this process), ``device`` and ``logger``
+(:func:`~torchrl_tmpo.experiments.add_device_arguments`, :func:`~torchrl_tmpo.experiments.add_logger_argument`;
+a Namespace without them runs on the CPU and logs to CSV) and the checkpoint arguments of
+:meth:`~torchrl_tmpo.experiments.ExperimentCheckpoint.add_arguments`.
+
+With ``--device cuda`` the policies, their noise generators, the SFT fit, the losses and the replay
+buffers live on the GPU while the simulator stays on the CPU: the policy acts through
+:func:`~torchrl_tmpo.experiments.device.act_on_device` and each collected batch moves to the GPU
+before its update. The multi-process collector (``workers > 1``) collects on the CPU only.
 """
 
 from __future__ import annotations
@@ -34,11 +41,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.record.loggers.csv import CSVLogger
+from torchrl.record.loggers import Logger
 
 from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
 from torchrl_tmpo.experiments.checkpointed_training import train_with_checkpoints
+from torchrl_tmpo.experiments.device import act_on_device, add_device_arguments, same_device, seeded_generator
+from torchrl_tmpo.experiments.device import to_device
 from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
+from torchrl_tmpo.experiments.experiment_logger import add_logger_argument, make_logger
 from torchrl_tmpo.experiments.method_grid import run_method_grid
 from torchrl_tmpo.experiments.method_loss import method_loss, method_replay_buffer
 from torchrl_tmpo.experiments.script import save_figure, script_config, seed_statistics, write_json
@@ -105,6 +115,8 @@ def add_coverage_arguments(parser: argparse.ArgumentParser, *, methods: Sequence
     parser.add_argument("--eval-batches", type=int, default=defaults["eval_batches"],
                         help="evaluation batches of G x K episodes")
     parser.add_argument("--quick", action="store_true", help="a smoke run: 1 seed, few updates")
+    add_device_arguments(parser)
+    add_logger_argument(parser)
     ExperimentCheckpoint.add_arguments(parser, every=checkpoint_every)
 
 
@@ -134,9 +146,11 @@ def fit_sft_velocity(task: StrategyTask, args: argparse.Namespace, seed: int,
         if task.normalize_observations:
             net.set_observation_normalization(data["cond", "observation"])
         generator = torch.Generator().manual_seed(seed)
+        device = _device(args)
+        to_device(net, device)
 
-        def batch(size: int):
-            return data[torch.randint(len(data), (size,), generator=generator)]
+        def batch(size: int):  # drawn on the CPU (the same demonstrations on every device), fitted on the device
+            return to_device(data[torch.randint(len(data), (size,), generator=generator)], device)
 
         fit_flow_matching(net, batch, updates=args.sft_updates, batch_size=512, lr=2e-3, progress=True)
         return {"observation_dim": observation_dim, "weights": net.state_dict()}
@@ -165,9 +179,18 @@ def make_chunk_policy(task: StrategyTask, args: argparse.Namespace, net: ChunkVe
     """A copy of ``net`` sampled with the Flow-SDE (``"flow_sde"``) or Flow-Noise (``"flow_noise"``) kernel.
 
     Built by :func:`~torchrl_tmpo.modules.chunk_flow_policy` (the builder the saved policies name),
-    its noise generator seeded with ``seed``.
+    its noise generator seeded with ``seed``. On ``args.device`` (when there is one, and not the
+    CPU) the policy, its noise generator (seeded alike) included, lives on that device and acts on
+    the simulator's CPU data (:func:`~torchrl_tmpo.experiments.device.act_on_device`).
     """
-    return chunk_flow_policy(**_policy_config(task, args, net, seed, kernel), velocity_net=copy.deepcopy(net))
+    policy = chunk_flow_policy(**_policy_config(task, args, net, seed, kernel), velocity_net=copy.deepcopy(net))
+    device = _device(args)
+    if not same_device(device, "cpu"):
+        policy.to(device)
+        if policy.generator is not None:
+            policy.generator = seeded_generator(seed, device)
+        act_on_device(policy, device)
+    return policy
 
 
 def _run_metrics(task: StrategyTask, result: Mapping[str, Any]) -> dict[str, Any]:
@@ -191,6 +214,11 @@ def _save_run_policy(task: StrategyTask, args: argparse.Namespace, policy: Actio
                           "metrics": _run_metrics(task, result)})
 
 
+def _device(args: argparse.Namespace) -> torch.device:
+    """``args.device`` (``--device``), the CPU without one."""
+    return torch.device(getattr(args, "device", None) or "cpu")
+
+
 def _collector_arguments(task: StrategyTask, args: argparse.Namespace, group_size: int | None) -> dict:
     """G x K = groups x group-size episodes per batch; another ``group_size`` keeps G x K (fewer, larger groups)."""
     group_size = group_size or args.group_size
@@ -210,6 +238,9 @@ def _training_collector(task: StrategyTask, args: argparse.Namespace, policy, se
     total_groups = args.iterations * settings["groups_per_batch"]
     if args.workers == 1:
         return GroupedCollector(_make_env(task, args), policy, total_groups=total_groups, seed=seed, **settings)
+    if not same_device(_device(args), "cpu"):
+        raise ValueError(f"workers={args.workers} collects in CPU worker processes: with --device {_device(args)} "
+                         "collect in this process (workers 1).")
     if settings["groups_per_batch"] % args.workers:
         raise ValueError(f"workers ({args.workers}) must divide the groups per batch ({settings['groups_per_batch']}).")
     worker_env = functools.partial(task.make_env, settings["groups_per_batch"] // args.workers * settings["group_size"],
@@ -228,7 +259,9 @@ def _kl_to_start(batches: list, start_policy) -> float:
     for batch in batches:
         index, weight = batch["trajectories", "path_index"], batch["trajectories", "path_weight"]
         recorded = batch["transitions", "log_prob"]
-        start = start_policy.log_prob(batch["transitions"])
+        # The start policy scores on its own device (--device); the recorded batch stays where it was collected.
+        device = next(start_policy.parameters()).device
+        start = start_policy.log_prob(to_device(batch["transitions"], device)).to(recorded.device)
         used = torch.zeros_like(recorded, dtype=torch.bool).scatter(-1, index.flatten(-2), (weight > 0).flatten(-2))
         # Padding slots that no path reads may hold any value: they enter with weight 0.
         recorded, start = torch.where(used, recorded, 0.0), torch.where(used, start, 0.0)
@@ -267,7 +300,7 @@ def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: 
 
 
 def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
-           logger: CSVLogger, checkpoint: ExperimentCheckpoint) -> tuple:
+           logger: Logger, checkpoint: ExperimentCheckpoint) -> tuple:
     names = task.names
     torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
     kernel = setting.get("kernel", "flow_sde")
@@ -289,7 +322,8 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
                                    checkpoint=checkpoint, batch_metrics=batch_metrics,
                                    num_epochs=setting.get("num_epochs", 1), logger=logger,
                                    description=f"{name} seed {seed}", progress_postfix=postfix,
-                                   replay_buffer=method_replay_buffer(setting, seed))
+                                   replay_buffer=method_replay_buffer(setting, seed, device=_device(args)),
+                                   device=_device(args))
     data.shutdown()
     return policy, curve, start_policy, _policy_config(task, args, net, seed, kernel)
 
@@ -387,7 +421,7 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
     Args:
         task: the strategy task.
         args: the parsed command line (see the module docstring).
-        experiment: the CSV logger's experiment name.
+        experiment: the logger's experiment name (``--logger``; the CSV folder ``<out>/<experiment>``).
         title: the first line of the printed summary, formatted with ``seeds``, ``iterations`` and ``seconds``.
         table_width: the width of the table's method column.
         start_setting: what ``metrics.json`` records as the SFT policy's setting.
@@ -397,7 +431,7 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
     """
     torch.set_num_threads(1)  # small networks: one thread beats two fighting the simulator for two cores
     args.out.mkdir(parents=True, exist_ok=True)
-    logger = CSVLogger(exp_name=experiment, log_dir=str(args.out))
+    logger = make_logger(args, args.out, experiment)
     checkpoint = ExperimentCheckpoint.from_args(args, args.out, logger)
     started = time.perf_counter()  # this invocation's wall time (a resumed run counts from its restart)
 
@@ -446,6 +480,7 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
         "methods": {name: {"setting": r["setting"], **r["summary"]} for name, r in results.items()},
     }
     write_json(args.out / "metrics.json", metrics, indent=2)
+    logger.shutdown()  # flushes TensorBoard's events, ends a W&B / MLflow run (nothing more for CSV)
     _print_table(task, title.format(seeds=args.seeds, iterations=args.iterations, seconds=metrics["seconds"]),
                  metrics["methods"], table_width)
     print(f"wrote {args.out / 'metrics.json'} and plots")

@@ -36,6 +36,8 @@ _FLUX_PACK = 2
 # StableDiffusion3Pipeline feeds ``scheduler.timesteps = sigmas * num_train_timesteps``
 # (1000 for every SD3 scheduler config), so the SD3 transformer expects that scale.
 _SD3_TIMESTEP_SCALE = 1000.0
+# The dtypes (and their --dtype names) DiffusersVelocity's autocast_dtype accepts.
+_AUTOCAST_DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
 def _check_even_spatial(height: int, width: int, got: str) -> None:
@@ -183,13 +185,21 @@ class DiffusersVelocity(nn.Module):
             both embeddings (e.g. :class:`~torchrl_tmpo.modules.ClassPromptEmbedding`, which
             maps class labels ``[B]`` to learned embeddings: a class-conditional model whose
             "prompt" is the class). It becomes a submodule, trained with the transformer.
+        autocast_dtype: run the transformer under ``torch.autocast`` to this dtype
+            (``torch.bfloat16`` or ``torch.float16``, or the ``--dtype`` names ``"bfloat16"``,
+            ``"float16"``, ``"float32"``) on the latents' device; the
+            velocity is returned in the latents' dtype (float32 for a float32 sampler), so the
+            sampler's log-densities and a loss's group statistics stay in float32. ``None`` (or
+            float32): no autocast. A plain attribute (not in the state dict): it may be changed
+            after construction, and a saved policy loads with the default.
 
     Raises:
         ImportError: if diffusers is not installed.
         TypeError: if ``transformer`` is neither a Flux nor an SD3 transformer.
         ValueError: if ``guidance`` is missing for a guidance-distilled Flux model
             or given to a model without a guidance embedding, or if the
-            transformer does not predict as many channels as it reads.
+            transformer does not predict as many channels as it reads, or if
+            ``autocast_dtype`` is not a half-precision dtype.
 
     Examples:
         >>> import pytest
@@ -214,6 +224,10 @@ class DiffusersVelocity(nn.Module):
         >>> velocity.shape
         torch.Size([2, 4, 6, 8])
         >>> x_next = x + (0.25 - t).view(-1, 1, 1, 1) * velocity  # one Euler step
+        >>> net.autocast_dtype = torch.bfloat16  # the transformer in bfloat16, the velocity in float32
+        >>> half = net(x, t, cond)
+        >>> half.dtype, bool(torch.isfinite(half).all())
+        (torch.float32, True)
     """
 
     def __init__(
@@ -224,6 +238,7 @@ class DiffusersVelocity(nn.Module):
         prompt_embeds_key: NestedKey = "prompt_embeds",
         pooled_prompt_embeds_key: NestedKey = "pooled_prompt_embeds",
         cond_encoder: nn.Module | None = None,
+        autocast_dtype: torch.dtype | str | None = None,
     ) -> None:
         super().__init__()
         try:
@@ -272,10 +287,26 @@ class DiffusersVelocity(nn.Module):
         self.prompt_embeds_key = prompt_embeds_key
         self.pooled_prompt_embeds_key = pooled_prompt_embeds_key
         self.cond_encoder = cond_encoder
+        self.autocast_dtype = autocast_dtype
         # Unpacked latent channels: Flux packs C channels into C * 4 before the transformer.
         self.latent_channels = config.in_channels
         if self.is_flux:
             self.latent_channels //= _FLUX_PACK**2
+
+    @property
+    def autocast_dtype(self) -> torch.dtype | None:
+        """The transformer's autocast dtype (``torch.bfloat16`` / ``torch.float16``), or None: no autocast."""
+        return self._autocast_dtype
+
+    @autocast_dtype.setter
+    def autocast_dtype(self, dtype: torch.dtype | str | None) -> None:
+        if isinstance(dtype, str):
+            dtype = None if dtype == "float32" else _AUTOCAST_DTYPES.get(dtype, dtype)
+        if dtype == torch.float32:
+            dtype = None
+        if dtype is not None and dtype not in _AUTOCAST_DTYPES.values():
+            raise ValueError(f"autocast_dtype must be torch.bfloat16, torch.float16 or None (float32), got {dtype!r}.")
+        self._autocast_dtype = dtype
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: TensorDictBase | torch.Tensor) -> torch.Tensor:
         """Predicts the velocity ``noise - x_data`` at ``(x, t)``.
@@ -288,7 +319,7 @@ class DiffusersVelocity(nn.Module):
                 ``cond_encoder``, whatever it reads (e.g. class labels ``[B]``).
 
         Returns:
-            The velocity, shaped like ``x``.
+            The velocity, shaped like ``x``, in ``x``'s dtype (also under ``autocast_dtype``).
 
         Raises:
             ValueError: if ``x``, ``t`` or the embeddings have the wrong shape, or a
@@ -306,7 +337,19 @@ class DiffusersVelocity(nn.Module):
         if self.cond_encoder is not None:
             cond = self.cond_encoder(cond)
         prompt_embeds, pooled_prompt_embeds = self._read_cond(cond, batch)
+        if self._autocast_dtype is None:
+            return self._velocity(x, t, prompt_embeds, pooled_prompt_embeds)
+        with torch.autocast(device_type=x.device.type, dtype=self._autocast_dtype):
+            velocity = self._velocity(x, t, prompt_embeds, pooled_prompt_embeds)
+        return velocity.to(x.dtype)
 
+    def _velocity(
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        prompt_embeds: torch.Tensor,
+        pooled_prompt_embeds: torch.Tensor,
+    ) -> torch.Tensor:
         if self.is_flux:
             return self._flux_velocity(x, t, prompt_embeds, pooled_prompt_embeds)
         return self.transformer(
