@@ -1,7 +1,7 @@
 """Losses over trajectory groups: Uni-TMPO matching, trajectory balance and the reward-max baseline."""
 
 from torchrl_tmpo.objectives import functional
-from torchrl_tmpo.objectives.common import TrajectoryGroupLoss
+from torchrl_tmpo.objectives.common import VALIDATION_MODES, TrajectoryGroupLoss
 from torchrl_tmpo.objectives.flow_grpo import FlowGRPOLoss
 from torchrl_tmpo.objectives.flow_matching_bc import FlowMatchingBCLoss, fit_flow_matching
 from torchrl_tmpo.objectives.trajectory_balance import TrajectoryBalanceLoss
@@ -19,6 +19,7 @@ __all__ = [
     "TrajectoryBalanceLoss",
     "TrajectoryGroupLoss",
     "TrajectoryMatchingLoss",
+    "VALIDATION_MODES",
     "fit_flow_matching",
     "functional",
 ]

@@ -9,10 +9,12 @@ gradient from that same function with autograd.
 from __future__ import annotations
 
 import inspect
+import operator
 import warnings
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
@@ -45,12 +47,27 @@ from torchrl_tmpo.objectives.functional import (
 )
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_two_pass_loss
 
-__all__ = ["GroupBatch", "TrajectoryGroupLoss"]
+__all__ = ["VALIDATION_MODES", "GroupBatch", "TrajectoryGroupLoss", "batch_constant"]
 
 _SCORE_REDUCTIONS = ("sum", "mean")
 _TRUST_REGION_MODES = ("mask", "lagrange")
 #: Bounds of the trust region's Lagrange multiplier (``trust_region_mode="lagrange"``).
 TRUST_REGION_MULTIPLIER_BOUNDS = (1e-6, 1e6)
+VALIDATION_MODES = ("always", "once_per_batch", "first_batch", "never")
+"""When a loss checks the values of its batches (the ``validate`` argument of every loss):
+
+* ``"always"`` (default): every forward validates its batch and the actor's scores (two host reads;
+  ``micro_batch`` adds one per ``backward()``).
+* ``"once_per_batch"``: each batch is validated once (its entries by
+  :meth:`~TrajectoryGroupLoss.cache_batch` or its first forward, the actor's scores by its first
+  forward) and what the loss derived from it is recorded on the batch; the later forwards on that
+  same batch (PPO-style epochs) validate nothing and read nothing back.
+* ``"first_batch"``: the first batch the loss runs a forward on is validated as with
+  ``"once_per_batch"`` (a wiring check: keys, shapes, reductions, values), the others never are.
+* ``"never"``: no value check and no host read in any forward.
+
+See :class:`TrajectoryGroupLoss` (*Validation and the fast path*) for what a record holds and when
+it is discarded."""
 
 _UNCACHED_BEHAVIOUR = (
     "{loss}: the behaviour moments of the trust region could not be cached in this batch ({why}), so each "
@@ -83,10 +100,20 @@ class GroupBatch(NamedTuple):
             here; every later use reads this mask).
         used: ``[*groups, U]`` boolean, transitions some path reads with a non-zero weight.
         used_index: ``[num_used]`` long indices of the used transitions in
-            ``transitions.reshape(-1)``, or None when every transition is used.
-        num_used: how many transitions are used (a Python int, read in the validation sync).
+            ``transitions.reshape(-1)``, or None when every transition is scored.
+        num_used: how many transitions are used: a Python int read back in the validation
+            sync, or a 0-dim long tensor where it was not read back (``mask_unused``).
         reference_scores: ``[*groups, K]`` path scores of the reference actor's log-densities
             (detached, checked finite), for the losses that read them; None otherwise.
+        mask_unused: True where the count of used transitions was not read back (a forward
+            with ``validate="never"`` on a batch without a record): every transition is then
+            scored and the unused ones are masked out with ``used`` (``used_index`` is None).
+        sync_free: True on the fast path: this forward reads nothing back to the host, so
+            it skips the checks of the actor's scores, and a ``micro_batch`` backward
+            recomputes every transition instead of searching for those with a non-zero
+            coefficient.
+        memo: the per-batch constants of the fast path (:func:`batch_constant`), kept with
+            the batch's record for its later forwards; None: computed on every forward.
     """
 
     transitions: TensorDictBase
@@ -97,8 +124,147 @@ class GroupBatch(NamedTuple):
     informative: torch.Tensor
     used: torch.Tensor
     used_index: torch.Tensor | None
-    num_used: int
+    num_used: int | torch.Tensor
     reference_scores: torch.Tensor | None = None
+    mask_unused: bool = False
+    sync_free: bool = False
+    memo: dict | None = None
+
+
+_Value = TypeVar("_Value")
+
+
+def _tensor_version(tensor: torch.Tensor) -> int | None:
+    """The version counter, which every in-place change of the tensor (or of a view of it) increments."""
+    try:
+        return tensor._version
+    except RuntimeError:  # an inference tensor has none (and is read-only outside inference mode)
+        return None
+
+
+def _state(values: Sequence[object]) -> tuple:
+    """What :func:`_same_state` compares of some values: tensors by identity and version counter,
+    anything else (None, numbers, strings, dtypes) by ``==``."""
+    tensors = tuple(value for value in values if isinstance(value, torch.Tensor))
+    plain = tuple(None if isinstance(value, torch.Tensor) else value for value in values)
+    return tensors, tuple(map(_tensor_version, tensors)), plain
+
+
+def _same_state(recorded: tuple, current: tuple) -> bool:
+    """Whether two :func:`_state` are equal. Tensors are never compared with ``==`` (elementwise, and a
+    host read to use)."""
+    return (recorded[1] == current[1] and recorded[2] == current[2] and len(recorded[0]) == len(current[0])
+            and all(map(operator.is_, recorded[0], current[0])))
+
+
+def batch_constant(batch: GroupBatch, name: str, compute: Callable[[], _Value], *depends_on: Any) -> _Value:
+    """``compute()``, once per batch on the fast path (memoized in ``batch.memo``), else on every call.
+
+    For the values of a loss's forward that depend on the batch and on ``depends_on`` only (the
+    loss's coefficients and settings), never on the actor's parameters: the matching loss's
+    target, the group advantages, the reference's path scores. A tensor in ``depends_on`` (a
+    schedulable buffer) is compared by identity and version counter, so an in-place update such
+    as ``loss.beta = 0.5`` recomputes the value; anything else by ``==``.
+
+    Args:
+        batch: the forward's batch; without a ``memo`` (``validate="always"``), ``compute()`` is
+            simply called.
+        name: the value's name, unique within a loss.
+        compute: computes the value (no argument).
+        *depends_on: what the value depends on besides the batch.
+
+    Returns:
+        ``compute()``'s value, or the one memoized for the same ``depends_on``.
+
+    Examples:
+        >>> batch = GroupBatch(None, torch.zeros(1, 2), None, None, None, None, None, None, 2, memo={})
+        >>> calls = []
+        >>> def double():
+        ...     calls.append(1)
+        ...     return 2 * batch.reward
+        >>> beta = torch.tensor(1.0)
+        >>> _ = batch_constant(batch, "doubled", double, beta), batch_constant(batch, "doubled", double, beta)
+        >>> len(calls)  # computed once
+        1
+        >>> beta.fill_(2.0)  # an in-place update: the memo is stale
+        tensor(2.)
+        >>> _ = batch_constant(batch, "doubled", double, beta)
+        >>> len(calls)
+        2
+    """
+    memo = batch.memo
+    if memo is None:
+        return compute()
+    state = _state(depends_on)
+    memoized = memo.get(name)
+    if memoized is not None and _same_state(memoized[0], state):
+        return memoized[1]
+    value = compute()
+    memo[name] = (state, value)
+    return value
+
+
+@dataclass(eq=False)
+class _BatchRecord:
+    """What a loss derived from one batch object, for its later forwards (see ``validate``).
+
+    Attributes:
+        signature: the loss settings the batch was read with (keys, reduction, reward_eps, ...).
+        entries: every leaf of the batch with its version, and the batch sizes (:func:`_batch_state`).
+        coefficients: the validated coefficients (``beta``, ...) and their versions (:func:`_state`).
+        batch: the :class:`GroupBatch` of the later forwards (``sync_free``, with the memo).
+        validated: whether the batch's entries were checked.
+        scores_checked: whether a forward checked the actor's scores on it too (the first forward
+            after :meth:`~TrajectoryGroupLoss.cache_batch` does).
+    """
+
+    signature: tuple
+    entries: tuple
+    coefficients: tuple
+    batch: GroupBatch
+    validated: bool
+    scores_checked: bool = False
+
+
+def _batch_state(tensordict: TensorDictBase, transitions_key: NestedKey) -> tuple:
+    """Every leaf of a batch with its version counter, and the batch sizes: what a record is made from
+    (compared by :func:`_same_state`).
+
+    Any entry replaced, added, removed or modified in place (a view of it included) changes it.
+    """
+    leaves = tuple(tensordict.values(True, True))
+    try:
+        versions = tuple([leaf._version for leaf in leaves])
+    except (AttributeError, RuntimeError):  # a non-tensor leaf, an inference tensor
+        versions = tuple(_tensor_version(leaf) if isinstance(leaf, torch.Tensor) else None for leaf in leaves)
+    transitions = tensordict.get(transitions_key, None)
+    sizes = (tuple(tensordict.batch_size),
+             tuple(transitions.batch_size) if isinstance(transitions, TensorDictBase) else None)
+    return leaves, versions, sizes
+
+
+class _BatchRecords(weakref.WeakKeyDictionary):
+    """``loss -> _BatchRecord``, held by the batch object itself (see ``validate``).
+
+    A copy of the batch (``clone``, indexing, ``to``, a replay buffer's sample) is another object and
+    starts without records; pickled or deep-copied, the records are dropped.
+    """
+
+    def __reduce__(self):
+        return (_BatchRecords, ())
+
+    def __deepcopy__(self, memo: dict) -> _BatchRecords:
+        return _BatchRecords()
+
+
+#: The attribute of a batch (TensorDict) object that holds its records; not an entry, so that no
+#: copy, replay buffer or concatenation carries it along.
+_RECORDS_ATTRIBUTE = "_torchrl_tmpo_batch_records"
+
+
+def _detached(value: torch.Tensor) -> torch.Tensor:
+    """``value.detach()``, without a new tensor for a diagnostic computed without a graph (most are)."""
+    return value.detach() if value.requires_grad else value
 
 
 def _check_and_read(checks: Sequence[DeferredCheck], values: Sequence[torch.Tensor]) -> list[int]:
@@ -183,6 +349,38 @@ class TrajectoryGroupLoss(LossModule):
     the count of used transitions, then the score checks); ``micro_batch`` adds one per
     ``backward()``.
 
+    **Validation and the fast path** (``validate``). By default (``"always"``) every forward
+    validates as above. With ``"once_per_batch"`` each batch is validated once: its entries by
+    :meth:`cache_batch` (call it right after collection) or by its first forward, the actor's
+    scores by its first forward. The loss records on the batch object what it derived from it:
+    the outcome, the count and index of the used transitions, the rewards and masks it read,
+    the reference's path scores and the per-batch constants of the loss's math (its target,
+    the group advantages: :func:`batch_constant`). The later forwards on that same object read
+    the record: no value check and no host read, in the forward nor in the backward (the fast
+    path), and the same loss values and gradients (bitwise; a ``micro_batch`` backward then
+    recomputes every used transition instead of those with a non-zero coefficient, so its
+    gradient can differ in the last bits). ``"first_batch"`` validates the first batch
+    the loss runs a forward on and no other; ``"never"`` validates none. Without validation,
+    :meth:`cache_batch` still reads back the count of used transitions (one host read) so that
+    the forwards score those only; a forward on a batch without a record reads nothing and
+    scores every transition, the unused ones masked out (their entries must then be valid
+    inputs of the actor, as the collectors' padding is). The checks that raise without reading
+    a value (missing entries, shapes, dtypes) run whenever a batch is read, in every mode. On
+    the fast path a non-finite score (a diverged actor) shows as a NaN loss, not an error.
+
+    A record belongs to the TensorDict object passed and to this loss; it is an attribute of
+    the object, not an entry, so no copy, replay buffer or concatenation carries it. It is
+    discarded, and the batch read (and validated) again, as soon as any leaf of the batch was
+    replaced, added, removed or modified in place (``td[key] = ...``, ``td[key][0] = ...``:
+    tensors are compared by identity and version counter, which every in-place change of a
+    tensor or of a view of it increments), when ``set_keys``, ``score_reduction``,
+    ``reward_eps`` or the reference actor changed, or, in the modes that validate, when a
+    validated coefficient (``beta``, ``clip_epsilon``) was updated (``loss.beta = 0.5`` is in
+    place). A copy (``clone``, indexing, minibatches, ``to(device)``) is a new batch. What a
+    record cannot see: a change through ``tensor.data`` (which bypasses the version counter)
+    and inside a non-tensor entry. A flat layout is regrouped once, on its first forward. A
+    forward in inference mode records nothing.
+
     With ``trust_region`` (delta), several epochs on one batch (PPO-style reuse) stay
     within delta nats per transition of the behaviour policy ``pi_b``, the policy that
     collected the batch, instead of fitting the K samples' weights exactly. The distance
@@ -245,6 +443,8 @@ class TrajectoryGroupLoss(LossModule):
         trust_region_mode: ``"mask"`` (default) or ``"lagrange"`` (see above).
         trust_region_multiplier: the initial Lagrange multiplier of ``"lagrange"`` (default
             1.0, within ``[1e-6, 1e6]``); only with ``trust_region_mode="lagrange"``.
+        validate: when batches are validated, one of :data:`VALIDATION_MODES`: ``"always"``
+            (default), ``"once_per_batch"``, ``"first_batch"`` or ``"never"`` (see above).
 
     Examples:
         A new loss (here: minus the mean score of each group's best trajectory):
@@ -265,6 +465,14 @@ class TrajectoryGroupLoss(LossModule):
         >>> two_pass = BestOfGroupLoss(actor, micro_batch=5)(td)["loss_best"]
         >>> torch.allclose(one_pass, two_pass), two_pass.requires_grad
         (True, True)
+
+        The fast path: a batch validated once (here by :meth:`cache_batch`), whose epochs then
+        read nothing back to the host:
+
+        >>> fast = BestOfGroupLoss(actor, validate="once_per_batch")
+        >>> batch = fast.cache_batch(td)
+        >>> [torch.equal(fast(batch)["loss_best"], one_pass) for epoch in range(2)]
+        [True, True]
     """
 
     term_keys: tuple[str, ...] = ()
@@ -332,10 +540,14 @@ class TrajectoryGroupLoss(LossModule):
         trust_region: float | None = None,
         trust_region_mode: str = "mask",
         trust_region_multiplier: float | None = None,
+        validate: str = "always",
     ) -> None:
         super().__init__()
         # bool is an int subclass: micro_batch=True would silently mean chunks of 1 (refused).
         micro_batch = check_integer("micro_batch", micro_batch, minimum=1, allow_none=True)
+        self.validate = validate
+        # validate="first_batch": set once a forward validated its batch and the actor's scores on it.
+        self._validated_a_batch = False
         if not callable(getattr(actor, "log_prob", None)):
             raise TypeError(
                 f"{type(self).__name__} needs an actor with a log_prob(transitions) method; "
@@ -428,6 +640,28 @@ class TrajectoryGroupLoss(LossModule):
         self.register_coeff_buffer("kl_to_ref_coeff", kl_to_ref_coeff)
 
     @property
+    def validate(self) -> str:
+        """When batches are validated, one of :data:`VALIDATION_MODES`; assignable (checked on assignment).
+
+        Examples:
+            >>> from torchrl_tmpo import TrajectoryMatchingLoss
+            >>> from torchrl_tmpo.toys import GaussianStepActor
+            >>> loss = TrajectoryMatchingLoss(GaussianStepActor(event_dim=2))
+            >>> loss.validate
+            'always'
+            >>> loss.validate = "first_batch"  # e.g. once a first run validated the pipeline
+            >>> loss.validate = "sometimes"
+            Traceback (most recent call last):
+            ...
+            ValueError: validate must be one of ('always', 'once_per_batch', 'first_batch', 'never'), got 'sometimes'.
+        """
+        return self._validate
+
+    @validate.setter
+    def validate(self, mode: str) -> None:
+        self._validate = check_choice("validate", mode, VALIDATION_MODES)
+
+    @property
     def functional(self) -> bool:
         return False
 
@@ -486,15 +720,7 @@ class TrajectoryGroupLoss(LossModule):
             A TensorDict of scalars with the keys :attr:`out_keys`: ``loss_*`` entries are
             differentiable, the others detached.
         """
-        trust_region = self.trust_region is not None
-        batch = self._read_groups(
-            tensordict, read_sample_log_prob=self._reads_sample_log_prob, read_behaviour_moments=trust_region
-        )
-        if trust_region:
-            batch = self._with_behaviour_moments(batch, tensordict)
-        if self._reads_reference_log_prob:
-            reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
-            batch = batch._replace(reference_scores=reference_scores)
+        batch, record = self._forward_batch(tensordict)
         batch = self._prepare_batch(batch)
         trust_kl, frozen = self._trust_region_mask(batch)
         if self.micro_batch is None or not torch.is_grad_enabled():
@@ -512,10 +738,106 @@ class TrajectoryGroupLoss(LossModule):
         out = {key: value for key, value in terms.items() if key.startswith("loss_")}
         out.update(reference_kl)
         out.update({key: value for key, value in trust.items() if key.startswith("loss_")})
-        out.update({key: value.detach() for key, value in terms.items() if not key.startswith("loss_")})
-        out.update({key: value.detach() for key, value in trust.items() if not key.startswith("loss_")})
+        out.update({key: _detached(value) for key, value in terms.items() if not key.startswith("loss_")})
+        out.update({key: _detached(value) for key, value in trust.items() if not key.startswith("loss_")})
         self._after_forward(out)
+        if record is not None:  # kept only now: this forward's checks (the reference scores' included) passed
+            record.scores_checked = record.scores_checked or not batch.sync_free
+            self._store_record(tensordict, record)
+        if not batch.sync_free:  # a validated batch, the actor's scores included
+            self._validated_a_batch = True
         return TensorDict(out, batch_size=[])
+
+    # ------------------------------------------------------------------ validation records (the fast path)
+
+    @property
+    def _validates_next_batch(self) -> bool:
+        """Whether a batch without a record is validated in this loss's ``validate`` mode."""
+        mode = self.validate
+        return mode in ("always", "once_per_batch") or (mode == "first_batch" and not self._validated_a_batch)
+
+    def _read_batch(self, tensordict: TensorDictBase, *, validate: bool = True, count: bool = True) -> GroupBatch:
+        """:meth:`_read_groups` with what this loss reads (the recorded log-densities, behaviour moments)."""
+        return self._read_groups(
+            tensordict, read_sample_log_prob=self._reads_sample_log_prob,
+            read_behaviour_moments=self.trust_region is not None, validate=validate, count=count,
+        )
+
+    def _complete_batch(self, batch: GroupBatch, tensordict: TensorDictBase, *, recorded: bool = False) -> GroupBatch:
+        """The batch with what every forward compares against: the behaviour moments, the reference scores.
+
+        ``recorded``: the batch goes into a record, which keeps the moments computed here even
+        where the batch cannot (a locked batch, a flat layout).
+        """
+        if self.trust_region is not None:
+            batch = self._with_behaviour_moments(batch, tensordict, recorded=recorded)
+        if self._reads_reference_log_prob:
+            reference_scores = path_scores(self._reference_log_prob(batch), batch.path_index, batch.path_weight)
+            batch = batch._replace(reference_scores=reference_scores)
+        return batch
+
+    def _forward_batch(self, tensordict: TensorDictBase) -> tuple[GroupBatch, _BatchRecord | None]:
+        """This forward's batch, and the record to keep once the forward succeeded (None: nothing to keep).
+
+        ``"always"``: read and validated. Otherwise the batch's record when it has a current one
+        (no check, no host read; a validating mode checks the actor's scores once, on the first
+        forward after :meth:`cache_batch`), else the batch read (validated or not, per
+        ``validate``) with a fresh memo, to be recorded. Nothing is recorded in inference mode:
+        the record's tensors would be inference tensors, which a later forward with autograd
+        could not use.
+        """
+        if self.validate == "always":
+            return self._complete_batch(self._read_batch(tensordict), tensordict), None
+        validating = self._validates_next_batch
+        record = self._current_record(tensordict, validating)
+        if record is not None:
+            if validating and not record.scores_checked:
+                return record.batch._replace(sync_free=False), record
+            return record.batch, None
+        recording = not torch.is_inference_mode_enabled()
+        batch = self._read_batch(tensordict, validate=validating, count=validating)
+        batch = batch._replace(sync_free=not validating, memo={} if recording else None)
+        batch = self._complete_batch(batch, tensordict, recorded=recording)
+        return batch, (self._new_record(tensordict, batch, validated=validating) if recording else None)
+
+    def _record_signature(self) -> tuple:
+        """The settings a batch is read with: a record made under others is discarded."""
+        return (tuple(vars(self.tensor_keys).values()), self.score_reduction, self.reward_eps,
+                self.trust_region is not None, self._reads_sample_log_prob, self._reads_reference_log_prob,
+                self.reference_actor)
+
+    #: The schedulable coefficients that the validation checks (:meth:`_coefficient_checks`): updating
+    #: one in place discards the records of the modes that validate (``"once_per_batch"``).
+    _validated_coefficients: tuple[str, ...] = ()
+
+    def _coefficient_state(self) -> tuple:
+        return _state([self._buffers[name] for name in self._validated_coefficients])
+
+    def _new_record(self, tensordict: TensorDictBase, batch: GroupBatch, *, validated: bool) -> _BatchRecord:
+        """The record of a batch just read (taken after the loss wrote its caches into the batch)."""
+        return _BatchRecord(self._record_signature(), _batch_state(tensordict, self.tensor_keys.transitions),
+                            self._coefficient_state(), batch._replace(sync_free=True), validated)
+
+    def _current_record(self, tensordict: TensorDictBase, validating: bool) -> _BatchRecord | None:
+        """``tensordict``'s record for this loss, if it has one that is still current (see ``validate``)."""
+        records = getattr(tensordict, "__dict__", {}).get(_RECORDS_ATTRIBUTE)
+        record = None if records is None else records.get(self)
+        if record is None or (validating and not record.validated):  # e.g. made before validate changed
+            return None
+        if record.signature != self._record_signature() or not _same_state(
+                record.entries, _batch_state(tensordict, self.tensor_keys.transitions)):
+            return None
+        # The coefficients matter to the modes that validate only: the others check none.
+        if validating and not _same_state(record.coefficients, self._coefficient_state()):
+            return None
+        return record
+
+    def _store_record(self, tensordict: TensorDictBase, record: _BatchRecord) -> None:
+        try:
+            records = tensordict.__dict__.setdefault(_RECORDS_ATTRIBUTE, _BatchRecords())
+        except AttributeError:  # an object without a __dict__ keeps no record: it is read on every forward
+            return
+        records[self] = record
 
     def _after_forward(self, out: dict[str, torch.Tensor]) -> None:
         """Controller updates after each forward (subclasses extend): the Lagrange multiplier's dual step.
@@ -560,11 +882,23 @@ class TrajectoryGroupLoss(LossModule):
         before splitting the batch into minibatches (each minibatch is a copy: what a forward
         caches there is lost with it). Nothing to cache: the batch is returned unchanged.
 
+        With ``validate`` other than ``"always"``, it also records the batch for the fast path
+        (see :class:`TrajectoryGroupLoss`): it validates the batch's entries (per ``validate``;
+        the reference scores are checked finite too) and reads back the count of used
+        transitions, one host read (two with reference scores) here instead of two in every
+        forward. With ``"once_per_batch"`` the first forward on this batch object then checks the
+        actor's scores (one host read) and the later ones read nothing back; with ``"never"``
+        (or ``"first_batch"`` after the first batch) no forward reads anything back.
+
         Args:
             tensordict: a grouped trajectory-group batch.
 
         Returns:
             ``tensordict``, with the entries written in place.
+
+        Raises:
+            ValueError: with a ``validate`` other than ``"always"``, for a flat layout, and as
+                a forward does for a batch that fails validation.
 
         Examples:
             >>> import copy
@@ -578,11 +912,42 @@ class TrajectoryGroupLoss(LossModule):
             >>> batch = loss.cache_batch(next(iter(collector)))
             >>> sorted(key for key in batch["transitions"].keys() if key.startswith(("reference", "behaviour")))
             ['behaviour_loc', 'behaviour_scale', 'reference_log_prob']
+            >>> fast = TrajectoryMatchingLoss.recommended(actor, copy.deepcopy(actor), trust_region=0.01,
+            ...                                           validate="once_per_batch")
+            >>> batch = fast.cache_batch(batch)  # validated and recorded: its epochs read nothing back
+            >>> torch.equal(fast(batch)["loss_tm"], loss(batch)["loss_tm"])
+            True
         """
+        if self.validate == "always":
+            if self._reads_reference_log_prob:
+                self.cache_reference_log_prob(tensordict)
+            if self.trust_region is not None:
+                self.cache_behaviour_moments(tensordict)
+            return tensordict
+        if self._is_flat_layout(tensordict):
+            raise ValueError(
+                "cache_batch needs the grouped layout; a flat layout (with "
+                f"{self.tensor_keys.group_id!r}) is regrouped into a new TensorDict on every call, which "
+                "would not keep the cache. Regroup it once with torchrl_tmpo.data.group_by_id."
+            )
+        validating = self._validates_next_batch
+        # The cached entries are recomputed (as cache_reference_log_prob and cache_behaviour_moments do), so
+        # the recorded ones are not checked first.
+        batch = self._read_groups(tensordict, read_sample_log_prob=self._reads_sample_log_prob,
+                                  validate=validating, count=True)
+        keys = self.tensor_keys
         if self._reads_reference_log_prob:
-            self.cache_reference_log_prob(tensordict)
+            batch.transitions.set(keys.reference_log_prob, self._compute_reference_log_prob(batch))
         if self.trust_region is not None:
-            self.cache_behaviour_moments(tensordict)
+            loc, scale = self._compute_behaviour_moments(batch)
+            batch.transitions.set(keys.behaviour_loc, loc)
+            batch.transitions.set(keys.behaviour_scale, scale)
+        recording = not torch.is_inference_mode_enabled()
+        batch = self._complete_batch(batch._replace(memo={} if recording else None), tensordict, recorded=recording)
+        if validating and batch.reference_scores is not None:
+            raise_first_failure([self._reference_score_check(batch.reference_scores)])
+        if recording:  # the first forward on it checks the actor's scores (validate="once_per_batch")
+            self._store_record(tensordict, self._new_record(tensordict, batch, validated=validating))
         return tensordict
 
     def _log_prob(self, batch: GroupBatch) -> torch.Tensor:
@@ -590,9 +955,10 @@ class TrajectoryGroupLoss(LossModule):
         return self._per_transition(self._transition_log_prob, batch, fill=self._unused_log_prob(batch))
 
     def _checked_loss_terms(self, log_prob: torch.Tensor, batch: GroupBatch) -> dict[str, torch.Tensor]:
-        """Scores, checks the scores (one host sync), then :meth:`loss_terms`."""
+        """Scores, checks the scores (one host sync; not on the fast path), then :meth:`loss_terms`."""
         scores = path_scores(log_prob, batch.path_index, batch.path_weight)
-        self._check_scores(scores, batch.informative, batch.reference_scores)
+        if not batch.sync_free:
+            self._check_scores(scores, batch.informative, batch.reference_scores)
         return self.loss_terms(log_prob, scores, batch)
 
     def _two_pass_terms(
@@ -704,6 +1070,8 @@ class TrajectoryGroupLoss(LossModule):
         *,
         read_sample_log_prob: bool = False,
         read_behaviour_moments: bool = False,
+        validate: bool = True,
+        count: bool = True,
     ) -> GroupBatch:
         """Reads and validates one batch; every value check, and the count of used
         transitions, cost one host sync in all.
@@ -716,43 +1084,51 @@ class TrajectoryGroupLoss(LossModule):
             read_behaviour_moments: the loss has a trust region: when the batch holds
                 cached behaviour moments, check their shapes, and that they are finite
                 (the std > 0) at the used transitions.
+            validate: run the value checks (the structural ones, which read no value, always run).
+            count: read the count of used transitions back (implied by ``validate``), so that
+                only those are scored; without it, nothing is read back and the batch scores
+                every transition, the unused ones masked (``mask_unused``).
         """
         keys = self.tensor_keys
         if self._is_flat_layout(tensordict):
             tensordict = group_by_id(tensordict, keys=keys)
-        transitions, reward, path_index, path_weight, checks = read_layout(tensordict, keys)
+        transitions, reward, path_index, path_weight, layout_checks = read_layout(tensordict, keys)
         reward_name = repr(keys.episode_reward)
         if reward.ndim == 0 or reward.shape[-1] < 2:
             raise ValueError(
                 f"{reward_name} has shape {tuple(reward.shape)}: a group needs K >= 2 "
                 "members along the last dimension."
             )
-        checks.append(non_finite_check(reward, reward_name, "rewards and scores must be finite"))
-        sample_log_prob = None
-        if read_sample_log_prob:
-            sample_log_prob = self._recorded_log_prob(transitions)
-            checks.append(
-                non_finite_check(
-                    sample_log_prob,
-                    f"{keys.sample_log_prob!r} inside {keys.transitions!r} (the sampling-time log-density)",
-                    "recorded log-densities must be finite",
+        sample_log_prob = self._recorded_log_prob(transitions) if read_sample_log_prob else None
+        checks = []  # the value checks (read_layout's are built either way: unused without validate)
+        if validate:
+            checks = [*layout_checks, non_finite_check(reward, reward_name, "rewards and scores must be finite")]
+            if sample_log_prob is not None:
+                checks.append(
+                    non_finite_check(
+                        sample_log_prob,
+                        f"{keys.sample_log_prob!r} inside {keys.transitions!r} (the sampling-time log-density)",
+                        "recorded log-densities must be finite",
+                    )
                 )
-            )
-            checks.extend(self._reduction_checks(transitions))
-        checks.extend(self._coefficient_checks())
+                checks.extend(self._reduction_checks(transitions))
+            checks.extend(self._coefficient_checks())
         num_transitions = transitions.batch_size[-1]
         # Indices clamped: they are not validated before the sync either, and an out-of-range
         # scatter would fail (or assert on a GPU) before the check could name them.
         used = used_transitions(path_index.clamp(0, num_transitions - 1), path_weight, num_transitions)
         if read_behaviour_moments:
-            checks.extend(self._behaviour_moment_checks(transitions, used))
-        (num_used,) = _check_and_read(checks, [used.sum()])
-        used_index = None
-        if num_used < used.numel():
-            used_index = _indices_of(used.reshape(-1), num_used)
+            checks.extend(self._behaviour_moment_checks(transitions, used, values=validate))
+        used_index, mask_unused = None, False
+        if validate or count:
+            (num_used,) = _check_and_read(checks, [used.sum()])
+            if num_used < used.numel():
+                used_index = _indices_of(used.reshape(-1), num_used)
+        else:  # nothing read back: every transition is scored, the unused ones masked
+            num_used, mask_unused = used.sum(), True
         return GroupBatch(
             transitions, reward.detach(), path_index, path_weight, sample_log_prob,
-            informative_groups(reward, self.reward_eps), used, used_index, num_used,
+            informative_groups(reward, self.reward_eps), used, used_index, num_used, mask_unused=mask_unused,
         )
 
     def _is_flat_layout(self, tensordict: TensorDictBase) -> bool:
@@ -869,20 +1245,21 @@ class TrajectoryGroupLoss(LossModule):
             )
         ]
         if reference_scores is not None:
-            checks.append(
-                non_finite_check(
-                    reference_scores,
-                    f"the reference scores (from {type(self.reference_actor).__name__}.log_prob on "
-                    f"{transitions_key!r})",
-                    "rewards and scores must be finite",
-                )
-            )
+            checks.append(self._reference_score_check(reference_scores))
         flags = [] if self._warned_identical_trajectories else [
             indistinguishable_groups(scores, None, informative=informative).all()
         ]
         if any(raise_first_failure(checks, flags)):
             self._warned_identical_trajectories = True
             warnings.warn(_IDENTICAL_TRAJECTORIES.format(loss=type(self).__name__), UserWarning, stacklevel=3)
+
+    def _reference_score_check(self, reference_scores: torch.Tensor) -> DeferredCheck:
+        return non_finite_check(
+            reference_scores,
+            f"the reference scores (from {type(self.reference_actor).__name__}.log_prob on "
+            f"{self.tensor_keys.transitions!r})",
+            "rewards and scores must be finite",
+        )
 
     def _transition_log_prob(self, transitions: TensorDictBase) -> torch.Tensor:
         log_prob = self.actor_network.log_prob(transitions, **self._log_prob_kwargs)
@@ -909,23 +1286,41 @@ class TrajectoryGroupLoss(LossModule):
         entries are read only with weight 0; ``fill`` keeps them finite where a 0 would not
         be (``FlowGRPOLoss`` fills its log-densities with the recorded ones: ratio 1).
         """
-        if batch.used_index is None and self.micro_batch is None:
+        if batch.used_index is None and self.micro_batch is None and not batch.mask_unused:
             return fn(batch.transitions)
         return self._scatter_used(self._used_values(fn, batch), batch, fill)
 
     def _used_values(self, fn: Callable[[TensorDictBase], torch.Tensor], batch: GroupBatch) -> torch.Tensor:
-        """``fn`` on the used transitions, ``[num_used]`` (the rows of ``used_index``), chunked if set."""
+        """``fn`` on the used transitions, ``[num_used]`` (the rows of ``used_index``), chunked if set.
+
+        With ``mask_unused``: on every transition, ``[*groups * U]``, 0 at the unused ones.
+        """
         if batch.used_index is None and self.micro_batch is None:
-            return fn(batch.transitions).reshape(-1)
-        return chunked_apply(fn, batch.transitions, self.micro_batch, batch.used_index)
+            values = fn(batch.transitions).reshape(-1)
+        else:
+            values = chunked_apply(fn, batch.transitions, self.micro_batch, batch.used_index)
+        if batch.mask_unused:
+            values = torch.where(batch.used.reshape(-1), values, torch.zeros_like(values))
+        return values
 
     def _scatter_used(self, values: torch.Tensor, batch: GroupBatch, fill: torch.Tensor | None) -> torch.Tensor:
         """Per-used-transition values ``[num_used]`` back to ``[*groups, U]`` (differentiable)."""
         shape = batch.transitions.batch_size
         if batch.used_index is None:
-            return values.reshape(shape)
+            values = values.reshape(shape)
+            if batch.mask_unused and fill is not None:
+                values = torch.where(batch.used, values, fill.detach().to(values.dtype))
+            return values
         base = values.new_zeros(shape.numel()) if fill is None else fill.detach().reshape(-1).to(values.dtype)
         return base.scatter(0, batch.used_index, values).reshape(shape)
+
+    @staticmethod
+    def _per_used_transition(coefficient: torch.Tensor, like: torch.Tensor, batch: GroupBatch) -> torch.Tensor:
+        """``coefficient`` on each row of ``like`` (:meth:`_used_values`' rows): 0 at the unused ones."""
+        ones = torch.ones_like(like)
+        if batch.mask_unused:
+            ones = torch.where(batch.used.reshape(-1), ones, torch.zeros_like(ones))
+        return coefficient * ones
 
     @staticmethod
     def _on_used(values: torch.Tensor, batch: GroupBatch) -> torch.Tensor:
@@ -1075,9 +1470,12 @@ class TrajectoryGroupLoss(LossModule):
         batch.transitions.set(self.tensor_keys.behaviour_scale, scale)
         return tensordict
 
-    def _behaviour_moment_checks(self, transitions: TensorDictBase, used: torch.Tensor) -> list[DeferredCheck]:
+    def _behaviour_moment_checks(
+        self, transitions: TensorDictBase, used: torch.Tensor, *, values: bool = True
+    ) -> list[DeferredCheck]:
         """Cached behaviour moments: both or neither, the std broadcastable to the mean (raised now);
-        finite, the std > 0, at the used transitions (deferred to the batch's host sync)."""
+        finite, the std > 0, at the used transitions (deferred to the batch's host sync; only with
+        ``values``)."""
         keys = self.tensor_keys
         loc_key, scale_key, transitions_key = keys.behaviour_loc, keys.behaviour_scale, keys.transitions
         loc, scale = transitions.get(loc_key, None), transitions.get(scale_key, None)
@@ -1100,6 +1498,8 @@ class TrajectoryGroupLoss(LossModule):
                 f"which does not broadcast to the shape {tuple(loc.shape)} of {loc_key!r}: it must be "
                 "[*groups, U, *event] or have singleton event dims. Delete both entries to have them recomputed."
             )
+        if not values:
+            return []
         batch_dims = transitions.batch_dims
 
         def on_used(bad: torch.Tensor) -> torch.Tensor:
@@ -1118,11 +1518,14 @@ class TrajectoryGroupLoss(LossModule):
         return [(bad_loc, message(loc_key, bad_loc, "finite")),
                 (bad_scale, message(scale_key, bad_scale, "finite and > 0"))]
 
-    def _with_behaviour_moments(self, batch: GroupBatch, tensordict: TensorDictBase) -> GroupBatch:
+    def _with_behaviour_moments(
+        self, batch: GroupBatch, tensordict: TensorDictBase, *, recorded: bool = False
+    ) -> GroupBatch:
         """The batch with behaviour moments: cached ones, or the current actor's, then cached in the batch.
 
         A locked batch (or a flat layout, regrouped on every call) cannot keep them: its
-        transitions are then a shallow copy holding them, and a warning says so once.
+        transitions are then a shallow copy holding them, and a warning says so once, unless
+        the batch goes into a record (``recorded``), which keeps them for the later forwards.
         """
         keys, transitions = self.tensor_keys, batch.transitions
         if transitions.get(keys.behaviour_loc, None) is not None:
@@ -1131,7 +1534,7 @@ class TrajectoryGroupLoss(LossModule):
         uncached = "a locked batch" if transitions.is_locked else (
             "a flat layout, regrouped on every call" if self._is_flat_layout(tensordict) else None)
         if uncached is not None:
-            if not self._warned_uncached_behaviour:
+            if not self._warned_uncached_behaviour and not recorded:
                 self._warned_uncached_behaviour = True
                 warnings.warn(_UNCACHED_BEHAVIOUR.format(loss=type(self).__name__, why=uncached), UserWarning,
                               stacklevel=3)
@@ -1232,7 +1635,7 @@ class TrajectoryGroupLoss(LossModule):
         kl = self._used_values(self._transition_trust_region_kl, batch)
         mean_kl = kl.sum() / batch.num_used
         multiplier = self.trust_region_multiplier.detach().clone()
-        coefficient = (multiplier / batch.num_used).to(kl.dtype) * torch.ones_like(kl)
+        coefficient = self._per_used_transition((multiplier / batch.num_used).to(kl.dtype), kl, batch)
         outputs = {"loss_trust_region": multiplier * mean_kl, "trust_region_kl": mean_kl,
                    "trust_region_multiplier": multiplier}
         return outputs, LinearTerm(self._transition_trust_region_kl, coefficient)
@@ -1279,7 +1682,7 @@ class TrajectoryGroupLoss(LossModule):
         """
         kl = self._used_values(self._transition_reference_kl, batch)
         kl_to_ref = kl.sum() / batch.num_used
-        coefficient = (self.kl_to_ref_coeff / batch.num_used) * torch.ones_like(kl)
+        coefficient = self._per_used_transition(self.kl_to_ref_coeff / batch.num_used, kl, batch)
         return kl_to_ref, LinearTerm(self._transition_reference_kl, coefficient)
 
     # ------------------------------------------------------------------ two-pass
@@ -1289,4 +1692,7 @@ class TrajectoryGroupLoss(LossModule):
     ) -> tuple[torch.Tensor, ...]:
         """The no-grad ``values``, differentiable through a micro-batched recomputation of ``terms``."""
         params = [p for p in self.actor_network.parameters() if p.requires_grad]
-        return linear_two_pass_loss(values, terms, batch.transitions, params, self.micro_batch, batch.used_index)
+        # The fast path's backward recomputes every row: finding the rows with a non-zero
+        # coefficient would read them back to the host.
+        return linear_two_pass_loss(values, terms, batch.transitions, params, self.micro_batch, batch.used_index,
+                                    skip_inactive=not batch.sync_free)

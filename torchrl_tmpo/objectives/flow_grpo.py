@@ -6,14 +6,14 @@ import torch
 from torch import nn
 
 from torchrl_tmpo.checks import check_number
-from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
+from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss, batch_constant
 from torchrl_tmpo.objectives.functional import (
+    _masked_mean,
     _statistics_dtype,
     group_advantage,
     group_relative_policy_loss,
     informative_groups,
     kl_penalized_rewards,
-    masked_mean,
     path_scores,
 )
 
@@ -98,6 +98,10 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             active, 0 where the clip is; the core takes it with autograd), so the
             micro-batched backward gives the one-pass gradient. Memory flat in K and U;
             gradients reach only the actor's parameters.
+        validate: when batches are validated: ``"always"`` (default: every forward, two host reads),
+            ``"once_per_batch"`` (once per batch object, by :meth:`cache_batch` or its first forward; its
+            later forwards read nothing back), ``"first_batch"`` or ``"never"``; see
+            :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss` (*Validation and the fast path*).
 
     Returns (from ``forward``):
         TensorDict with ``loss_objective`` (+ ``loss_kl_to_ref``) and detached
@@ -123,6 +127,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
     """
 
     _schedulable_buffers = frozenset({"clip_epsilon", "kl_to_ref_coeff", "kl_in_reward_coeff"})
+    _validated_coefficients = ("clip_epsilon",)
     term_keys = ("loss_objective", "ratio_mean", "clip_fraction", "kl_approx", "advantage_abs_mean",
                  "frac_informative")
 
@@ -144,6 +149,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
         trust_region: float | None = None,
         trust_region_mode: str = "mask",
         trust_region_multiplier: float | None = None,
+        validate: str = "always",
     ) -> None:
         if kl_target is not None:
             kl_target = check_number("kl_target", kl_target, minimum=0, strict=True)
@@ -181,6 +187,7 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             trust_region=trust_region,
             trust_region_mode=trust_region_mode,
             trust_region_multiplier=trust_region_multiplier,
+            validate=validate,
         )
         check_number("clip_epsilon", clip_epsilon, minimum=0, strict=True)
         check_number("advantage_eps", advantage_eps, minimum=0)
@@ -262,45 +269,64 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             count.zero_()
 
     def _prepare_batch(self, batch: GroupBatch) -> GroupBatch:
-        """With ``kl_in_reward_coeff``: the KL-penalized rewards, and their informative mask."""
+        """With ``kl_in_reward_coeff``: the KL-penalized rewards, and their informative mask (the batch's
+        constants for a given coefficient: computed once per batch on the fast path)."""
         if self.kl_in_reward_coeff is None:
             return batch
-        reward = kl_penalized_rewards(batch.reward, self._sample_scores(batch), batch.reference_scores,
-                                      self.kl_in_reward_coeff.detach())
-        return batch._replace(reward=reward, informative=informative_groups(reward, self.reward_eps))
+        coeff = self.kl_in_reward_coeff
+
+        def penalized() -> tuple[torch.Tensor, torch.Tensor]:
+            reward = kl_penalized_rewards(batch.reward, self._sample_scores(batch), batch.reference_scores,
+                                          coeff.detach())
+            return reward, informative_groups(reward, self.reward_eps)
+
+        reward, informative = batch_constant(batch, "penalized_reward", penalized, coeff, self.reward_eps)
+        return batch._replace(reward=reward, informative=informative)
 
     @staticmethod
     def _sample_scores(batch: GroupBatch) -> torch.Tensor:
-        return path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
+        return batch_constant(batch, "sample_scores",
+                              lambda: path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight))
 
     def _unused_log_prob(self, batch: GroupBatch) -> torch.Tensor:
         # Unused transitions hold the recorded value (ratio 1, weight 0): no ratio there can
         # overflow into a NaN.
         return batch.sample_log_prob
 
+    def _advantage(self, batch: GroupBatch, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+        """The batch's constants: the advantages, their diagnostics, and the count of used transitions."""
+        advantage = group_advantage(batch.reward, self.advantage_eps, informative=batch.informative)
+        statistics = [advantage.abs().mean(), batch.informative.to(dtype).mean()]
+        if self.kl_in_reward_coeff is not None:
+            reward_dtype = batch.reward.dtype
+            statistics.append((self._sample_scores(batch).to(reward_dtype)
+                               - batch.reference_scores.to(reward_dtype)).mean())
+        # advantage_abs_mean, frac_informative (and kl_in_reward), stacked: one copy per forward.
+        return {"advantage": advantage, "used_count": batch.used.sum(), "statistics": torch.stack(statistics)}
+
     def loss_terms(self, log_prob: torch.Tensor, scores: torch.Tensor, batch: GroupBatch) -> dict[str, torch.Tensor]:
         """``loss_objective``, the path-weighted clipped surrogate, and the ratio diagnostics."""
-        advantage = group_advantage(batch.reward, self.advantage_eps, informative=batch.informative)
+        dtype = _statistics_dtype(log_prob, batch.sample_log_prob)
+        # batch.reward is the penalized reward with kl_in_reward_coeff: a new tensor when the coefficient changed.
+        constants = batch_constant(batch, "advantage", lambda: self._advantage(batch, dtype),
+                                   batch.reward, self.advantage_eps, dtype)
         out = {
             "loss_objective": group_relative_policy_loss(
-                log_prob, batch.sample_log_prob, advantage, batch.path_index, batch.path_weight, self.clip_epsilon
+                log_prob, batch.sample_log_prob, constants["advantage"], batch.path_index, batch.path_weight,
+                self.clip_epsilon,
             )
         }
-        used = batch.used
         with torch.no_grad():
-            dtype = _statistics_dtype(log_prob, batch.sample_log_prob)
             log_ratio = log_prob.detach().to(dtype) - batch.sample_log_prob.to(dtype)
             ratio = log_ratio.exp()
-            # Means over the transitions some path uses, without a host sync.
-            out["ratio_mean"] = masked_mean(ratio, used)
-            out["clip_fraction"] = masked_mean(((ratio - 1).abs() > self.clip_epsilon).to(dtype), used)
-            out["kl_approx"] = masked_mean((ratio - 1) - log_ratio, used)
-            out["advantage_abs_mean"] = advantage.abs().mean()
-            out["frac_informative"] = batch.informative.to(dtype).mean()
-            if self.kl_in_reward_coeff is not None:
-                sample_scores = self._sample_scores(batch)
-                out["kl_in_reward"] = (sample_scores.to(batch.reward.dtype)
-                                       - batch.reference_scores.to(batch.reward.dtype)).mean()
+            # Means over the transitions some path uses, without a host sync: one masked mean of the three.
+            per_transition = torch.stack([ratio, ((ratio - 1).abs() > self.clip_epsilon).to(dtype),
+                                          (ratio - 1) - log_ratio]).reshape(3, -1)
+            means = _masked_mean(per_transition, batch.used.reshape(-1), constants["used_count"], dim=-1)
+            # One new tensor for the diagnostics: none shares memory with the memoized constants.
+            values = torch.cat([means, constants["statistics"]]).unbind()
+            names = ["ratio_mean", "clip_fraction", "kl_approx", "advantage_abs_mean", "frac_informative"]
+            out.update(zip(names + (["kl_in_reward"] if self.kl_in_reward_coeff is not None else []), values))
             if self.kl_target is not None:
                 out["kl_in_reward_coeff"] = self.kl_in_reward_coeff.detach().clone()
         return out

@@ -27,6 +27,7 @@ rewards and scores); the other functions assume validated tensors, as the losses
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -46,6 +47,9 @@ __all__ = [
     "used_transitions",
     "masked_mean",
     "matching_kl",
+    "MatchingTarget",
+    "matching_target",
+    "matching_terms",
     "matching_diagnostics",
     "trajectory_matching_loss",
     "group_relative_policy_loss",
@@ -69,7 +73,7 @@ def _statistics_dtype(*tensors: Tensor | None) -> torch.dtype:
     """
     dtype = torch.float32
     for tensor in tensors:
-        if tensor is not None:
+        if tensor is not None and tensor.dtype != dtype:  # (called on every forward: equal dtypes promote to themselves)
             dtype = torch.promote_types(
                 dtype, tensor.dtype if tensor.is_floating_point() else torch.get_default_dtype()
             )
@@ -140,7 +144,7 @@ def group_standardize(rewards: Tensor, eps: float = 1e-8) -> Tensor:
 
 def _standardize(rewards: Tensor, eps: float) -> Tensor:
     """:func:`group_standardize` in float32 or wider."""
-    rewards = rewards.to(_statistics_dtype(rewards))
+    rewards = _as(rewards, _statistics_dtype(rewards))
     # Deviations from one member first: they are exactly 0 in a constant group, so its mean
     # and std are exactly 0 too (no rounding error left to blow up), and large common
     # offsets cancel before the sums.
@@ -148,7 +152,7 @@ def _standardize(rewards: Tensor, eps: float) -> Tensor:
     centered = shifted - shifted.mean(-1, keepdim=True)
     denominator = shifted.std(-1, correction=0, keepdim=True) + eps
     # eps = 0 on a constant group: 0 / 1, not 0 / 0.
-    return centered / torch.where(denominator > 0, denominator, torch.ones_like(denominator))
+    return centered / torch.where(denominator > 0, denominator, 1.0)
 
 
 def group_advantage(
@@ -228,7 +232,7 @@ def informative_groups(rewards: Tensor, reward_eps: float = 1e-6) -> Tensor:
         >>> informative_groups(torch.tensor([[0, 1], [1, 1]]))  # integer rewards count as floats
         tensor([ True, False])
     """
-    rewards = rewards.to(_statistics_dtype(rewards))
+    rewards = _as(rewards, _statistics_dtype(rewards))
     return (rewards.amax(-1) - rewards.amin(-1)) > reward_eps
 
 
@@ -314,13 +318,13 @@ def boltzmann_log_target(
         tensor([0.5000, 0.5000])
     """
     dtype = _statistics_dtype(rewards, log_prior)
-    rewards = rewards.detach().to(dtype)
+    rewards = _as(rewards.detach(), dtype)
     reward_logits = _standardize(rewards, eps) if standardize else rewards
     if informative is not None:
-        reward_logits = torch.where(informative.unsqueeze(-1), reward_logits, torch.zeros_like(reward_logits))
+        reward_logits = torch.where(informative.unsqueeze(-1), reward_logits, 0.0)
     logits = beta * reward_logits
     if log_prior is not None:
-        logits = logits + log_prior.detach().to(dtype)
+        logits = logits + _as(log_prior.detach(), dtype)
     return torch.log_softmax(logits, dim=-1)
 
 
@@ -359,12 +363,125 @@ def matching_kl(scores: Tensor, log_target: Tensor) -> Tensor:
     return _kl(*_log_policy(scores, log_target))
 
 
+class MatchingTarget(NamedTuple):
+    """A matching target and what :func:`matching_terms` needs of it alone: one batch's constants.
+
+    They do not depend on the policy's scores, so a loss computes them once per batch
+    (:func:`matching_target`) and its fast path keeps them for the later epochs over the batch.
+
+    Attributes:
+        log_target: ``[*groups, K]`` log q (detached).
+        weighted_target: ``[*groups, K]`` q times each group's weight in the loss (``1 / n`` on the
+            n informative groups, 0 elsewhere): the loss is ``sum(weighted_target * (log q - log p))``.
+        selected: ``[*groups]`` boolean, the groups the diagnostics average over: the informative
+            ones, or every group when none is.
+        selected_count: how many they are (0-dim).
+        target_entropy: the mean entropy (nats) of q over those groups (0-dim).
+        frac_informative: the fraction of informative groups (0-dim).
+    """
+
+    log_target: Tensor
+    weighted_target: Tensor
+    selected: Tensor
+    selected_count: Tensor
+    target_entropy: Tensor
+    frac_informative: Tensor
+
+
+def matching_target(log_target: Tensor, informative: Tensor) -> MatchingTarget:
+    """The constants of a matching target (:class:`MatchingTarget`), in ``log_target``'s dtype. No host sync.
+
+    Args:
+        log_target: ``[*groups, K]`` log q, e.g. from :func:`boltzmann_log_target` (detached here).
+        informative: ``[*groups]`` boolean mask of the groups that enter the loss.
+
+    Examples:
+        >>> rewards = torch.tensor([[0.0, 1.0], [0.5, 0.5]])
+        >>> target = matching_target(boltzmann_log_target(rewards, 1.0), informative_groups(rewards))
+        >>> target.selected.tolist(), round(target.target_entropy.item(), 4), target.frac_informative.item()
+        ([True, False], 0.3653, 0.5)
+    """
+    log_target = log_target.detach()
+    dtype = log_target.dtype
+    count = informative.sum()
+    # The diagnostics average over the informative groups, or every group when none is (no host sync).
+    selected = informative | (count == 0)
+    selected_count = selected.sum()
+    target = log_target.exp()
+    entropy = -(target * log_target).sum(-1)  # _categorical_entropy, from the target computed once
+    return MatchingTarget(
+        log_target,
+        target * (informative.to(dtype) / count.clamp_min(1)).unsqueeze(-1),
+        selected,
+        selected_count,
+        _masked_mean(entropy, selected, selected_count),
+        count.to(dtype) / max(informative.numel(), 1),
+    )
+
+
+def matching_terms(scores: Tensor, target: MatchingTarget) -> tuple[Tensor, dict[str, Tensor]]:
+    """The matching loss and its diagnostics, from one log-softmax of the scores. No host sync.
+
+    The loss is the mean :func:`matching_kl` over the informative groups (0 when there are none),
+    differentiable w.r.t. ``scores``; the diagnostics are those of :func:`matching_diagnostics`
+    (detached; ``kl`` is the loss's value). Computed in the wider of float32, the scores' and the
+    target's dtypes, in few operations: on a small batch each costs more than its arithmetic.
+
+    Args:
+        scores: ``[*groups, K]`` trajectory scores (differentiable).
+        target: the target's constants, :func:`matching_target`.
+
+    Returns:
+        ``(loss, diagnostics)``: a scalar, and a dict with ``target_entropy``, ``policy_entropy``,
+        ``policy_max_prob``, ``score_std``, ``kl`` and ``frac_informative``.
+
+    Examples:
+        >>> rewards = torch.tensor([[0.0, 1.0]])
+        >>> target = matching_target(boltzmann_log_target(rewards, 1.0), informative_groups(rewards))
+        >>> scores = torch.zeros(1, 2, requires_grad=True)
+        >>> loss, diagnostics = matching_terms(scores, target)
+        >>> round(loss.item(), 4), round(diagnostics["policy_max_prob"].item(), 4)
+        (0.3278, 0.5)
+    """
+    dtype = torch.promote_types(_statistics_dtype(scores), target.log_target.dtype)
+    if dtype != target.log_target.dtype:
+        target = MatchingTarget(*(value.to(dtype) for value in target))
+    scores = _as(scores, dtype)
+    log_policy = torch.log_softmax(scores, dim=-1)
+    # sum_g w_g KL_g with KL_g = sum_i q_i (log q_i - log p_i): the difference first, which stays
+    # accurate when p is close to q.
+    loss = (target.weighted_target * (target.log_target - log_policy)).sum()
+    with torch.no_grad():  # (detached without a detach: no graph is recorded here)
+        policy = log_policy.exp()
+        # One masked mean for the three per-group statistics of the policy.
+        per_group = torch.stack([
+            (policy * log_policy).sum(-1),  # minus the entropy
+            policy.amax(-1),
+            scores.std(-1, correction=0),
+        ]).reshape(3, -1)
+        means = _masked_mean(per_group, target.selected.reshape(-1), target.selected_count, dim=-1)
+        # One new tensor holds every diagnostic: none shares memory with the loss or the target's constants.
+        values = torch.cat([means, target.target_entropy.reshape(1), target.frac_informative.reshape(1),
+                            loss.detach().reshape(1)])
+        negative_entropy, policy_max_prob, score_std, target_entropy, frac_informative, kl = values.unbind()
+        diagnostics = {
+            "target_entropy": target_entropy,
+            "policy_entropy": -negative_entropy,
+            "policy_max_prob": policy_max_prob,
+            "score_std": score_std,
+            "kl": kl,
+            "frac_informative": frac_informative,
+        }
+    return loss, diagnostics
+
+
 def matching_diagnostics(scores: Tensor, log_target: Tensor, informative: Tensor) -> dict[str, Tensor]:
     """Detached summaries of how the policy distribution p compares to the target q.
 
     ``kl`` is the matching loss (the mean :func:`matching_kl` over informative groups, 0
     when there are none); the other statistics are averaged over the informative groups
-    (over all groups when none is informative). No host sync.
+    (over all groups when none is informative). No host sync. (:func:`matching_terms` with
+    the target's constants.)
 
     Args:
         scores: ``[*groups, K]`` trajectory scores (detached inside).
@@ -382,20 +499,7 @@ def matching_diagnostics(scores: Tensor, log_target: Tensor, informative: Tensor
         >>> round(d["policy_entropy"].item(), 4) == round(math.log(4), 4), d["frac_informative"].item()
         (True, 1.0)
     """
-    scores = scores.detach()
-    log_target, log_policy = _log_policy(scores, log_target)
-    # The informative groups, or every group when none is: selected without a host sync.
-    selected = informative | ~informative.any()
-    per_group = {
-        "target_entropy": _categorical_entropy(log_target),
-        "policy_entropy": _categorical_entropy(log_policy),
-        "policy_max_prob": log_policy.amax(-1).exp(),
-        "score_std": scores.to(log_policy.dtype).std(-1, correction=0),
-    }
-    out = {name: masked_mean(value, selected) for name, value in per_group.items()}
-    out["kl"] = masked_mean(_kl(log_target, log_policy), informative)
-    out["frac_informative"] = informative.to(log_policy.dtype).mean()
-    return out
+    return matching_terms(scores.detach(), matching_target(log_target, informative))[1]
 
 
 def trajectory_matching_loss(
@@ -474,7 +578,12 @@ def path_scores(transition_log_prob: Tensor, path_index: Tensor, path_weight: Te
         tensor([[-3., -4.]])
     """
     dtype = _statistics_dtype(transition_log_prob, path_weight)
-    return (gather_path(transition_log_prob, path_index).to(dtype) * path_weight.to(dtype)).sum(-1)
+    return (_as(gather_path(transition_log_prob, path_index), dtype) * _as(path_weight, dtype)).sum(-1)
+
+
+def _as(tensor: Tensor, dtype: torch.dtype) -> Tensor:
+    """``tensor.to(dtype)``, without a dispatch when it already has it (on the losses' every forward)."""
+    return tensor if tensor.dtype == dtype else tensor.to(dtype)
 
 
 def gather_path(transition_values: Tensor, path_index: Tensor) -> Tensor:
@@ -511,7 +620,14 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
         >>> masked_mean(torch.tensor([1.0, 2.0, float("nan")]), torch.tensor([True, True, False]))
         tensor(1.5000)
     """
-    return torch.where(mask, values, torch.zeros_like(values)).sum() / mask.sum().clamp_min(1)
+    return _masked_mean(values, mask, mask.sum())
+
+
+def _masked_mean(values: Tensor, mask: Tensor, count: Tensor, dim: int | None = None) -> Tensor:
+    """:func:`masked_mean` with the mask's ``sum()`` already known (a batch's constant); over ``dim``
+    only when given (``mask`` broadcasts against ``values``)."""
+    masked = torch.where(mask, values, 0.0)
+    return (masked.sum() if dim is None else masked.sum(dim)) / count.clamp_min(1)
 
 
 def _clipped_surrogate(log_prob: Tensor, old_log_prob: Tensor, advantage: Tensor, clip_epsilon) -> Tensor:

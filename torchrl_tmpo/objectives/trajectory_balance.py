@@ -10,7 +10,7 @@ from torch import nn
 
 from torchrl_tmpo.checks import DeferredCheck, check_choice, check_integer, check_number
 from torchrl_tmpo.data.trajectory_groups import MissingEntryError
-from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
+from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss, batch_constant
 from torchrl_tmpo.objectives.functional import (
     _statistics_dtype,
     kl_budget_temperature,
@@ -95,6 +95,10 @@ class TrajectoryBalanceLoss(TrajectoryGroupLoss):
         trust_region, trust_region_mode, trust_region_multiplier: a trust region to the policy
             that collected the batch, for several epochs per batch, as in
             :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`.
+        validate: when batches are validated: ``"always"`` (default: every forward, two host reads),
+            ``"once_per_batch"`` (once per batch object, by :meth:`cache_batch` or its first forward; its
+            later forwards read nothing back), ``"first_batch"`` or ``"never"``; see
+            :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss` (*Validation and the fast path*).
 
     Returns (from ``forward``):
         TensorDict with ``loss_trajectory_balance`` and the detached diagnostics ``residual_std``
@@ -124,6 +128,7 @@ class TrajectoryBalanceLoss(TrajectoryGroupLoss):
     """
 
     _schedulable_buffers = frozenset({"beta"})
+    _validated_coefficients = ("beta",)
     term_keys = ("loss_trajectory_balance", "residual_std", "log_partition", "score_gap")
 
     @dataclass
@@ -156,6 +161,7 @@ class TrajectoryBalanceLoss(TrajectoryGroupLoss):
         trust_region: float | None = None,
         trust_region_mode: str = "mask",
         trust_region_multiplier: float | None = None,
+        validate: str = "always",
     ) -> None:
         if reference_actor is None:
             raise ValueError(
@@ -171,6 +177,7 @@ class TrajectoryBalanceLoss(TrajectoryGroupLoss):
             trust_region=trust_region,
             trust_region_mode=trust_region_mode,
             trust_region_multiplier=trust_region_multiplier,
+            validate=validate,
         )
         if check_temperature_arguments(beta, kl_budget):
             self.term_keys = (*type(self).term_keys, *BUDGET_DIAGNOSTICS)
@@ -314,18 +321,13 @@ class TrajectoryBalanceLoss(TrajectoryGroupLoss):
 
     def loss_terms(self, log_prob: torch.Tensor, scores: torch.Tensor, batch: GroupBatch) -> dict[str, torch.Tensor]:
         """``loss_trajectory_balance`` and the diagnostics, from the scores and the reference scores."""
-        reference = batch.reference_scores
-        dtype = _statistics_dtype(scores, batch.reward, reference)
-        beta = self.beta.detach().to(dtype)
-        if self.kl_budget is not None:
-            old_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
-            prior = reference - old_scores  # the reference's log-weights on the samples
-            solved, target_kl = kl_budget_temperature(batch.reward, prior, self.kl_budget,
-                                                      per_group=self.kl_budget_scope == "group")
-            dtype, beta = torch.float64, solved.unsqueeze(-1)  # detached, in the solve's precision
-        gap = scores.to(dtype) - reference.to(dtype)
-        tilted_reward = beta * batch.reward.to(dtype)
-        residual = gap - tilted_reward
+        dtype = _statistics_dtype(scores, batch.reward, batch.reference_scores)
+        # What does not depend on the actor (the tilted rewards, the kl_budget solve): once per batch on the fast path.
+        constants = batch_constant(batch, "balance_target", lambda: self._balance_target(batch, dtype),
+                                   self.beta, self.kl_budget, self.kl_budget_scope, dtype)
+        dtype = constants["dtype"]
+        gap = scores.to(dtype) - constants["reference"]
+        residual = gap - constants["tilted_reward"]
         if self.log_partition_mode == "group_mean":
             log_partition = -residual.mean(-1)
         else:
@@ -338,9 +340,26 @@ class TrajectoryBalanceLoss(TrajectoryGroupLoss):
             out["residual_std"] = residual.std(-1, correction=0).mean()
             out["log_partition"] = log_partition.mean()
             out["score_gap"] = gap.mean()
-            if self.kl_budget is not None:
-                log_target = torch.log_softmax(prior.to(dtype) + tilted_reward, -1)
-                values = {"beta_solved": solved, "target_kl_to_reference": target_kl,
-                          "target_effective_sample_size": 1.0 / log_target.mul(2).exp().sum(-1)}
-                out.update({name: masked_mean(values[name], batch.informative) for name in BUDGET_DIAGNOSTICS})
+            if constants["budget"] is not None:  # a copy: no output shares memory with the memoized constants
+                out.update(zip(BUDGET_DIAGNOSTICS, constants["budget"].clone().unbind()))
         return out
+
+    def _balance_target(self, batch: GroupBatch, dtype: torch.dtype) -> dict:
+        """The batch's constants: ``beta R`` (``beta`` solved with ``kl_budget``, in float64 then), the
+        reference scores in the statistics dtype, and the budget's diagnostics (stacked; None without it)."""
+        reference = batch.reference_scores
+        beta = self.beta.detach().to(dtype)
+        budget = None
+        if self.kl_budget is not None:
+            old_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
+            prior = reference - old_scores  # the reference's log-weights on the samples
+            solved, target_kl = kl_budget_temperature(batch.reward, prior, self.kl_budget,
+                                                      per_group=self.kl_budget_scope == "group")
+            dtype, beta = torch.float64, solved.unsqueeze(-1)  # detached, in the solve's precision
+        tilted_reward = beta * batch.reward.to(dtype)
+        if self.kl_budget is not None:
+            log_target = torch.log_softmax(prior.to(dtype) + tilted_reward, -1)
+            values = {"beta_solved": solved, "target_kl_to_reference": target_kl,
+                      "target_effective_sample_size": 1.0 / log_target.mul(2).exp().sum(-1)}
+            budget = torch.stack([masked_mean(values[name], batch.informative) for name in BUDGET_DIAGNOSTICS])
+        return {"dtype": dtype, "reference": reference.to(dtype), "tilted_reward": tilted_reward, "budget": budget}

@@ -6,14 +6,15 @@ import torch
 from torch import nn
 
 from torchrl_tmpo.checks import check_choice, check_number
-from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss
+from torchrl_tmpo.objectives.common import GroupBatch, TrajectoryGroupLoss, batch_constant
 from torchrl_tmpo.objectives.functional import (
+    MatchingTarget,
     _statistics_dtype,
     boltzmann_log_target,
     kl_budget_temperature,
     masked_mean,
-    matching_diagnostics,
-    matching_kl,
+    matching_target,
+    matching_terms,
     path_scores,
 )
 
@@ -97,8 +98,14 @@ class AnchoredTarget(PaperTarget):
             raise ValueError("target='anchored' needs a reference_actor (the policy to anchor to).")
 
     def __call__(self, scores: torch.Tensor, batch: GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        old_scores, prior = batch_constant(batch, "anchored_target", lambda: self._anchor(batch))
+        return scores - old_scores, prior
+
+    @staticmethod
+    def _anchor(batch: GroupBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(s_old, s_ref - s_old)``: the batch's constants (the recorded and the reference scores)."""
         old_scores = path_scores(batch.sample_log_prob, batch.path_index, batch.path_weight)
-        return scores - old_scores, batch.reference_scores - old_scores
+        return old_scores, batch.reference_scores - old_scores
 
 
 _TARGETS = {target.name: target for target in (PaperTarget(), AnchoredTarget())}
@@ -171,6 +178,10 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             policy for several epochs per batch, as in :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss`.
         trust_region_mode: ``"mask"`` (no gradient beyond delta) or ``"lagrange"`` (``loss_trust_region``).
         trust_region_multiplier: the ``"lagrange"`` multiplier's starting value (default 1).
+        validate: when batches are validated: ``"always"`` (default: every forward, two host reads),
+            ``"once_per_batch"`` (once per batch object, by :meth:`cache_batch` or its first forward; its
+            later forwards read nothing back), ``"first_batch"`` or ``"never"``; see
+            :class:`~torchrl_tmpo.objectives.TrajectoryGroupLoss` (*Validation and the fast path*).
 
     Returns (from ``forward``):
         TensorDict with ``loss_tm`` (+ ``loss_kl_to_ref``) and detached diagnostics
@@ -195,6 +206,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
     """
 
     _schedulable_buffers = frozenset({"beta", "kl_to_ref_coeff"})
+    _validated_coefficients = ("beta",)
     term_keys = ("loss_tm", "kl", "frac_informative", "target_entropy", "policy_entropy", "policy_max_prob",
                  "score_std")
 
@@ -216,6 +228,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         target: str = "paper",
         standardize_rewards: bool = True,
         standardize_eps: float = 1e-8,
+        validate: str = "always",
     ) -> None:
         super().__init__(
             actor,
@@ -227,6 +240,7 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
             trust_region=trust_region,
             trust_region_mode=trust_region_mode,
             trust_region_multiplier=trust_region_multiplier,
+            validate=validate,
         )
         if check_temperature_arguments(beta, kl_budget):
             if target != "anchored":
@@ -313,12 +327,30 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         """``loss_tm``, the mean KL(q || p) over informative groups, and the matching diagnostics.
 
         The target (:class:`PaperTarget`, :class:`AnchoredTarget`) gives the matched scores and
-        the target's log-prior; the log-target is computed once per forward (in the wider of
-        float32 and the scores' and rewards' dtypes), with uniform reward logits on
-        uninformative groups.
+        the target's log-prior; the log-target does not depend on the actor, so it is computed
+        once per batch on the fast path (:meth:`_matching_target`), else once per forward.
         """
         scores, prior = self._target(scores, batch)
-        dtype = _statistics_dtype(scores, batch.reward, prior)
+        target, budget = batch_constant(
+            batch, "matching_target", lambda: self._matching_target(batch, scores.dtype, prior),
+            self.beta, self.kl_budget, self.kl_budget_scope, self.standardize_rewards, self.standardize_eps,
+            scores.dtype,
+        )
+        loss, diagnostics = matching_terms(scores, target)
+        if budget is not None:  # a copy: the outputs never share memory with the memoized constants
+            diagnostics.update(zip(BUDGET_DIAGNOSTICS, budget.clone().unbind()))
+        return {"loss_tm": loss, **diagnostics}
+
+    def _matching_target(
+        self, batch: GroupBatch, scores_dtype: torch.dtype, prior: torch.Tensor | None
+    ) -> tuple[MatchingTarget, torch.Tensor | None]:
+        """The batch's target (:class:`~torchrl_tmpo.objectives.functional.MatchingTarget`) and the
+        ``kl_budget`` diagnostics (:data:`BUDGET_DIAGNOSTICS`, stacked; None without it).
+
+        In the wider of float32 and the scores', rewards' and prior's dtypes (float64 with
+        ``kl_budget``, the solve's precision), with uniform reward logits on uninformative groups.
+        """
+        dtype = torch.promote_types(_statistics_dtype(batch.reward, prior), scores_dtype)
         beta, standardize = self.beta.detach(), self.standardize_rewards
         if self.kl_budget is not None:
             # One root per group (per context): every context's target is then kl_budget nats from the
@@ -330,10 +362,9 @@ class TrajectoryMatchingLoss(TrajectoryGroupLoss):
         log_target = boltzmann_log_target(
             batch.reward.to(dtype), beta, self.standardize_eps, prior, standardize, informative=batch.informative,
         )
-        out = {"loss_tm": masked_mean(matching_kl(scores, log_target), batch.informative)}
-        out.update(matching_diagnostics(scores, log_target, batch.informative))
+        budget = None
         if self.kl_budget is not None:
             effective_sample_size = 1.0 / log_target.mul(2).exp().sum(-1)
-            out.update({name: masked_mean(value, batch.informative).detach() for name, value in
-                        zip(BUDGET_DIAGNOSTICS, (solved, target_kl, effective_sample_size))})
-        return out
+            budget = torch.stack([masked_mean(value, batch.informative).detach()
+                                  for value in (solved, target_kl, effective_sample_size)])
+        return matching_target(log_target, batch.informative), budget

@@ -177,13 +177,16 @@ def linear_terms_gradient(
     chunk_size: int,
     index: Tensor | None = None,
     scales: Sequence[Tensor | float] | None = None,
+    *,
+    skip_inactive: bool = True,
 ) -> list[Tensor]:
     """Gradient of ``sum_j scales[j] * sum_u terms[j].coefficient[u] * terms[j].fn(u)``, chunk by chunk.
 
     Rows whose every scaled coefficient is 0 contribute nothing and are not recomputed
     (uninformative groups, clipped ratios, backward calls that reach one value only); the
     others are recomputed ``chunk_size`` at a time, each chunk's graph freed before the next.
-    One host sync (finding those rows).
+    One host sync (finding those rows); with ``skip_inactive=False`` none: every row is
+    recomputed, in order.
 
     Args:
         transitions: TensorDict of any batch shape (rows of ``reshape(-1)``).
@@ -192,6 +195,7 @@ def linear_terms_gradient(
         chunk_size: rows per recomputation.
         index: ``[n]`` long rows the coefficients refer to (None: every row).
         scales: one multiplier per term (e.g. the incoming gradient of its loss value).
+        skip_inactive: skip the rows whose every coefficient is 0 (one host sync to find them).
 
     Returns:
         One gradient per parameter (zeros where no term reaches it).
@@ -203,14 +207,21 @@ def linear_terms_gradient(
         >>> term = LinearTerm(lambda chunk: weight * chunk["x"], torch.tensor([1.0, 0.0, 0.5]))
         >>> linear_terms_gradient(td, [term], [weight], chunk_size=1)  # 1 * 1 + 0.5 * 4
         [tensor(3.)]
+        >>> linear_terms_gradient(td, [term], [weight], chunk_size=2, skip_inactive=False)  # no host sync
+        [tensor(3.)]
     """
     flat = transitions.reshape(-1)
     scales = [1.0] * len(terms) if scales is None else list(scales)
     coefficients = [scale * term.coefficient.reshape(-1) for scale, term in zip(scales, terms)]
-    # Transitions whose every coefficient is zero contribute nothing: skip them.
-    active = torch.stack(torch.broadcast_tensors(*coefficients)).ne(0).any(0).nonzero().squeeze(-1)
+    if skip_inactive:
+        # Transitions whose every coefficient is zero contribute nothing: skip them.
+        active = torch.stack(torch.broadcast_tensors(*coefficients)).ne(0).any(0).nonzero().squeeze(-1)
+        chunks = active.split(chunk_size)
+    else:
+        num_rows = flat.batch_size[0] if index is None else index.shape[0]
+        chunks = [slice(start, start + chunk_size) for start in range(0, num_rows, chunk_size)]
     grads = [torch.zeros_like(p) for p in params]
-    for positions in active.split(chunk_size):
+    for positions in chunks:
         chunk = flat[positions if index is None else index[positions]]
         with torch.enable_grad():
             objective = sum(
@@ -230,6 +241,8 @@ def linear_two_pass_loss(
     params: Sequence[Tensor],
     chunk_size: int,
     index: Tensor | None = None,
+    *,
+    skip_inactive: bool = True,
 ) -> tuple[Tensor, ...]:
     """:func:`two_pass_loss` for losses whose gradient is linear in per-transition terms.
 
@@ -244,6 +257,8 @@ def linear_two_pass_loss(
         params: tensors the gradient flows to.
         chunk_size: transitions per recomputation.
         index: ``[n]`` long rows the coefficients refer to (None: every row).
+        skip_inactive: as in :func:`linear_terms_gradient` (False: the backward reads nothing
+            back to the host).
 
     Returns:
         One differentiable tensor per value, as :func:`two_pass_loss`.
@@ -265,6 +280,7 @@ def linear_two_pass_loss(
         raise ValueError(f"linear_two_pass_loss needs one term per value, got {len(values)} and {len(terms)}.")
 
     def backward_fn(grad_outputs):
-        return linear_terms_gradient(transitions, terms, params, chunk_size, index, scales=grad_outputs)
+        return linear_terms_gradient(transitions, terms, params, chunk_size, index, scales=grad_outputs,
+                                     skip_inactive=skip_inactive)
 
     return two_pass_loss(values, params, backward_fn)
