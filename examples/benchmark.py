@@ -127,7 +127,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--merge-from", nargs="+", type=Path, default=[], metavar="DIR",
                         help="first copy the children these --out folders finished (seeds run as separate processes)")
     parser.add_argument("--quick", action="store_true",
-                        help="a smoke run: seed 0, two swept coefficients, each example's --quick budget")
+                        help="a smoke run: seed 0, two swept coefficients at the first swept epoch count, each "
+                             "example's --quick budget")
     add_device_arguments(parser, dtype=True)  # passed to the children (--dtype: to the T2I children only)
     add_logger_argument(parser)  # the children's logger
     args = parser.parse_args()
@@ -144,8 +145,9 @@ def sweep_settings(task: str, quick: bool) -> dict[str, dict]:
     """The tuning seed's grid: reward-max and the KL coefficients x epochs of the tuned baseline."""
     spec = TASKS[task]
     values = spec["kl_sweep"]["values"][:2] if quick else spec["kl_sweep"]["values"]
+    epoch_counts = spec["kl_sweep"]["epochs"][:1] if quick else spec["kl_sweep"]["epochs"]
     settings = {"reward_max": task_setting(task, "reward_max")}
-    for epochs in spec["kl_sweep"]["epochs"]:
+    for epochs in epoch_counts:
         for value in values:
             settings[f"reward_max_kl_coef{value:g}_e{epochs}"] = {
                 **task_setting(task, "reward_max"), "kl_to_ref_coeff": value, "num_epochs": epochs}

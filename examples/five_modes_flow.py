@@ -535,8 +535,13 @@ def main() -> None:
                   f"{describe_distances(result)}", flush=True)
         # "Within 10% of reward-max": against reward-max with the same kernel (the kernel's
         # noise sets how tightly samples sit on a peak, so rewards differ across kernels).
-        best_reward_max = {r["setting"].get("kernel", "flow_sde"): r["reward"]
-                           for r in rows if r["setting"]["loss"] == "reward_max"}
+        # Plain reward-max only: a KL-anchored reward_max row is a baseline, not the reference (the best of them).
+        best_reward_max = {}
+        for r in rows:
+            setting = r["setting"]
+            if setting["loss"] == "reward_max" and not setting.get("kl_to_ref_coeff") and not setting.get("kl_target"):
+                kernel = setting.get("kernel", "flow_sde")
+                best_reward_max[kernel] = max(best_reward_max.get(kernel, float("-inf")), r["reward"])
         for row in rows:
             reference = best_reward_max.get(row["setting"].get("kernel", "flow_sde"), float("nan"))
             row["keeps_modes_at_90pct_reward"] = row["modes_kept"] == 5 and row["reward"] >= 0.9 * reference

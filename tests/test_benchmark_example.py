@@ -41,8 +41,8 @@ def test_quick_run_writes_one_record_per_run_of_every_task(quick_run):
         records = [r for r in metrics["records"] if r["task"] == task]
         tuning = [r for r in records if r["split"] == "tuning"]
         report = [r for r in records if r["split"] == "report"]
-        # tuning seed: the start, reward-max, 2 coefficients (quick) x the swept epochs
-        assert len(tuning) == 2 + 2 * len(spec["kl_sweep"]["epochs"]), task
+        # tuning seed: the start, reward-max, 2 coefficients at the first swept epoch count (quick)
+        assert len(tuning) == 2 + 2, task
         assert {r["seed"] for r in tuning} == {bench.TUNING_SEED}
         # reported seed 0: every row once
         assert sorted(r["row"] for r in report) == sorted(bench.ROWS), task

@@ -236,6 +236,7 @@ def test_robosuite_block_left_prevents_the_left_placement_and_the_task_labels_an
 
 
 @needs_robosuite
+@pytest.mark.slow
 def test_robosuite_slots_of_a_group_share_their_reset():
     env = dual_target_task("robosuite").make_env(4, group_size=2, max_steps=5)
     td = env.reset(list_of_kwargs=[{"seed": s} for s in (3, 3, 4, 4)])
@@ -265,7 +266,7 @@ def _check_metrics(out: Path, methods: list[str]) -> dict:
     return metrics
 
 
-@pytest.mark.slow  # ~50 s; make test runs the Fetch quick run through the resume test and examples/benchmark.py
+@pytest.mark.slow  # ~50 s; make test runs the Fetch quick run through examples/benchmark.py --quick
 def test_fetch_quick_run_writes_valid_metrics_plots_and_logs(tmp_path):
     result = _run_example(tmp_path, "--sim", "fetch", "--quick")
     assert result.returncode == 0, result.stderr[-3000:]
@@ -294,6 +295,7 @@ def test_fetch_quick_run_writes_valid_metrics_plots_and_logs(tmp_path):
     assert td["action"].shape == (3, 4, 4) and td["vla_action", "chunk"].shape == (3, 8, 4)
 
 
+@pytest.mark.slow
 def test_fetch_quick_run_with_two_collector_workers_trains_and_records_them(tmp_path):
     # The default Fetch run collects with 2 MultiSyncGroupedCollector workers; --quick with 1 group
     # per worker exercises that path end to end.
@@ -325,6 +327,7 @@ def _without_run_specifics(value, key=None):
     return value
 
 
+@pytest.mark.slow
 def test_fetch_killed_and_resumed_quick_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path):
     config = ["--sim", "fetch", "--quick", "--iterations", "4", "--checkpoint-every", "2",
               "--methods", "reward_max", "tmpo"]

@@ -49,7 +49,12 @@ def _run(script: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
 
 
-@pytest.mark.parametrize("script", sorted(QUICK_CONFIGS))
+# The longest kill-and-resume runs are in `make test-slow` (make test keeps five_peaks and t2i_digits).
+SLOW_RESUME = {"wall_detour.py", "torchrl_agent.py", "tree_toy.py", "five_modes_flow.py"}
+
+
+@pytest.mark.parametrize("script", [pytest.param(name, marks=pytest.mark.slow) if name in SLOW_RESUME else name
+                                    for name in sorted(QUICK_CONFIGS)])
 def test_killed_and_resumed_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path, script):
     uninterrupted = _run(script, tmp_path / "uninterrupted")
     assert uninterrupted.returncode == 0, uninterrupted.stderr[-3000:]
@@ -79,6 +84,7 @@ def _saved_weights(out: Path) -> dict[str, bytes]:
     return {path.parent.name: path.read_bytes() for path in (out / "policies").glob("*/model.safetensors")}
 
 
+@pytest.mark.slow
 def test_seeds_run_as_separate_processes_and_merged_end_with_the_metrics_of_one_run(tmp_path):
     config = ["--iterations", "3", "--sft-updates", "50", "--demos", "10", "--eval-batches", "1",
               "--methods", "tmpo_recommended", "reward_max_flow_sde", "--checkpoint-every", "1"]

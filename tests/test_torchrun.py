@@ -20,6 +20,7 @@ import torch
 from safetensors.torch import load_file
 
 from torchrl_tmpo.experiments.digit_base_model import pretrained_digit_velocity
+from torchrl_tmpo.trainers.distributed import DistributedRun, shard_contexts
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "t2i_digits_torchrun.py"
@@ -72,7 +73,10 @@ def test_two_processes_ddp_then_fsdp_after_a_resume_make_the_one_process_updates
     assert (step_distributed - step_single).norm() <= 1e-3 * step_single.norm()
 
 
-def test_simulated_ranks_refuse_an_uneven_split(tmp_path):
-    result = subprocess.run([sys.executable, str(SCRIPT), "--out", str(tmp_path), "--simulate-ranks", "3", "--quick"],
-                            capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert result.returncode != 0 and "10 contexts do not split evenly over 3 ranks" in result.stderr
+def test_the_prompts_split_evenly_over_the_ranks_or_are_refused_by_count():
+    runs = [DistributedRun(rank, 2, rank, torch.device("cpu"), "gloo") for rank in range(2)]
+    shards = [shard_contexts(torch.arange(10), run) for run in runs]
+    assert torch.equal(torch.sort(torch.cat(shards)).values, torch.arange(10))  # every prompt on exactly one rank
+    assert [len(shard) for shard in shards] == [5, 5]
+    with pytest.raises(ValueError, match="10 contexts do not split evenly over 3 ranks"):
+        shard_contexts(torch.arange(10), DistributedRun(0, 3, 0, torch.device("cpu"), "gloo"))

@@ -323,8 +323,9 @@ class FlowGRPOLoss(TrajectoryGroupLoss):
             per_transition = torch.stack([ratio, ((ratio - 1).abs() > self.clip_epsilon).to(dtype),
                                           (ratio - 1) - log_ratio]).reshape(3, -1)
             means = _masked_mean(per_transition, batch.used.reshape(-1), constants["used_count"], dim=-1)
-            # One new tensor for the diagnostics: none shares memory with the memoized constants.
-            values = torch.cat([means, constants["statistics"]]).unbind()
+            # New tensors for the diagnostics: none shares memory with the memoized constants. Not one cat:
+            # the ratio diagnostics keep the scores' dtype, the reward statistics the rewards'.
+            values = [*means.unbind(), *constants["statistics"].clone().unbind()]
             names = ["ratio_mean", "clip_fraction", "kl_approx", "advantage_abs_mean", "frac_informative"]
             out.update(zip(names + (["kl_in_reward"] if self.kl_in_reward_coeff is not None else []), values))
             if self.kl_target is not None:
