@@ -33,7 +33,7 @@ per-round ratio of the harness.
 
 ``--device`` (default: cuda when there is one, else cpu) is where the trained policy, its
 reference and the update run, and where the in-process collector queries the policy (each
-query moves the observations there and the chunk back, ``timing.PolicyOnDevice``; the batch is
+query moves the observations there and the chunk back, ``experiments.device.act_on_device``; the batch is
 moved to the device inside each timed update). The simulators stay on the CPU, and so do the
 workers' policies: on a GPU device the two workers collect with a CPU copy of the policy,
 whose shared weights are refreshed from the device weights before each 2-worker batch (that
@@ -63,14 +63,13 @@ from tensordict import TensorDictBase
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
 from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS
-from torchrl_tmpo.experiments.device import add_device_arguments
+from torchrl_tmpo.experiments.device import act_on_device, add_device_arguments
 from torchrl_tmpo.tasks import dual_target_task
 from torchrl_tmpo.tasks.dual_target.fetch import dual_target_fetch_env
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 from torchrl_tmpo.trainers import train_step
 from timing import (  # ./timing.py
     MIN_ROUNDS,
-    PolicyOnDevice,
     add_arguments,
     device_clock,
     emit,
@@ -201,7 +200,7 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
         # 1. One process: the example's env (task.make_env) and collector.
         env = task.make_env(groups * slots, max_steps=settings["max_steps"], group_size=slots)
         cleanup.callback(env.close, raise_if_closed=False)  # the collector may have closed it
-        single = GroupedCollector(env, PolicyOnDevice(policy, device), **collector_options(settings, groups))
+        single = GroupedCollector(env, act_on_device(policy, device), **collector_options(settings, groups))
         cleanup.callback(single.shutdown)
         single_batches = iter(single)
 

@@ -26,7 +26,7 @@ not read as a collector limit.
 
 ``--device`` (default: cuda when there is one, else cpu) is where the policy of the in-process
 candidates runs (all five alike): the simulators stay on the CPU, and every query moves the
-observations to the device and the chunk back (``timing.PolicyOnDevice``; on CUDA the clock
+observations to the device and the chunk back (``experiments.device.act_on_device``; on CUDA the clock
 synchronizes the device). The worker-scaling part keeps every policy on the CPU, beside its
 worker's simulators, on any ``--device`` (it measures process scaling, not the device).
 
@@ -58,10 +58,9 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from torchrl_tmpo.collectors import GroupedCollector
 from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, register_gymnasium_robotics
 from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
-from torchrl_tmpo.experiments.device import add_device_arguments
+from torchrl_tmpo.experiments.device import act_on_device, add_device_arguments
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 from timing import (  # benchmarks/timing.py
-    PolicyOnDevice,
     add_arguments,
     device_clock,
     emit,
@@ -186,7 +185,7 @@ def rate_ratio(time_ratio: dict, work_factor: float) -> dict:
 
 def bench_env(env_id: str, observation_key: str, args, max_steps: int) -> dict:
     """The five in-process candidates on one env, the policy on ``args.device``."""
-    policy = PolicyOnDevice(make_policy(*env_dims(env_id, observation_key)), args.device)
+    policy = act_on_device(make_policy(*env_dims(env_id, observation_key)), args.device)
     runners = {"grouped": grouped_runner(serial_env(env_id), policy, max_steps),
                "stock": stock_runner(serial_env(env_id), policy, max_steps),
                "grouped_group_env": grouped_runner(group_env_factory(env_id)(), policy, max_steps),

@@ -18,8 +18,8 @@ Why each piece is there (a verdict must not flip with the thread count or the ma
   there is one, else cpu) and the report's ``machine`` records it (the CUDA device's name, or
   the CPU's) with the ``--dtype`` of the run (``float32`` for scripts without one). CUDA runs
   asynchronously: :func:`device_clock` synchronizes the device before every clock reading, so
-  a timed call includes the kernels it queued. :class:`PolicyOnDevice` runs a policy on the
-  device beside simulators that stay on the CPU.
+  a timed call includes the kernels it queued. A policy on the device beside simulators that
+  stay on the CPU is ``torchrl_tmpo.experiments.device.act_on_device`` (the examples' own).
 
 Not a script: ``from timing import ...`` in the scripts next to it.
 """
@@ -39,8 +39,6 @@ from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
 MIN_ROUNDS = 7  # fewer rounds give a smoke run, not a verdict
 
@@ -139,47 +137,6 @@ def device_clock(device: torch.device | str | None) -> Callable[[], float]:
     if device is None or torch.device(device).type != "cuda":
         return time.perf_counter
     return partial(_synchronized_clock, torch.device(device))
-
-
-class PolicyOnDevice(TensorDictModuleBase):
-    """A policy run on ``device`` for an env on another (the simulators stay on the CPU).
-
-    Each call moves the policy's inputs (``in_keys``) to ``device``, runs the policy there and
-    writes its outputs (``out_keys``) back into the env's TensorDict, on that TensorDict's own
-    device (the copies are part of the timed work, as in any GPU-policy / CPU-simulator loop).
-    On the TensorDict's own device the same path runs, without copies.
-    The chunk-policy attributes the collectors read (``execute_horizon``, the keys, the noise
-    ``generator``) are the wrapped policy's.
-
-    Args:
-        policy: an ``ActionChunkPolicy`` (moved to ``device``).
-        device: where the policy runs.
-    """
-
-    def __init__(self, policy: TensorDictModuleBase, device: torch.device | str) -> None:
-        super().__init__()
-        self.device = torch.device(device)
-        self.policy = policy.to(self.device)
-        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
-
-    execute_horizon = property(lambda self: self.policy.execute_horizon)
-    action_key = property(lambda self: self.policy.action_key)
-    chunk_key = property(lambda self: self.policy.chunk_key)
-    transitions_key = property(lambda self: self.policy.transitions_key)
-    sampler = property(lambda self: self.policy.sampler)
-
-    @property
-    def generator(self) -> torch.Generator | None:
-        return self.policy.generator
-
-    @generator.setter
-    def generator(self, value: torch.Generator | None) -> None:
-        self.policy.generator = value
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        home = tensordict.device if tensordict.device is not None else torch.device("cpu")
-        out = self.policy(tensordict.select(*self.in_keys).to(self.device))
-        return tensordict.update(out.select(*self.out_keys).to(home))
 
 
 def summarize(values: Sequence[float]) -> dict:

@@ -36,6 +36,7 @@ import argparse
 import copy
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
@@ -100,10 +101,9 @@ def parse_args() -> argparse.Namespace:
     return args
 
 
-def make_collector(args, policy, reward, rank: int, world_size: int):
+def make_collector(args, policy, reward, run: DistributedRun, rank: int, world_size: int):
     """This rank's collector: its share of the ten prompts, its own noise stream, the run's tree levels."""
-    prompts = shard_contexts(torch.arange(DIGIT_NUM_CLASSES), DistributedRun(rank, world_size, rank,
-                                                                             torch.device("cpu"), None))
+    prompts = shard_contexts(torch.arange(DIGIT_NUM_CLASSES), replace(run, rank=rank, world_size=world_size))
     generator = torch.Generator().manual_seed(rank_seed(args.seed, rank))
     total_groups = args.iterations * len(prompts)
     if METHODS[args.method][0] == "independent":
@@ -142,7 +142,7 @@ def main() -> None:
     simulated = args.simulate_ranks or 1
     world_size = run.world_size * simulated
     try:  # before any work: the ten prompts must split evenly over the ranks
-        shard_contexts(torch.arange(DIGIT_NUM_CLASSES), DistributedRun(0, world_size, 0, run.device, None))
+        shard_contexts(torch.arange(DIGIT_NUM_CLASSES), replace(run, world_size=world_size))
     except ValueError as error:
         raise SystemExit(f"{error}") from None
     args.out.mkdir(parents=True, exist_ok=True)
@@ -168,7 +168,7 @@ def main() -> None:
     optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr)
     # This process's ranks: its own under torchrun, all N with --simulate-ranks.
     ranks = [run.rank] if run.distributed else list(range(simulated))
-    collectors = {rank: make_collector(args, policy, correctness, rank, world_size) for rank in ranks}
+    collectors = {rank: make_collector(args, policy, correctness, run, rank, world_size) for rank in ranks}
 
     checkpoint_path, curve, start = args.out / "checkpoint.pt", [], 0
     if args.resume and checkpoint_path.exists():

@@ -210,18 +210,3 @@ def test_the_clock_synchronizes_only_on_cuda():
     if torch.cuda.is_available():
         clock = timing.device_clock("cuda")
         assert clock is not time.perf_counter and isinstance(clock(), float)
-
-
-def test_policy_on_device_writes_the_policy_outputs_into_the_env_data():
-    from tensordict import TensorDict
-
-    from conftest import make_chunk_policy
-
-    policy = make_chunk_policy()
-    wrapped = timing.PolicyOnDevice(policy, "cpu")
-    assert (wrapped.execute_horizon, wrapped.action_key, wrapped.generator) == \
-        (policy.execute_horizon, policy.action_key, policy.generator)
-    td = TensorDict({"observation": torch.randn(3, 3), "other": torch.zeros(3)}, [3], device="cpu")
-    out = wrapped(td)
-    assert out is td and td["action"].shape == (3, 2, 1) and td["other"].shape == (3,)
-    assert td[policy.transitions_key].batch_size == (3, 2)

@@ -6,6 +6,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from torchrl_tmpo.trainers.distributed import unwrap_loss
+
 __all__ = ["total_loss", "train_step"]
 
 
@@ -90,8 +92,7 @@ def train_step(
             grad_norm = torch.nn.utils.get_total_norm([p.grad for p in parameters if p.grad is not None])
         optimizer.step()
     # Under DistributedDataParallel the hook lives on the wrapped loss.
-    inner = loss_module.module if isinstance(loss_module, torch.nn.parallel.DistributedDataParallel) else loss_module
-    after_batch = getattr(inner, "after_batch", None)
+    after_batch = getattr(unwrap_loss(loss_module), "after_batch", None)
     if callable(after_batch):
         after_batch()
     out = losses.detach()
