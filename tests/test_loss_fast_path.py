@@ -456,3 +456,33 @@ def test_on_a_gpu_the_fast_path_never_synchronizes(name):
             total_loss(never(fresh)).backward()  # a batch without a record, not validated
     finally:
         torch.cuda.set_sync_debug_mode(0)
+
+
+def test_read_layout_without_value_checks_runs_no_tensor_operation():
+    """``read_layout(value_checks=False)``, how an unvalidated forward reads its batch: the structural
+    checks still raise, the value checks are neither built nor run (no tensor operation at all)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from torchrl_tmpo.data import TrajectoryGroupKeys
+    from torchrl_tmpo.data.trajectory_groups import read_layout
+    from torchrl_tmpo.checks import raise_first_failure
+
+    batch = gaussian_groups(make_gaussian_actor(), num_groups=2, group_size=3)
+    batch.set(WEIGHT, batch.get(WEIGHT).clone().index_fill_(-1, torch.tensor([0]), -1.0))  # a bad value
+    operations = []
+
+    class Recording(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            operations.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    with Recording():
+        *_, checks = read_layout(batch, TrajectoryGroupKeys(), value_checks=False)
+    assert checks == [] and operations == []
+    *_, checks = read_layout(batch, TrajectoryGroupKeys())
+    with pytest.raises(ValueError, match="negative value"):
+        raise_first_failure(checks)
+    broken = batch.clone(False)
+    del broken[REWARD]
+    with pytest.raises(KeyError, match="episode_reward"):
+        read_layout(broken, TrajectoryGroupKeys(), value_checks=False)

@@ -202,7 +202,7 @@ def check_layout(
 
 
 def read_layout(
-    td: TensorDictBase, keys: TrajectoryGroupKeys
+    td: TensorDictBase, keys: TrajectoryGroupKeys, *, value_checks: bool = True
 ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor, torch.Tensor, list[DeferredCheck]]:
     """:func:`check_layout` without running its value checks: they are returned.
 
@@ -215,6 +215,8 @@ def read_layout(
     Args:
         td: the trajectory-group TensorDict.
         keys: where its entries are.
+        value_checks: build the value checks; without it ``checks`` is empty and no tensor
+            operation runs (a loss's unvalidated fast path reads its batches so).
 
     Returns:
         ``(transitions, episode_reward, path_index, path_weight, checks)``, as
@@ -280,6 +282,8 @@ def read_layout(
         )
     if path_index.dtype != torch.long:
         raise ValueError(f"{keys.path_index!r} must be torch.long, got {path_index.dtype}.")
+    if not value_checks:
+        return transitions, reward, path_index, path_weight, []
     num_transitions = transitions.batch_size[-1]
     checks = [
         (

@@ -1092,7 +1092,7 @@ class TrajectoryGroupLoss(LossModule):
         keys = self.tensor_keys
         if self._is_flat_layout(tensordict):
             tensordict = group_by_id(tensordict, keys=keys)
-        transitions, reward, path_index, path_weight, layout_checks = read_layout(tensordict, keys)
+        transitions, reward, path_index, path_weight, layout_checks = read_layout(tensordict, keys, value_checks=validate)
         reward_name = repr(keys.episode_reward)
         if reward.ndim == 0 or reward.shape[-1] < 2:
             raise ValueError(
@@ -1100,7 +1100,7 @@ class TrajectoryGroupLoss(LossModule):
                 "members along the last dimension."
             )
         sample_log_prob = self._recorded_log_prob(transitions) if read_sample_log_prob else None
-        checks = []  # the value checks (read_layout's are built either way: unused without validate)
+        checks = []  # the value checks (none without validate)
         if validate:
             checks = [*layout_checks, non_finite_check(reward, reward_name, "rewards and scores must be finite")]
             if sample_log_prob is not None:
