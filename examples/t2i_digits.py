@@ -93,7 +93,6 @@ from torchrl_tmpo.collectors import RandomWindowScheduler, TreeCollector  # noqa
 from torchrl_tmpo.rewards import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitCorrectnessReward  # noqa: E402
 from torchrl_tmpo.rewards import ScheduledRewardMix, StrokeReward  # noqa: E402
 from torchrl_tmpo.rewards import load_or_train_digit_classifier  # noqa: E402
-from torchrl_tmpo.metrics import diversity_summary  # noqa: E402
 from torchrl_tmpo.modules import AdapterDisabledReference, DiffusersVelocity, lora_parameters  # noqa: E402
 from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET, DEFAULT_TRUST_REGION  # noqa: E402
 from torchrl_tmpo.experiments import ExperimentCheckpoint, add_script_arguments, save_figure  # noqa: E402
@@ -101,7 +100,8 @@ from torchrl_tmpo.experiments import method_loss, method_replay_buffer  # noqa: 
 from torchrl_tmpo.experiments import add_device_arguments, add_logger_argument, make_logger  # noqa: E402
 from torchrl_tmpo.experiments import script_config, seed_statistics, write_json  # noqa: E402
 from torchrl_tmpo.experiments.device import autocast_dtype, seeded_generator  # noqa: E402
-from torchrl_tmpo.experiments.t2i_digits import DIGIT_POLICY_BUILDER, digit_flow_policy  # noqa: E402
+from torchrl_tmpo.experiments.t2i_digits import DIGIT_DUPLICATE_THRESHOLD, DIGIT_POLICY_BUILDER  # noqa: E402
+from torchrl_tmpo.experiments.t2i_digits import digit_diversity, digit_flow_policy, sample_digit_evaluation  # noqa: E402
 from torchrl_tmpo.experiments.t2i_digits import save_lora_adapter  # noqa: E402
 from torchrl_tmpo.experiments.digit_base_model import pretrained_digit_velocity  # noqa: E402
 from torchrl_tmpo.toys import GaussianStepActor  # noqa: E402
@@ -111,9 +111,6 @@ from torchrl_tmpo.trainers import replay_train_step, save_policy, train_step  # 
 # 4 optimizer epochs per batch; docs/findings.md, section 7). Not re-tuned for images.
 KL_COEFF = 10.0
 KL_EPOCHS = 4
-# Two samples closer than this (L2 over the 64 pixels in [-1, 1]) are near-duplicates: about half
-# the mean distance between two real digits of the same class (3.9).
-DUPLICATE_THRESHOLD = 2.0
 SAMPLE_PROMPTS = (2, 5, 8)  # the prompts shown in samples.png
 # The setting keys this script reads itself (method_loss reads the others).
 SCRIPT_SETTING_KEYS = ("collector", "num_epochs", "replay")
@@ -349,17 +346,14 @@ def evaluate(args, policy, rewards: dict, seed: int, start_policy=None) -> dict:
 
     ``kl_to_start``: the path KL to ``start_policy`` on these samples (None: the policy is the start, 0).
     """
-    prompts = torch.arange(DIGIT_NUM_CLASSES, device=args.device).repeat_interleave(args.eval_samples)
-    images, transitions = policy.sample(prompts, generator=seeded_generator(10_000 + seed, args.device))
+    prompts, images, transitions = sample_digit_evaluation(policy, args.eval_samples, seed, args.device)
     kl = 0.0 if start_policy is None else kl_to_start(policy, transitions, start_policy)
     correctness = rewards["correctness"].score(images, prompts)
     stroke = rewards["stroke"].score(images)
     task, other = {"correctness": (correctness, stroke), "preference": (stroke, correctness),
                    "mix": (0.25 * correctness + 0.75 * stroke, correctness)}[args.reward]
-    groups = images.reshape(DIGIT_NUM_CLASSES, args.eval_samples, *DIGIT_IMAGE_SHAPE)
-    diversity = diversity_summary(groups, rewards["correctness"].features(groups),
-                                  duplicate_threshold=DUPLICATE_THRESHOLD)
-    shown = groups[list(SAMPLE_PROMPTS), :3]
+    diversity = digit_diversity(images, rewards["correctness"], args.eval_samples)
+    shown = images.reshape(DIGIT_NUM_CLASSES, args.eval_samples, *DIGIT_IMAGE_SHAPE)[list(SAMPLE_PROMPTS), :3]
     return {"task_reward": task.mean().item(), "other_reward": other.mean().item(),
             "correctness": correctness.mean().item(), "stroke": stroke.mean().item(), **diversity,
             "kl_to_start": kl, "samples": shown.tolist()}
@@ -518,7 +512,7 @@ def main() -> None:
     write_table(args, rows, relative_cpu)
     metrics = {"config": script_config(args), "seconds": time.perf_counter() - started,
                "classifier_heldout_accuracy": classifier.heldout_accuracy,
-               "duplicate_threshold": DUPLICATE_THRESHOLD, "rows": rows,
+               "duplicate_threshold": DIGIT_DUPLICATE_THRESHOLD, "rows": rows,
                "time_per_iteration_vs_flow_grpo": relative, "time_per_iteration_cpu_vs_flow_grpo": relative_cpu}
     write_json(args.out / "metrics.json", metrics, indent=2)
     logger.shutdown()

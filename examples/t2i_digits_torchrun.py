@@ -52,10 +52,10 @@ from torchrl_tmpo.experiments import write_json  # noqa: E402
 from torchrl_tmpo.experiments import add_logger_argument, make_logger  # noqa: E402
 from torchrl_tmpo.experiments.device import add_device_arguments  # noqa: E402
 from torchrl_tmpo.experiments.digit_base_model import pretrained_digit_velocity  # noqa: E402
-from torchrl_tmpo.experiments.t2i_digits import DIGIT_POLICY_BUILDER, digit_flow_policy  # noqa: E402
-from torchrl_tmpo.metrics import diversity_summary  # noqa: E402
+from torchrl_tmpo.experiments.t2i_digits import DIGIT_POLICY_BUILDER, digit_diversity, digit_flow_policy  # noqa: E402
+from torchrl_tmpo.experiments.t2i_digits import sample_digit_evaluation  # noqa: E402
 from torchrl_tmpo.objectives import DEFAULT_KL_BUDGET  # noqa: E402
-from torchrl_tmpo.rewards import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES, DigitCorrectnessReward  # noqa: E402
+from torchrl_tmpo.rewards import DIGIT_NUM_CLASSES, DigitCorrectnessReward  # noqa: E402
 from torchrl_tmpo.rewards import load_or_train_digit_classifier  # noqa: E402
 from torchrl_tmpo.trainers import close_distributed, distributed_loss, gather_objects, init_distributed  # noqa: E402
 from torchrl_tmpo.trainers import load_checkpoint, rank_seed, save_checkpoint, save_policy  # noqa: E402
@@ -68,7 +68,6 @@ METHODS = {  # name -> (collector, method setting)
     "matching_beta": ("coarse_to_fine", {"loss": "tmpo_recommended", "beta": 3.0}),
     "flow_grpo": ("independent", {"loss": "reward_max"}),
 }
-DUPLICATE_THRESHOLD = 2.0  # as examples/t2i_digits.py: about half the distance between two real digits
 
 
 def parse_args() -> argparse.Namespace:
@@ -119,12 +118,9 @@ def make_collector(args, policy, reward, run: DistributedRun, rank: int, world_s
 @torch.no_grad()
 def evaluate(args, policy, correctness: DigitCorrectnessReward) -> dict:
     """``eval_samples`` images per prompt from a fixed noise: task reward, feature diversity, near-duplicates."""
-    prompts = torch.arange(DIGIT_NUM_CLASSES).repeat_interleave(args.eval_samples)
-    images, _ = policy.sample(prompts.to(args.device), generator=torch.Generator().manual_seed(10_000 + args.seed))
-    images = images.cpu()
-    groups = images.reshape(DIGIT_NUM_CLASSES, args.eval_samples, *DIGIT_IMAGE_SHAPE)
-    diversity = diversity_summary(groups, correctness.features(groups), duplicate_threshold=DUPLICATE_THRESHOLD)
-    return {"task_reward": correctness.score(images, prompts).mean().item(), **diversity}
+    prompts, images, _ = sample_digit_evaluation(policy, args.eval_samples, args.seed, args.device)
+    return {"task_reward": correctness.score(images, prompts).mean().item(),
+            **digit_diversity(images, correctness, args.eval_samples)}
 
 
 def loss_state(loss) -> dict:

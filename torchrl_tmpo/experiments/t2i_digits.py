@@ -28,10 +28,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import torch
 from safetensors.torch import save
+from tensordict import TensorDictBase
 from torch import nn
 
 from torchrl_tmpo.checks import atomic_file, check_choice, check_integer, check_number
+from torchrl_tmpo.experiments.device import seeded_generator
+from torchrl_tmpo.metrics.diversity import diversity_summary
 from torchrl_tmpo.modules.class_conditioning import ClassPromptEmbedding
 from torchrl_tmpo.modules.class_mlp_velocity import ClassConditionalMLPVelocity
 from torchrl_tmpo.modules.diffusers_velocity import DiffusersVelocity
@@ -40,13 +44,18 @@ from torchrl_tmpo.modules.lora import add_lora_adapters
 from torchrl_tmpo.modules.transition_kernels import FlowSDE
 from torchrl_tmpo.rewards import DIGIT_IMAGE_SHAPE, DIGIT_NUM_CLASSES
 
-__all__ = ["DIGIT_POLICY_BUILDER", "DIGIT_VELOCITY_MODELS", "digit_flow_policy", "digit_velocity",
-           "save_lora_adapter"]
+__all__ = ["DIGIT_DUPLICATE_THRESHOLD", "DIGIT_POLICY_BUILDER", "DIGIT_VELOCITY_MODELS", "digit_diversity",
+           "digit_flow_policy", "digit_velocity", "sample_digit_evaluation", "save_lora_adapter"]
 
 DIGIT_VELOCITY_MODELS = ("flux-tiny", "sd3-tiny", "mlp")
 """The velocity networks :func:`digit_velocity` builds (``"mlp"`` needs no diffusers)."""
 DIGIT_POLICY_BUILDER = "torchrl_tmpo.experiments.t2i_digits:digit_flow_policy"
 """The ``builder`` to give :func:`~torchrl_tmpo.trainers.save_policy` for a :func:`digit_flow_policy`."""
+DIGIT_DUPLICATE_THRESHOLD = 2.0
+"""Two digit images closer than this (L2 over the 64 pixels in ``[-1, 1]``) are near-duplicates: about half
+the mean distance between two real digits of the same class (3.9)."""
+EVALUATION_SEED_OFFSET = 10_000
+"""The evaluation noise of seed ``s`` is drawn from seed ``EVALUATION_SEED_OFFSET + s``: apart from training's."""
 ADAPTER_CONFIG_FILE = "adapter_config.json"
 ADAPTER_WEIGHTS_FILE = "adapter_model.safetensors"
 
@@ -233,3 +242,61 @@ def save_lora_adapter(policy: nn.Module, directory: str | os.PathLike, *, adapte
         file.write(save(weights))
     configs[adapter_name].save_pretrained(str(directory))
     return directory
+
+
+@torch.no_grad()
+def sample_digit_evaluation(
+    policy: nn.Module, samples_per_prompt: int, seed: int, device: torch.device | str = "cpu"
+) -> tuple[torch.Tensor, torch.Tensor, TensorDictBase]:
+    """The evaluation samples of a digit policy: ``samples_per_prompt`` images of each digit, from fixed noise.
+
+    The noise depends on ``seed`` only, so every policy of one seed is evaluated on the same noise.
+
+    Args:
+        policy: a digit policy (:func:`digit_flow_policy`), on ``device``.
+        samples_per_prompt: images per digit.
+        seed: the run's seed (the noise is seeded with ``EVALUATION_SEED_OFFSET + seed``).
+        device: where the policy samples.
+
+    Returns:
+        ``(prompts, images, transitions)``: the digits ``[10 * n]`` (each repeated ``n`` times), the
+        images ``[10 * n, 1, 8, 8]`` and the sampler's recorded transitions.
+
+    Examples:
+        >>> _ = torch.manual_seed(0)
+        >>> policy = digit_flow_policy("mlp", num_steps=2)
+        >>> prompts, images, _ = sample_digit_evaluation(policy, 3, seed=0)
+        >>> prompts[:4].tolist(), tuple(images.shape)
+        ([0, 0, 0, 1], (30, 1, 8, 8))
+        >>> torch.equal(images, sample_digit_evaluation(policy, 3, seed=0)[1])  # the same noise
+        True
+    """
+    samples_per_prompt = check_integer("samples_per_prompt", samples_per_prompt, minimum=1)
+    prompts = torch.arange(DIGIT_NUM_CLASSES, device=device).repeat_interleave(samples_per_prompt)
+    images, transitions = policy.sample(prompts, generator=seeded_generator(EVALUATION_SEED_OFFSET + seed, device))
+    return prompts, images, transitions
+
+
+def digit_diversity(images: torch.Tensor, correctness: nn.Module, samples_per_prompt: int) -> dict[str, float]:
+    """The diversity of evaluation samples (:func:`sample_digit_evaluation`), per digit then averaged.
+
+    Args:
+        images: ``[10 * n, 1, 8, 8]``, the ``n`` images of each digit consecutive.
+        correctness: a :class:`~torchrl_tmpo.rewards.DigitCorrectnessReward`, whose classifier's
+            features give ``feature_diversity``.
+        samples_per_prompt: ``n``.
+
+    Returns:
+        :func:`~torchrl_tmpo.metrics.diversity_summary` of the ten groups (``latent_diversity``,
+        ``near_duplicate_rate`` at :data:`DIGIT_DUPLICATE_THRESHOLD`, ``feature_diversity``).
+
+    Examples:
+        >>> from torchrl_tmpo.envs import DigitClassifier
+        >>> from torchrl_tmpo.rewards import DigitCorrectnessReward
+        >>> correctness = DigitCorrectnessReward(DigitClassifier())  # untrained here, for shapes only
+        >>> summary = digit_diversity(torch.zeros(20, 1, 8, 8), correctness, samples_per_prompt=2)
+        >>> summary["latent_diversity"], summary["near_duplicate_rate"]  # identical images
+        (0.0, 1.0)
+    """
+    groups = images.reshape(DIGIT_NUM_CLASSES, samples_per_prompt, *DIGIT_IMAGE_SHAPE)
+    return diversity_summary(groups, correctness.features(groups), duplicate_threshold=DIGIT_DUPLICATE_THRESHOLD)
