@@ -236,6 +236,8 @@ def read_child(task: str, out: Path, names: list[str], seed: int) -> dict[str, d
                 "reward": first(summary["id_success"]), "diversity": first(summary[entropy]),
                 "block_left_success": first(summary["block_left_success"]),
                 "kl_to_start": first(summary["kl_to_start"]), "seconds_per_update": first(seconds)}
+            if task == "fetch":  # the shifted scene (block starts within 5 cm), where the child evaluated it
+                records["start" if name == "sft" else name]["shifted_success"] = first(summary.get("shifted_success"))
     elif task == "five_modes":  # --settings runs write sweep.json; its first evaluation is the start
         rows = {row["name"]: row for row in json.loads((out / "sweep.json").read_text())["rows"]}
         for name in names:

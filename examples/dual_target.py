@@ -9,13 +9,15 @@ pick-and-place demonstrations to each goal, then post-trained with the GroupedCo
 labels:
 
 * ``reward_max``: reward maximization (``FlowGRPOLoss``, Flow-SDE kernel);
+* ``reward_max_flow_noise``: the same with the Flow-Noise kernel (learned per-step noise, pi_RL's);
 * ``reward_max_kl``: the same with a KL to the frozen SFT policy (``kl_to_ref_coeff`` =
   ``REWARD_MAX_KL_COEFF``, ``REWARD_MAX_KL_EPOCHS`` epochs per batch: WallDetour's frontier choice);
 * ``tmpo``: Uni-TMPO as in the paper (``TrajectoryMatchingLoss``, beta = 1, standardized rewards);
 * ``tmpo_recommended``: ``TrajectoryMatchingLoss.recommended(policy, reference)``.
 
-Each policy is then evaluated in distribution (ID) and with an obstacle on the LEFT goal
-(zero adaptation). Which goal an episode reached is read from the recorded block position,
+Each policy is then evaluated in distribution (ID), with an obstacle on the LEFT goal (zero
+adaptation) and, on Fetch, in a shifted scene no stage saw (scene OOD: the block starts within 5 cm
+of its nominal start instead of 2 cm; fixed before any run). Which goal an episode reached is read from the recorded block position,
 for evaluation and the training curves only.
 
     python examples/dual_target.py --sim fetch --out runs/dual_target_fetch          # default config
@@ -29,8 +31,9 @@ for evaluation and the training curves only.
 
 Writes ``metrics.json`` (per method: ``id_success``, ``left_share`` / ``right_share`` of the
 successful ID episodes, ``target_entropy`` (normalized binary entropy of the shares),
-``block_left_success``; mean, spread and per-seed values), ``target_choice.png``,
-``paths.png`` (end-effector paths seen from above, ID and blocked, per method),
+``block_left_success``, on Fetch ``shifted_success`` and ``shifted_target_entropy``; mean, spread
+and per-seed values), ``target_choice.png``,
+``paths.png`` (end-effector paths seen from above, ID, blocked and shifted, per method),
 ``training_curves.png``, ``reward_vs_kl.png``, the training curves (``--logger``: TorchRL's
 CSV logs by default, or TensorBoard, W&B or MLflow, offline) and ``checkpoint.pt`` (every
 ``--checkpoint-every`` updates; ``--resume`` continues a killed run). Per seed, ``metrics.json`` holds
@@ -59,6 +62,7 @@ from torchrl_tmpo.tasks import dual_target_task
 # reward_max_kl: the KL-anchored baseline as frontier.py tuned it on WallDetour's tuning seeds.
 METHODS = {
     "reward_max": {"loss": "reward_max"},
+    "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
     "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": coverage.REWARD_MAX_KL_COEFF,
                       "num_epochs": coverage.REWARD_MAX_KL_EPOCHS},
     "tmpo": {"loss": "tmpo", "beta": 1.0, "standardize": True},

@@ -54,6 +54,8 @@ def test_quick_run_writes_one_record_per_run_of_every_task(quick_run):
             if record["row"] != "start":
                 assert record["seconds_per_update"] > 0, (task, record["row"])
                 assert record["policy"] is not None and Path(record["policy"]).is_dir(), (task, record["row"])
+            if task == "fetch":  # evaluated in the shifted scene too
+                assert 0.0 <= record["shifted_success"] <= 1.0, record["row"]
         for row in bench.ONE_DEFAULT_ROWS:
             assert "against_tuned_baseline" in metrics["tasks"][task]["goals"][row]
     table = (out / "table.md").read_text()

@@ -346,3 +346,27 @@ def test_fetch_killed_and_resumed_quick_run_ends_with_the_metrics_of_an_uninterr
     saved = {run: sorted(p.name for p in (tmp_path / run / "policies").iterdir())
              for run in ("uninterrupted", "resumed")}
     assert saved["resumed"] == saved["uninterrupted"] == ["reward_max_seed0", "sft_seed0", "tmpo_seed0"]
+
+
+def test_fetch_shifted_scene_draws_wider_block_starts_that_the_scripted_controller_still_solves():
+    """The scene OOD split: the block starts within 5 cm of its nominal start (2 cm in training), the same
+    seed reproduces it, and the scripted controller still places the block (the shift is solvable)."""
+    from torchrl_tmpo.tasks.dual_target.fetch import FETCH_SHIFTED_START_RANGE, FETCH_START_RANGE
+
+    task = dual_target_task("fetch")
+    offsets = {}
+    for shifted, limit in ((False, FETCH_START_RANGE), (True, FETCH_SHIFTED_START_RANGE)):
+        env = task.make_single_env(shifted=shifted)
+        starts = np.stack([env.reset(seed=seed)[0][3:5] for seed in range(40)]) - np.asarray(FETCH_BLOCK_START)
+        assert np.abs(starts).max() <= limit + 1e-6
+        offsets[shifted] = np.abs(starts).max(-1)
+        again, _ = env.reset(seed=7)
+        assert np.array_equal(again[3:5] - np.asarray(FETCH_BLOCK_START), starts[7])
+        env.close()
+    assert (offsets[True] > FETCH_START_RANGE).mean() > 0.4  # most shifted starts lie outside the training square
+    env = task.make_single_env(shifted=True)
+    episodes = [scripted_fetch_episode(env, target, seed=seed) for seed in range(6) for target in (TARGET_LEFT, TARGET_RIGHT)]
+    assert sum(episode["success"] for episode in episodes) >= 10, [episode["success"] for episode in episodes]
+    env.close()
+    with pytest.raises(ValueError, match="no shifted scene"):
+        dual_target_task("robosuite").make_env(2, shifted=True)

@@ -305,3 +305,28 @@ def test_grouped_collector_on_metaworld(metaworld_env):
     first = td["transitions", "cond", "observation"].reshape(2, 2, -1, 2, 39)[:, :, 0, 0]
     assert torch.equal(first[:, 0], first[:, 1]) and not torch.equal(first[0, 0], first[1, 0])
     assert torch.equal(td["trajectories", "env_steps"], torch.full((2, 2), 3))  # truncated by max_episode_steps
+
+
+def test_one_builder_per_slot_runs_different_envs_in_one_batch_and_refuses_mismatched_spaces():
+    """A sequence of builders: slot i is built by builder i (here two gravities of Pendulum); the slots
+    still share resets by group seed, and then diverge as their own dynamics say."""
+    import functools
+
+    import gymnasium
+
+    low_gravity, earth = (functools.partial(gymnasium.make, "Pendulum-v1", g=g) for g in (1.0, 9.81))
+    env = GymnasiumGroupEnv([low_gravity, low_gravity, earth, earth], 4)
+    td = env.reset(TensorDict({env.group_seed_key: torch.tensor([3, 3, 3, 3])}, [4]))
+    assert all(torch.equal(td["observation"][0], td["observation"][slot]) for slot in range(4))
+    td["action"] = torch.zeros(4, 1)
+    after = env.step(td)["next", "observation"]
+    reference = gymnasium.make("Pendulum-v1", g=9.81)
+    reference.reset(seed=3)
+    expected, *_ = reference.step(np.zeros(1, dtype=np.float32))
+    assert torch.equal(after[2], torch.as_tensor(expected, dtype=after.dtype)) and torch.equal(after[2], after[3])
+    assert torch.equal(after[0], after[1]) and not torch.equal(after[0], after[2])
+    env.close(), reference.close()
+    with pytest.raises(ValueError, match="slot 1 has observation_space"):
+        GymnasiumGroupEnv([earth, functools.partial(gymnasium.make, "CartPole-v1")], 2)
+    with pytest.raises(ValueError, match=r"sequence of num_envs \(3\) callables, got 2"):
+        GymnasiumGroupEnv([earth, earth], 3)

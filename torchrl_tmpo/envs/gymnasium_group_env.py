@@ -9,7 +9,7 @@ simulator-bound envs. It shares resets within groups of slots through its ``grou
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium
@@ -97,6 +97,9 @@ class GymnasiumGroupEnv(EnvBase):
 
     Args:
         make_env: builds one gymnasium env (picklable to be used in TorchRL's multi-process
+            collectors, e.g. ``functools.partial(gymnasium.make, "FetchReach-v4")``); or a sequence
+            of ``num_envs`` such builders, one per slot (e.g. several tasks in one batch, each
+            group of slots one task), whose observation and action spaces must agree.
             collectors, e.g. ``functools.partial(gymnasium.make, "FetchReach-v4")``).
         num_envs: N, the batch size (G x K for the GroupedCollector).
 
@@ -125,7 +128,7 @@ class GymnasiumGroupEnv(EnvBase):
 
     def __init__(
         self,
-        make_env: Callable[[], gymnasium.Env],
+        make_env: Callable[[], gymnasium.Env] | Sequence[Callable[[], gymnasium.Env]],
         num_envs: int,
         *,
         share: str = SHARE_SEED,
@@ -147,7 +150,7 @@ class GymnasiumGroupEnv(EnvBase):
         # Not get_state / set_state: EnvBase has a set_state method of its own.
         self._clone_get_state, self._clone_set_state = get_state, set_state
         self._clone_get_observation = get_observation
-        self.envs: list[gymnasium.Env] = [make_env() for _ in range(num_envs)]
+        self.envs: list[gymnasium.Env] = self._build_envs(make_env, num_envs)
         self._pending_seed: int | None = None
         self._all_slots = list(range(num_envs))
         self._make_specs(self.envs[0])
@@ -161,6 +164,27 @@ class GymnasiumGroupEnv(EnvBase):
         self._group_seeds = np.full(num_envs, -1, dtype=np.int64)
 
     # ----------------------------------------------------------------------------- specs
+    @staticmethod
+    def _build_envs(make_env, num_envs: int) -> list[gymnasium.Env]:
+        """One env per slot, from one builder or from one builder per slot (their spaces checked)."""
+        if callable(make_env):
+            return [make_env() for _ in range(num_envs)]
+        builders = list(make_env)
+        if len(builders) != num_envs or not all(callable(builder) for builder in builders):
+            raise ValueError(f"make_env must be one callable or a sequence of num_envs ({num_envs}) callables, "
+                             f"got {len(builders)} item(s).")
+        envs = [builder() for builder in builders]
+        first = envs[0]
+        for slot, env in enumerate(envs[1:], start=1):
+            for name in ("observation_space", "action_space"):
+                if getattr(env, name) != getattr(first, name) and _space_shapes(getattr(env, name)) != \
+                        _space_shapes(getattr(first, name)):
+                    for other in envs:
+                        other.close()
+                    raise ValueError(f"the env of slot {slot} has {name} {getattr(env, name)}, but slot 0's is "
+                                     f"{getattr(first, name)}: every slot must have the same spaces.")
+        return envs
+
     def _make_specs(self, env: gymnasium.Env) -> None:
         num_envs = self.batch_size[0]
         space = env.observation_space
@@ -327,3 +351,9 @@ class GymnasiumGroupEnv(EnvBase):
         return (f"{type(self).__name__}(num_envs={self.batch_size[0]}, share={self.share!r}, "
                 f"observation_keys={list(self._observation_keys)})")
 
+
+def _space_shapes(space: gymnasium.Space) -> Any:
+    """The shapes and dtypes that a batch of a space's values has (bounds aside): equal for slots that stack."""
+    if isinstance(space, gymnasium.spaces.Dict):
+        return {key: _space_shapes(value) for key, value in space.spaces.items()}
+    return (tuple(space.shape or ()), np.dtype(space.dtype) if space.dtype is not None else None)

@@ -3,8 +3,8 @@
 One experiment for every :class:`~torchrl_tmpo.tasks.StrategyTask` (WallDetour's routes,
 dual-target placement's goals): an action-chunk flow policy is SFT-trained by flow-matching BC on
 scripted demonstrations of both strategies, post-trained under each method with the
-``GroupedCollector`` (same budget, same seeds, no strategy labels), then evaluated in distribution
-and with LEFT blocked. ``examples/wall_detour.py`` and ``examples/dual_target.py`` are this module
+``GroupedCollector`` (same budget, same seeds, no strategy labels), then evaluated in distribution,
+with LEFT blocked and, for a task with a ``scene_shift`` (dual-target Fetch), in its shifted scene. ``examples/wall_detour.py`` and ``examples/dual_target.py`` are this module
 with their task's command-line defaults.
 
 Every finished run's policy is saved with :func:`torchrl_tmpo.trainers.save_policy` to
@@ -82,6 +82,7 @@ PATHS_DRAWN = 24  # rollouts per panel of the paths figure
 VELOCITY_HIDDEN = 128  # the ChunkVelocity's width
 POLICIES_FOLDER = "policies"  # <out>/policies/<method>_seed<seed>: the saved final policies
 START_NAME = "sft"
+SPLITS = ("id", "block_left", "shifted")  # the evaluations, in order ("shifted": tasks with a scene_shift only)
 
 
 def add_coverage_arguments(parser: argparse.ArgumentParser, *, methods: Sequence[str], defaults: Mapping[str, Any],
@@ -196,7 +197,7 @@ def make_chunk_policy(task: StrategyTask, args: argparse.Namespace, net: ChunkVe
 def _run_metrics(task: StrategyTask, result: Mapping[str, Any]) -> dict[str, Any]:
     """A run's results, flat: ``id_success``, ``id_route_mass``, ``block_left_kl_to_start``, ..."""
     metrics = {}
-    for split in ("id", "block_left"):
+    for split in (split for split in SPLITS if split in result):
         for key, value in result[split].items():
             if value is None or isinstance(value, (int, float)) or key == task.names.coverage:
                 metrics[f"{split}_{key}"] = value
@@ -227,9 +228,10 @@ def _collector_arguments(task: StrategyTask, args: argparse.Namespace, group_siz
             "episode_reward": task.episode_reward()}
 
 
-def _make_env(task: StrategyTask, args: argparse.Namespace, block_left: bool = False):
+def _make_env(task: StrategyTask, args: argparse.Namespace, block_left: bool = False, shifted: bool = False):
+    shift = {"shifted": True} if shifted else {}  # tasks without a scene shift take no such argument
     return task.make_env(args.groups * args.group_size, block_left=block_left, max_steps=args.max_steps,
-                         group_size=args.group_size)
+                         group_size=args.group_size, **shift)
 
 
 def _training_collector(task: StrategyTask, args: argparse.Namespace, policy, seed: int, group_size: int | None):
@@ -271,9 +273,9 @@ def _kl_to_start(batches: list, start_policy) -> float:
 
 @torch.no_grad()
 def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, block_left: bool,
-              start_policy=None) -> dict:
+              start_policy=None, *, shifted: bool = False) -> dict:
     names = task.names
-    env = _make_env(task, args, block_left)
+    env = _make_env(task, args, block_left, shifted)
     settings = _collector_arguments(task, args, None)
     batches = list(GroupedCollector(env, policy, total_groups=args.eval_batches * settings["groups_per_batch"], seed=seed,
                                     **settings))
@@ -290,13 +292,22 @@ def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, b
 
 
 def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: int, start_policy=None) -> dict:
-    """In distribution, then with LEFT blocked, on the seed's evaluation episodes.
+    """In distribution, then with LEFT blocked, then in the shifted scene (a task with a ``scene_shift``
+    only), on the seed's evaluation episodes (the same reset seeds in each).
 
     With ``start_policy`` (the policy before post-training), each split also reports ``kl_to_start``:
     the path KL of the evaluated policy to it, nats per episode.
+
+    Returns:
+        ``{"id": ..., "block_left": ...[, "shifted": ...]}``, each with ``success``, the strategy
+        shares and entropy, ``mean_reward``, drawn paths (and ``kl_to_start``).
     """
-    return {"id": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, False, start_policy),
-            "block_left": _evaluate(task, args, policy, EVALUATION_SEED_OFFSET + seed, True, start_policy)}
+    seed = EVALUATION_SEED_OFFSET + seed
+    splits = {"id": _evaluate(task, args, policy, seed, False, start_policy),
+              "block_left": _evaluate(task, args, policy, seed, True, start_policy)}
+    if getattr(task, "scene_shift", None) is not None:
+        splits["shifted"] = _evaluate(task, args, policy, seed, False, start_policy, shifted=True)
+    return splits
 
 
 def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
@@ -333,7 +344,8 @@ def _diverged(task: StrategyTask, error: str) -> dict:
     names = task.names
     split = {"success": 0.0, names.coverage: [0.0, 0.0], names.entropy: 0.0, "mean_reward": None,
              "kl_to_start": None, "paths": [], "path_valid": [], "path_strategy": []}
-    return {"id": dict(split), "block_left": dict(split), "curve": [], "diverged": error}
+    splits = ("id", "block_left", "shifted") if getattr(task, "scene_shift", None) is not None else ("id", "block_left")
+    return {**{name: dict(split) for name in splits}, "curve": [], "diverged": error}
 
 
 def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
@@ -345,10 +357,21 @@ def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
         names.right: seed_statistics([r["id"][names.coverage][1] for r in runs]),
         names.entropy: seed_statistics([r["id"][names.entropy] for r in runs]),
         "block_left_success": seed_statistics([r["block_left"]["success"] for r in runs]),
+        **_shifted_summary(task, runs),
         "mean_reward": seed_statistics([r["id"].get("mean_reward") for r in runs]),
         "kl_to_start": seed_statistics([r["id"].get("kl_to_start", 0.0) for r in runs]),
         "diverged": sum(1 for r in runs if r.get("diverged")),
     }
+
+
+def _shifted_summary(task: StrategyTask, runs: list[dict]) -> dict:
+    """``shifted_success`` and the shifted scene's strategy entropy, for a task with a ``scene_shift``
+    (None for a run recorded before the shifted split existed)."""
+    if getattr(task, "scene_shift", None) is None:
+        return {}
+    names = task.names
+    return {"shifted_success": seed_statistics([r.get("shifted", {}).get("success") for r in runs]),
+            f"shifted_{names.entropy}": seed_statistics([r.get("shifted", {}).get(names.entropy) for r in runs])}
 
 
 def _figure(*grid: int, figsize: tuple[float, float], squeeze: bool = True):
@@ -363,20 +386,26 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
 
     names, methods = task.names, list(results)
     colors = {0: "0.6", 1: "tab:blue", 2: "tab:orange"}  # none, LEFT, RIGHT
-    fig, axes = _figure(2, len(methods), figsize=(3.1 * len(methods), 6.0), squeeze=False)
+    splits = [split for split in SPLITS if all(split in results[m]["runs"][0] for m in methods)]
+    fig, axes = _figure(len(splits), len(methods), figsize=(3.1 * len(methods), 3.0 * len(splits)), squeeze=False)
+    titles = {"block_left": ("Block-Left", "block_left_success"), "shifted": ("shifted scene", "shifted_success")}
     for column, method in enumerate(methods):
         first_seed = results[method]["runs"][0]
-        for row, split in enumerate(("id", "block_left")):
+        for row, split in enumerate(splits):
             axis = axes[row, column]
-            task.draw(axis, block_left=split == "block_left")
+            task.draw(axis, block_left=split == "block_left", **({"shifted": True} if split == "shifted" else {}))
             record = first_seed[split]
             strategies = record.get("path_strategy", [0] * len(record["paths"]))
             for path, valid, strategy in zip(record["paths"], record["path_valid"], strategies):
                 points = torch.tensor(path)[torch.tensor(valid)]
                 axis.plot(points[:, 0], points[:, 1], lw=0.8, alpha=0.7, color=colors[int(strategy)])
             stats = results[method]["summary"]
-            title = f"{method}\nID success {stats['id_success']['mean']:.2f}" if row == 0 else \
-                f"Block-Left success {stats['block_left_success']['mean']:.2f}"
+            if split == "id":
+                title = f"{method}\nID success {stats['id_success']['mean']:.2f}"
+            else:
+                label, key = titles[split]
+                mean = stats[key]["mean"]
+                title = f"{label} success " + ("-" if mean is None else f"{mean:.2f}")
             axis.set_title(title, fontsize=8)
     fig.suptitle(f"paths ({task.name}; blue LEFT, orange RIGHT, grey failed)", fontsize=9)
     save_figure(fig, out / names.paths_figure, dpi=120)
@@ -510,11 +539,16 @@ def _gather_policies(task: StrategyTask, args: argparse.Namespace, checkpoint: E
 def _print_table(task: StrategyTask, title: str, methods: Mapping[str, Mapping[str, Any]], width: int) -> None:
     names = task.names
     print(title)
+    shifted = all("shifted_success" in summary for summary in methods.values())
+
+    def number(statistics) -> str:
+        return f"{statistics['mean']:11.2f}" if statistics["mean"] is not None else f"{'-':>11s}"
+
     print(f"{'method':{width}s} {'ID success':>11s} {'LEFT/RIGHT':>11s} {'entropy':>8s} {'Block-Left':>11s} "
-          f"{'KL to start':>11s}")
+          + (f"{'shifted':>11s} " if shifted else "") + f"{'KL to start':>11s}")
     for name, summary in methods.items():
         print(f"{name:{width}s} {summary['id_success']['mean']:11.2f} "
               f"{summary[names.left]['mean']:5.2f}/{summary[names.right]['mean']:.2f} "
               f"{summary[names.entropy]['mean']:8.2f} {summary['block_left_success']['mean']:11.2f} "
-              + (f"{summary['kl_to_start']['mean']:11.2f}" if summary["kl_to_start"]["mean"] is not None else
-                 f"{'-':>11s}") + (f"  ({summary['diverged']} diverged)" if summary.get("diverged") else ""))
+              + (number(summary["shifted_success"]) + " " if shifted else "")
+              + number(summary["kl_to_start"]) + (f"  ({summary['diverged']} diverged)" if summary.get("diverged") else ""))

@@ -24,8 +24,10 @@ Observation: Fetch's 25-value ``"observation"`` (gripper position ``[0:3]``, blo
 ``[3:6]``, their difference, finger positions, block rotation and velocities, gripper
 velocities); no goal (both are fixed in the table frame). Action: Fetch's ``[-1, 1]^4`` (a
 gripper displacement of up to 5 cm per axis, and the fingers), repeated ``action_repeat``
-times per env step. Resets draw the block's start uniformly within ``start_range`` (2 cm) of
-its nominal start; the same reset seed gives the same start (shared resets for groups).
+times per env step. Resets draw the block's start uniformly within ``start_range`` (2 cm,
+:data:`FETCH_START_RANGE`) of its nominal start; the same reset seed gives the same start (shared
+resets for groups). The shifted scene (scene OOD, for evaluation only) draws it within 5 cm
+(:data:`FETCH_SHIFTED_START_RANGE`): starts no demonstration or training episode had.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ from torchrl_tmpo.envs.shared_reset import HAS_GYMNASIUM_ROBOTICS, register_gymn
 __all__ = [
     "DUAL_TARGET_FETCH_ID",
     "FETCH_GOAL_OFFSETS",
+    "FETCH_SHIFTED_START_RANGE",
+    "FETCH_START_RANGE",
     "FETCH_TARGET_NAMES",
     "TARGET_LEFT",
     "TARGET_NONE",
@@ -64,6 +68,11 @@ DUAL_TARGET_FETCH_ID = "torchrl_tmpo/DualTargetFetch-v0"
 FETCH_BLOCK_START = (1.30, 0.75)
 FETCH_GOAL_OFFSETS = {TARGET_LEFT: (0.0, 0.15), TARGET_RIGHT: (0.0, -0.25)}
 FETCH_OBSTACLE_HALF_SIZE = (0.05, 0.05, 0.03)
+FETCH_START_RANGE = 0.02
+"""Half-width (m) of the square the block's start is drawn from, around its nominal start: demonstrations,
+training and the in-distribution evaluation."""
+FETCH_SHIFTED_START_RANGE = 0.05
+"""The shifted scene's half-width (m), 2.5 times :data:`FETCH_START_RANGE`; fixed before any run of it."""
 _TABLE_TOP_Z = 0.4
 _REST_TOLERANCE = 0.01  # the block "rests" when its centre is at most this above its resting height
 # Observation layout of Fetch (gymnasium-robotics MujocoFetchEnv._get_obs).
@@ -140,7 +149,7 @@ def _model_path(block_left: bool) -> str:
     return path
 
 
-def _make_fetch_core(block_left: bool = False, start_range: float = 0.02, action_repeat: int = 1,
+def _make_fetch_core(block_left: bool = False, start_range: float = FETCH_START_RANGE, action_repeat: int = 1,
                      episode_steps: int = 24):
     """The gymnasium env (built by ``gymnasium.make(DUAL_TARGET_FETCH_ID, ...)``)."""
     from gymnasium_robotics.envs.fetch.fetch_env import MujocoFetchEnv
@@ -239,7 +248,7 @@ class DualTargetFetchWrapper(gymnasium.Wrapper):
 
 
 def make_dual_target_fetch(block_left: bool = False, max_episode_steps: int = 24, *, action_repeat: int = 1,
-                           start_range: float = 0.02):
+                           start_range: float = FETCH_START_RANGE):
     """One dual-target Fetch gymnasium env (``reset(seed=)`` reproducible; ends on success).
 
     Examples:
@@ -256,11 +265,13 @@ def make_dual_target_fetch(block_left: bool = False, max_episode_steps: int = 24
 
 
 def dual_target_fetch_env(num_envs: int, *, block_left: bool = False, max_episode_steps: int = 24,
-                          action_repeat: int = 1):
+                          action_repeat: int = 1, start_range: float = FETCH_START_RANGE):
     """A batch of dual-target Fetch envs (a :class:`GymnasiumGroupEnv`: seeded shared resets).
 
     Entries: ``"observation"`` ``[N, 25]`` float64, ``"action"`` ``[N, 4]``, ``"success"`` and the
     done flags; no reward worth reading (score episodes with ``SuccessEfficiencyReward``).
+    ``start_range``: the half-width (m) of the block's start square
+    (:data:`FETCH_SHIFTED_START_RANGE` for the shifted scene).
 
     Examples:
         >>> env = dual_target_fetch_env(2)
@@ -271,7 +282,8 @@ def dual_target_fetch_env(num_envs: int, *, block_left: bool = False, max_episod
     """
     from torchrl_tmpo.envs.gymnasium_group_env import GymnasiumGroupEnv
 
-    make_env = functools.partial(make_dual_target_fetch, block_left, max_episode_steps, action_repeat=action_repeat)
+    make_env = functools.partial(make_dual_target_fetch, block_left, max_episode_steps, action_repeat=action_repeat,
+                                 start_range=start_range)
     return GymnasiumGroupEnv(make_env, num_envs)
 
 

@@ -57,6 +57,8 @@ class DualTargetTask(TaskBudget):
         normalize_observations: True: world-frame positions that vary by centimetres (standardized, the
             SFT policy's ID success on Fetch goes from 0.30 to 0.80 on tuning seed 100).
         names: targets, their share; figures ``paths.png`` and ``target_choice.png``.
+        scene_shift: what the shifted scene changes (scene OOD: ``make_env(shifted=True)``), in words;
+            None where the simulator has none.
     """
 
     action_dim: int
@@ -67,15 +69,25 @@ class DualTargetTask(TaskBudget):
     effector_position: tuple[int, int] = (0, 3)
     normalize_observations: bool = True
     names: StrategyNames = StrategyNames("target", "share", "paths.png", "target_choice.png")
+    scene_shift: str | None = None
 
     def make_env(self, num_envs: int, *, block_left: bool = False, max_steps: int | None = None,
-                 group_size: int = 8) -> EnvBase:
-        """The batched env of ``num_envs`` slots (LEFT blocked if asked); ``group_size`` for robosuite."""
+                 group_size: int = 8, shifted: bool = False) -> EnvBase:
+        """The batched env of ``num_envs`` slots (LEFT blocked if asked, the shifted scene if asked);
+        ``group_size`` for robosuite."""
         max_steps = max_steps or self.max_steps
+        self._check_shift(shifted)
         if self.name == "robosuite":
             return robosuite.dual_target_robosuite_env(num_envs, block_left=block_left, max_episode_steps=max_steps,
                                                        group_size=group_size)
-        return fetch.dual_target_fetch_env(num_envs, block_left=block_left, max_episode_steps=max_steps)
+        return fetch.dual_target_fetch_env(num_envs, block_left=block_left, max_episode_steps=max_steps,
+                                           start_range=fetch.FETCH_SHIFTED_START_RANGE if shifted
+                                           else fetch.FETCH_START_RANGE)
+
+    def _check_shift(self, shifted: bool) -> None:
+        if shifted and self.scene_shift is None:
+            raise ValueError(f"the {self.name!r} dual-target task has no shifted scene (shifted=True); "
+                             "only 'fetch' has one.")
 
     def demonstrations(self, episodes_per_target: int, *, horizon: int, seed: int,
                        max_steps: int | None = None) -> TensorDict:
@@ -93,12 +105,14 @@ class DualTargetTask(TaskBudget):
             return robosuite.scripted_robosuite_episode(env, target, seed=seed)
         return fetch.scripted_fetch_episode(env, target, seed=seed)
 
-    def make_single_env(self, *, block_left: bool = False, max_steps: int | None = None):
+    def make_single_env(self, *, block_left: bool = False, max_steps: int | None = None, shifted: bool = False):
         """One unbatched env, as the scripted controller drives it."""
         max_steps = max_steps or self.max_steps
+        self._check_shift(shifted)
         if self.name == "robosuite":
             return robosuite.make_dual_target_robosuite(block_left, max_steps)
-        return fetch.make_dual_target_fetch(block_left, max_steps)
+        return fetch.make_dual_target_fetch(block_left, max_steps, start_range=fetch.FETCH_SHIFTED_START_RANGE
+                                            if shifted else fetch.FETCH_START_RANGE)
 
     def episode_reward(self):
         """What ``GroupedCollector(episode_reward=...)`` uses: ``0.9 * success + 0.1 * efficiency``."""
@@ -133,8 +147,9 @@ class DualTargetTask(TaskBudget):
         paths, valid = self.effector_paths(batch)
         return paths.flip(-1), valid
 
-    def draw(self, axis, *, block_left: bool = False) -> None:
-        """Draws the table from above: the two goals (green) and, blocked, the obstacle (grey)."""
+    def draw(self, axis, *, block_left: bool = False, shifted: bool = False) -> None:
+        """Draws the table from above: the two goals (green), the block's start (red), blocked the obstacle
+        (grey), shifted the square the block's start is drawn from (dashed)."""
         from matplotlib.patches import Circle, Rectangle
 
         goals = self.goal_positions()
@@ -146,13 +161,19 @@ class DualTargetTask(TaskBudget):
             axis.add_patch(Rectangle((y - 0.05, x - 0.05), 0.1, 0.1, color="0.3"))
         start = fetch.FETCH_BLOCK_START if self.name == "fetch" else robosuite.ROBOSUITE_BLOCK_START
         axis.add_patch(Rectangle((start[1] - 0.025, start[0] - 0.025), 0.05, 0.05, color="tab:red", alpha=0.5))
+        if shifted:
+            self._check_shift(shifted)
+            half = fetch.FETCH_SHIFTED_START_RANGE
+            axis.add_patch(Rectangle((start[1] - half, start[0] - half), 2 * half, 2 * half, fill=False,
+                                     linestyle="--", edgecolor="tab:red"))
         # Seen from behind the robot: its left (+y) is drawn on the left (x axis = -y).
         axis.set_xlim(start[1] + 0.3, start[1] - 0.35), axis.set_ylim(start[0] - 0.25, start[0] + 0.25)
         axis.set_aspect("equal"), axis.set_xticks([]), axis.set_yticks([])
 
 
 DUAL_TARGET_TASKS = {
-    "fetch": DualTargetTask("fetch", max_steps=24, horizon=8, execute=4, action_dim=4, observation_dim=25),
+    "fetch": DualTargetTask("fetch", max_steps=24, horizon=8, execute=4, action_dim=4, observation_dim=25,
+                            scene_shift="the block starts within 5 cm of its nominal start (2 cm in training)"),
     "robosuite": DualTargetTask("robosuite", max_steps=70, horizon=8, execute=4, action_dim=7, observation_dim=16),
 }
 
