@@ -361,7 +361,9 @@ class MetaWorldExpertPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observations = tensordict.get(self.observation_key).detach().cpu().numpy()
         flat = observations.reshape(-1, observations.shape[-1])
-        actions = np.stack([self.expert.get_action(row) for row in flat]).astype(np.float32)
+        # A copy of each row: the experts write into the observation they read (door-open's handle entry),
+        # and on the CPU ``numpy()`` shares the TensorDict's memory.
+        actions = np.stack([self.expert.get_action(row.copy()) for row in flat]).astype(np.float32)
         action = torch.from_numpy(actions.reshape(*observations.shape[:-1], -1))
         return tensordict.set(self.action_key, action.to(tensordict.device or "cpu"))
 

@@ -311,8 +311,13 @@ def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: 
 
 
 def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
-           logger: Logger, checkpoint: ExperimentCheckpoint) -> tuple:
-    names = task.names
+           logger: Logger, checkpoint: ExperimentCheckpoint, *, batch_metrics=None, postfix=None) -> tuple:
+    """One method's run from the SFT ``net``: ``(policy, curve, start_policy, policy config)``.
+
+    ``batch_metrics(batch, losses) -> dict`` and ``postfix(row, seconds) -> dict`` replace the
+    strategy task's training-curve entries and progress-bar fields (a task without strategies).
+    """
+    names = getattr(task, "names", None)
     torch.manual_seed(seed)  # each run draws its own initial weights (e.g. the Flow-Noise head)
     kernel = setting.get("kernel", "flow_sde")
     policy = make_chunk_policy(task, args, net, seed, kernel)
@@ -321,13 +326,15 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
     data = _training_collector(task, args, policy, 1000 * seed + 17, setting.get("group_size"))
 
-    def batch_metrics(batch, losses) -> dict:
+    def strategy_batch_metrics(batch, losses) -> dict:
         coverage = route_coverage(*task.strategies_and_success(batch))
         return {"reward": batch["trajectories", "episode_reward"].float().mean().item(),
                 "success": coverage["success"], names.left: coverage["route_mass"][0], "loss": losses["loss"].item()}
 
-    def postfix(row: dict, seconds: float) -> dict:
+    def strategy_postfix(row: dict, seconds: float) -> dict:
         return {"success": f"{row['success']:.2f}", "left": f"{row[names.left]:.2f}", "update_s": f"{seconds:.2f}"}
+
+    batch_metrics, postfix = batch_metrics or strategy_batch_metrics, postfix or strategy_postfix
 
     curve = train_with_checkpoints(f"{name}/seed{seed}", loss_module, optimizer, data, iterations=args.iterations,
                                    checkpoint=checkpoint, batch_metrics=batch_metrics,
