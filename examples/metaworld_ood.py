@@ -52,7 +52,7 @@ METHODS = {
     "tmpo": {"loss": "tmpo", "beta": 1.0, "standardize": True},
     "tmpo_recommended": {"loss": "tmpo_recommended"},
 }
-DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": 40, "groups": 10, "group_size": 8,
+DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": 30, "groups": 10, "group_size": 8,
             "demos": 20, "eval_batches": 1}
 
 
@@ -63,7 +63,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=1,
                         help="MultiSyncCollector worker processes that collect the training batches; each must "
                              "hold a multiple of the 10 training types' groups (--groups 20 with 2 workers)")
-    parser.add_argument("--eval-groups", type=int, default=2, help="evaluation groups of K episodes per task type")
+    parser.add_argument("--eval-groups", type=int, default=4,
+                        help="evaluation groups of K episodes per task type (4 x 8 = 32 episodes per type)")
     coverage.add_coverage_arguments(parser, methods=METHODS, defaults=DEFAULTS, checkpoint_every=5)
     args = parser.parse_args(argv)
     task = metaworld_held_out_tasks(args.split)
