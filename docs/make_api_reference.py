@@ -31,6 +31,8 @@ PACKAGES = [
     "torchrl_tmpo.trainers",
     "torchrl_tmpo.experiments",
     "torchrl_tmpo.experiments.strategy_coverage",
+    "torchrl_tmpo.experiments.held_out_tasks",
+    "torchrl_tmpo.experiments.t2i_digits",
     "torchrl_tmpo.checks",
     "torchrl_tmpo.toys",
 ]
