@@ -81,7 +81,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=None,
                         help="MultiSyncCollector worker processes that collect the training batches (each G / "
                              "workers groups); 1 collects in this process. Default 2 for fetch (1.89x faster "
-                             "updates on 2 cores: benchmarks/bench_dual_target_workers.py), 1 for robosuite, "
+                             "updates on 2 cores: benchmarks/bench_collector_workers.py), 1 for robosuite, "
                              "--quick and a --device other than cpu (the workers collect on the CPU)")
     coverage.add_coverage_arguments(parser, methods=METHODS, defaults=DEFAULTS, checkpoint_every=10)
     args = parser.parse_args(argv)

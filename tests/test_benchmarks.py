@@ -91,12 +91,16 @@ def test_targets_judge_the_median_and_say_whether_the_iqr_is_clear():
     ("bench_loss.py", ("chunk_small", "ratios", "anchored_over_log_prob_plus_reference")),
     ("bench_tree.py", ("mlp", "ratios", "speedup_tree_over_independent")),
     ("bench_grouped.py", ("worker_scaling", "ratios", "collector_scaling_over_raw_gym_scaling")),
-    ("bench_dual_target_workers.py", ("ratios", "end_to_end_update_speedup")),
+    ("bench_collector_workers.py", ("ratios", "end_to_end_update_speedup")),
+    ("bench_collector_workers.py --task metaworld", ("ratios", "end_to_end_update_speedup")),
 ])
 def test_benchmark_prints_one_json_document_with_its_ratios(script, ratio_path, tmp_path):
-    if script in ("bench_grouped.py", "bench_dual_target_workers.py"):
-        pytest.importorskip("gymnasium_robotics")
-    report = _smoke(script, tmp_path, "--rounds", "2", "--threads", "1")
+    script, *options = script.split()
+    if script in ("bench_grouped.py", "bench_collector_workers.py"):
+        pytest.importorskip("metaworld" if "metaworld" in options else "gymnasium_robotics")
+    report = _smoke(script, tmp_path, "--rounds", "2", "--threads", "1", *options)
+    if options:
+        assert report["settings"]["task"] == "metaworld" and report["settings"]["groups_per_worker"] == 10
     assert report["machine"]["torch_threads"] == 1 and report["machine"]["rounds"] == 2
     ratio = report
     for key in ratio_path:
@@ -145,7 +149,7 @@ def test_bench_lora_prints_one_json_document_naming_the_device(tmp_path):
 
 
 # Every script of ours takes --device (bench_loss.py parses its own: it is checked by its smoke run above).
-PARSERS = {"bench_tree": None, "bench_grouped": "gymnasium", "bench_dual_target_workers": "gymnasium",
+PARSERS = {"bench_tree": None, "bench_grouped": "gymnasium", "bench_collector_workers": "gymnasium",
            "bench_lora": None}
 
 

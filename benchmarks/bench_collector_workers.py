@@ -1,17 +1,20 @@
-"""Do TorchRL ``MultiSyncCollector`` workers speed up RL post-training on the dual-target Fetch task?
+"""Do TorchRL ``MultiSyncCollector`` workers speed up RL post-training on the grouped-rollout tasks?
 
-The default Fetch configuration of ``examples/dual_target.py`` (G = 8 groups x K = 8 slots,
-step budget L = 24, an ``ActionChunkPolicy`` with H = 8, H' = 4, 4 Flow-SDE steps at noise
-0.5 over a ``ChunkVelocity`` of width 128, ``TrajectoryMatchingLoss.recommended``, one
-optimizer step per batch), everything built before timing, three candidates interleaved in
-the same rounds (benchmarks/timing.py):
+``--task fetch`` (default): the Fetch configuration of ``examples/dual_target.py`` (G = 8 groups x
+K = 8 slots, step budget L = 24). ``--task metaworld``: MetaWorld ML10's training types as
+``examples/metaworld_ood.py`` collects them (each group one of the 10 types, its slots sharing a
+cloned reset; L = 150), with G = 20 groups x K = 4 slots (80 episodes, the example's G x K): two
+workers of 10 groups each, one group of every type per worker. Both with an ``ActionChunkPolicy``
+with H = 8, H' = 4, 4 Flow-SDE steps at noise 0.5 over a ``ChunkVelocity`` of width 128,
+``TrajectoryMatchingLoss.recommended``, one optimizer step per batch; everything built before
+timing, three candidates interleaved in the same rounds (benchmarks/timing.py):
 
-* ``collect_one_process``: one in-process ``GroupedCollector`` over G x K dual-target Fetch
-  envs (what the example runs), one batch per call;
+* ``collect_one_process``: one in-process ``GroupedCollector`` over the task's G x K envs
+  (what the examples run with ``--workers 1``), one batch per call;
 * ``collect_2_workers``: ``MultiSyncGroupedCollector`` (TorchRL's ``MultiSyncCollector``) over
   2 ``GroupedCollector`` workers of G/2 groups x K slots each (the same episodes per batch;
-  what ``examples/dual_target.py --workers 2`` runs), one batch per call, the weight sync to
-  the workers before each batch included;
+  what ``--workers 2`` runs), one batch per call, the weight sync to the workers before each
+  batch included;
 * ``update_only``: one ``train_step(loss, optimizer, batch, num_epochs=1)`` on a batch
   collected once beforehand: the part of an update that workers cannot speed up.
 
@@ -19,7 +22,7 @@ The three share one policy, as training does: the loss trains the weights that t
 in-process collector reads and that the workers read from shared memory
 (the collector's ``SharedMemWeightSyncScheme(atomic=False)``). The policy is randomly initialized with a fixed
 seed (no SFT): its episodes rarely succeed, so nearly all run the full L steps, the worst
-case for collection (an SFT policy's episodes end at success, after 15-20 steps). Env steps
+case for collection (an SFT policy's Fetch episodes end at success, after 15-20 steps). Env steps
 per batch are counted from each batch (``("trajectories", "env_steps")``) to check that both
 collectors do the same work.
 
@@ -28,8 +31,8 @@ other (as in the example's loop); it is computed within each round from that rou
 ``(collect_one_process + update_only) / (collect_2_workers + update_only)``, like every
 per-round ratio of the harness.
 
-    python benchmarks/bench_dual_target_workers.py [--device cuda] [--rounds 7] [--threads 1] [--out results.json]
-                                                   [--smoke]
+    python benchmarks/bench_collector_workers.py [--task fetch|metaworld] [--device cuda] [--rounds 7] [--threads 1]
+                                                 [--out results.json] [--smoke]
 
 ``--device`` (default: cuda when there is one, else cpu) is where the trained policy, its
 reference and the update run, and where the in-process collector queries the policy (each
@@ -41,8 +44,9 @@ device-to-host copy is timed with the batch; on the CPU the workers read the tra
 themselves, as before). On CUDA the clock synchronizes the device (benchmarks/timing.py).
 
 ``--threads`` pins torch's intra-op threads of this process and of each worker (default 1;
-the example trains with one). ``--smoke`` runs G = 2, K = 2, L = 8 and one round unless
-``--rounds`` is given: it checks that the script runs, its numbers mean nothing.
+the example trains with one). ``--smoke`` runs K = 2, L = 8 (Fetch: G = 2; MetaWorld: G = 20, one group of each type per
+worker) and one round unless ``--rounds`` is given: it checks that the script runs, its numbers
+mean nothing.
 
 Target / verdict: workers speed up post-training when the median end-to-end update speedup
 is at least 1.1 and its whole IQR lies above 1.0 (a verdict the noise cannot flip); "no" when
@@ -62,9 +66,9 @@ from tensordict import TensorDictBase
 
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
-from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS
+from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, HAS_METAWORLD
 from torchrl_tmpo.experiments.device import act_on_device, add_device_arguments
-from torchrl_tmpo.tasks import dual_target_task
+from torchrl_tmpo.tasks import dual_target_task, metaworld_held_out_tasks
 from torchrl_tmpo.tasks.dual_target.fetch import dual_target_fetch_env
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 from torchrl_tmpo.trainers import train_step
@@ -81,14 +85,21 @@ from timing import (  # ./timing.py
 )
 
 
-TASK = "fetch"
-# examples/dual_target.py's Fetch defaults (DEFAULT_BUDGET, --flow-steps, --noise-level, --lr, hidden=128).
-SETTINGS = {"groups": 8, "group_size": 8, "max_steps": 24, "flow_steps": 4, "noise_level": 0.5, "hidden": 128,
-            "lr": 3e-4}
-SMOKE = {"groups": 2, "group_size": 2, "max_steps": 8}
+# The examples' policy defaults (--flow-steps, --noise-level, --lr, hidden=128) and, per task, G, K and L:
+# examples/dual_target.py's Fetch budget; examples/metaworld_ood.py's 80 episodes as 2 workers x 10 types x K = 4.
+POLICY = {"flow_steps": 4, "noise_level": 0.5, "hidden": 128, "lr": 3e-4}
+TASKS = {"fetch": {"groups": 8, "group_size": 8, "max_steps": 24},
+         "metaworld": {"groups": 20, "group_size": 4, "max_steps": 150}}
+SMOKE = {"fetch": {"groups": 2, "group_size": 2, "max_steps": 8},
+         "metaworld": {"groups": 20, "group_size": 2, "max_steps": 8}}
 WORKERS = 2
 POLICY_SEED, COLLECTOR_SEED = 0, 17  # the example's collector seed for seed 0: 1000 * seed + 17
 SPEEDUP_TARGET, IQR_FLOOR = 1.1, 1.0
+
+
+def get_task(name: str):
+    """The task object ``--task`` names (it builds the envs and knows the policy's sizes)."""
+    return dual_target_task("fetch") if name == "fetch" else metaworld_held_out_tasks("ml10")
 
 
 def make_policy(settings: dict) -> ActionChunkPolicy:
@@ -96,7 +107,7 @@ def make_policy(settings: dict) -> ActionChunkPolicy:
 
     ``generator=None``: every process draws from its own global RNG (a generator would cost the same).
     """
-    task = dual_target_task(TASK)
+    task = get_task(settings["task"])
     torch.manual_seed(POLICY_SEED)
     net = ChunkVelocity(task.horizon, task.action_dim, observation_dim=task.observation_dim, hidden=settings["hidden"])
     sampler = FlowSampler(net, FlowSDE(settings["noise_level"]), event_shape=(task.horizon, task.action_dim),
@@ -105,18 +116,25 @@ def make_policy(settings: dict) -> ActionChunkPolicy:
                              generator=None)
 
 
-def env_factory(num_envs: int, max_steps: int) -> functools.partial:
-    """A picklable factory of the env ``task.make_env(num_envs, max_steps=max_steps)`` builds for Fetch.
+def metaworld_env(num_envs: int, max_steps: int, group_size: int):
+    """ML10's training types as ``examples/metaworld_ood.py`` collects them (importable: picklable)."""
+    return metaworld_held_out_tasks("ml10").make_env(num_envs, max_steps=max_steps, group_size=group_size)
 
-    (``DualTargetTask.make_env`` is a bound method of a frozen dataclass; pickling the importable
-    function it calls keeps the workers' envs identical to the example's.)
+
+def env_factory(task: str, num_envs: int, max_steps: int, group_size: int) -> functools.partial:
+    """A picklable factory of the env ``task.make_env(num_envs, max_steps=max_steps)`` builds.
+
+    (``make_env`` is a bound method of a frozen dataclass; pickling the importable function it
+    calls keeps the workers' envs identical to the example's.)
     """
-    return functools.partial(dual_target_fetch_env, num_envs, max_episode_steps=max_steps)
+    if task == "fetch":
+        return functools.partial(dual_target_fetch_env, num_envs, max_episode_steps=max_steps)
+    return functools.partial(metaworld_env, num_envs, max_steps, group_size)
 
 
 def collector_options(settings: dict, groups: int) -> dict:
     """The example's ``GroupedCollector`` arguments for ``groups`` groups (endless: ``total_groups=-1``)."""
-    task = dual_target_task(TASK)
+    task = get_task(settings["task"])
     return {"groups_per_batch": groups, "group_size": settings["group_size"], "max_steps": settings["max_steps"],
             "seed": COLLECTOR_SEED, "record_keys": list(task.record_keys), "episode_reward": task.episode_reward()}
 
@@ -183,7 +201,7 @@ def verdict(speedup: dict, collection: dict, share: dict, valid: bool) -> str:
 
 def run(args: argparse.Namespace, settings: dict) -> dict:
     """Builds everything, times the interleaved candidates, and shuts every process down (even on error)."""
-    task = dual_target_task(TASK)
+    task = get_task(settings["task"])
     groups, slots = settings["groups"], settings["group_size"]
     if groups % WORKERS:
         raise SystemExit(f"G = {groups} groups must split evenly over {WORKERS} workers.")
@@ -209,7 +227,8 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
         # shuts its weight-sync scheme down with itself.
         options = collector_options(settings, groups)
         workers = MultiSyncGroupedCollector(
-            env_factory((groups // WORKERS) * slots, settings["max_steps"]), worker_policy, num_workers=WORKERS,
+            env_factory(settings["task"], (groups // WORKERS) * slots, settings["max_steps"], slots), worker_policy,
+            num_workers=WORKERS,
             num_threads=args.threads, **options,
         )
         cleanup.callback(workers.shutdown)
@@ -242,6 +261,8 @@ def run(args: argparse.Namespace, settings: dict) -> dict:
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_arguments(parser)
+    parser.add_argument("--task", choices=list(TASKS), default="fetch",
+                        help="dual-target Fetch, or MetaWorld ML10's training types")
     add_device_arguments(parser)
     parser.set_defaults(rounds=None)  # resolved below: --smoke means one round unless --rounds is given
     return parser
@@ -251,12 +272,14 @@ def main() -> None:
     args = make_parser().parse_args()
     args.rounds = args.rounds if args.rounds is not None else (1 if args.smoke else MIN_ROUNDS)
     pin_threads(args.threads)
-    if not HAS_GYMNASIUM_ROBOTICS:
-        raise SystemExit("bench_dual_target_workers needs gymnasium-robotics (pip install 'torchrl-tmpo[robotics]').")
-    settings = {**SETTINGS, **(SMOKE if args.smoke else {})}
-    task = dual_target_task(TASK)
-    report = {"benchmark": "bench_dual_target_workers", "machine": machine(args),
-              "settings": {**settings, "task": TASK, "horizon": task.horizon, "execute": task.execute,
+    if not (HAS_GYMNASIUM_ROBOTICS if args.task == "fetch" else HAS_METAWORLD):
+        raise SystemExit(f"bench_collector_workers --task {args.task} needs "
+                         f"{'gymnasium-robotics' if args.task == 'fetch' else 'metaworld'} "
+                         "(pip install 'torchrl-tmpo[robotics]').")
+    settings = {**POLICY, **TASKS[args.task], **(SMOKE[args.task] if args.smoke else {}), "task": args.task}
+    task = get_task(args.task)
+    report = {"benchmark": "bench_collector_workers", "machine": machine(args),
+              "settings": {**settings, "horizon": task.horizon, "execute": task.execute,
                            "workers": WORKERS, "groups_per_worker": settings["groups"] // WORKERS,
                            "episodes_per_batch": settings["groups"] * settings["group_size"],
                            "policy": f"randomly initialized (torch.manual_seed({POLICY_SEED})), no SFT: its episodes "
