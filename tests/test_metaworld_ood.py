@@ -98,3 +98,23 @@ def test_the_expert_policy_module_leaves_the_observations_it_reads_unchanged():
     before = td["observation"].clone()
     metaworld_expert_policy("door-open-v3")(td)
     assert torch.equal(td["observation"], before) and td["action"].shape == (2, 4)
+
+
+@pytest.mark.slow  # three quick runs, ~2 min
+def test_a_killed_and_resumed_quick_run_ends_with_the_metrics_of_an_uninterrupted_run(tmp_path):
+    def run(out: Path, *extra: str) -> subprocess.CompletedProcess:
+        command = [sys.executable, str(ROOT / "examples" / "metaworld_ood.py"), "--quick", "--out", str(out),
+                   "--methods", "reward_max", "--checkpoint-every", "1", *extra]
+        return subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+
+    whole = run(tmp_path / "whole")
+    assert whole.returncode == 0, whole.stderr[-3000:]
+    # The first progress checkpoint is reward_max's first update: killed inside the RL run, with the SFT
+    # weights cached and the SFT evaluation finished.
+    killed = run(tmp_path / "killed", "--stop-after-checkpoints", "1")
+    assert killed.returncode == 17, killed.stderr[-3000:]  # ExperimentCheckpoint's simulated kill
+    assert not (tmp_path / "killed" / "metrics.json").exists()
+    resumed = run(tmp_path / "killed", "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    expected = json.loads((tmp_path / "whole" / "metrics.json").read_text())["methods"]
+    assert json.loads((tmp_path / "killed" / "metrics.json").read_text())["methods"] == expected
