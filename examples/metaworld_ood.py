@@ -18,6 +18,8 @@ The reward is ``0.9 * success + 0.1 * efficiency``. Every policy is evaluated on
 and on the held-out types, which neither SFT nor RL saw.
 
     python examples/metaworld_ood.py --out runs/metaworld_ood              # the default run
+    # the same 80 episodes per batch from 2 worker processes (each worker holds one group of every type):
+    python examples/metaworld_ood.py --workers 2 --groups 20 --group-size 4 --out runs/metaworld_ood_2w
     for s in 0 1 2; do python examples/metaworld_ood.py --first-seed $s --out runs/mw_seed$s; done
     python examples/metaworld_ood.py --seeds 3 --out runs/mw_3seeds --merge-from runs/mw_seed0 runs/mw_seed1 runs/mw_seed2
     python examples/metaworld_ood.py --quick --out runs/metaworld_quick
