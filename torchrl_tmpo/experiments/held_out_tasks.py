@@ -32,6 +32,7 @@ from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 from torchrl_tmpo.experiments.experiment_logger import make_logger
 from torchrl_tmpo.experiments.method_grid import run_method_grid
 from torchrl_tmpo.experiments.script import save_figure, script_config, seed_statistics, write_json
+from torchrl_tmpo.tasks.metaworld_ood import HeldOutTasks
 from torchrl_tmpo.trainers.saved_policy import save_policy
 
 __all__ = ["SPLITS", "evaluate_task_splits", "run_held_out_tasks"]
@@ -49,7 +50,7 @@ def _postfix(row: dict, seconds: float) -> dict:
 
 
 @torch.no_grad()
-def _evaluate(task, args: argparse.Namespace, policy, seed: int, held_out: bool, start_policy=None) -> dict:
+def _evaluate(task: HeldOutTasks, args: argparse.Namespace, policy, seed: int, held_out: bool, start_policy=None) -> dict:
     """Success per task type (over ``eval_batches`` batches of ``eval_groups`` groups per type)."""
     tasks = task.tasks(held_out)
     groups = args.eval_groups * len(tasks)
@@ -68,7 +69,8 @@ def _evaluate(task, args: argparse.Namespace, policy, seed: int, held_out: bool,
             "mean_reward": torch.cat([b["trajectories", "episode_reward"].reshape(-1) for b in batches]).mean().item()}
 
 
-def evaluate_task_splits(task, args: argparse.Namespace, policy, seed: int, start_policy=None) -> dict:
+def evaluate_task_splits(task: HeldOutTasks, args: argparse.Namespace, policy, seed: int,
+                         start_policy=None) -> dict:
     """The training types, then the held-out ones, on the seed's evaluation episodes.
 
     Returns:
@@ -130,7 +132,8 @@ def _table(task, methods: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_held_out_tasks(task, args: argparse.Namespace, *, experiment: str, start_setting: Mapping[str, Any]) -> dict:
+def run_held_out_tasks(task: HeldOutTasks, args: argparse.Namespace, *, experiment: str,
+                       start_setting: Mapping[str, Any]) -> dict:
     """Runs every method on every seed (resumable), writes ``metrics.json``, ``table.md`` and the plot.
 
     Args:
