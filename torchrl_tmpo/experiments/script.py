@@ -47,7 +47,7 @@ def add_script_arguments(parser: argparse.ArgumentParser, **arguments: Any) -> N
 def script_config(args: argparse.Namespace) -> dict[str, Any]:
     """A script's arguments as JSON-ready data, without the ones that only steer execution.
 
-    Paths and devices become strings (``--device`` is recorded: the numbers of a GPU run differ
+    Paths and devices (alone or in a list, as ``nargs="+"`` gives them) become strings (``--device`` is recorded: the numbers of a GPU run differ
     from a CPU run's); ``--resume``, the checkpoint cadence and ``--logger`` (where the curves
     are logged) are left out, so that a resumed run, or one logged elsewhere, records the same
     configuration as an uninterrupted one.
@@ -58,9 +58,17 @@ def script_config(args: argparse.Namespace) -> dict[str, Any]:
         {'out': 'runs/x', 'seed': 0}
         >>> script_config(argparse.Namespace(device=torch.device("cpu"), dtype="float32"))
         {'device': 'cpu', 'dtype': 'float32'}
+        >>> script_config(argparse.Namespace(policies=[Path("runs/a"), Path("runs/b")]))
+        {'policies': ['runs/a', 'runs/b']}
     """
-    return {key: str(value) if isinstance(value, (Path, torch.device)) else value
-            for key, value in vars(args).items() if key not in EXECUTION_ARGUMENTS}
+    def plain(value):
+        if isinstance(value, (Path, torch.device)):
+            return str(value)
+        if isinstance(value, (list, tuple)):
+            return [plain(item) for item in value]
+        return value
+
+    return {key: plain(value) for key, value in vars(args).items() if key not in EXECUTION_ARGUMENTS}
 
 
 def write_json(path: str | os.PathLike, data: Any, *, indent: int = 1) -> Path:
