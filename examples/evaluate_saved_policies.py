@@ -26,7 +26,8 @@ from pathlib import Path
 import torch
 
 from torchrl_tmpo.checks import atomic_file
-from torchrl_tmpo.experiments import ExperimentCheckpoint, add_device_arguments, save_figure, script_config
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_device_arguments, new_figure, save_figure
+from torchrl_tmpo.experiments import script_config
 from torchrl_tmpo.experiments import seed_statistics, write_json
 from torchrl_tmpo.experiments import strategy_coverage as coverage
 from torchrl_tmpo.tasks import dual_target_task, wall_detour_task
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
     table = "\n".join(lines) + "\n"
     with atomic_file(args.out / "table.md", "w") as file:
         file.write(table)
-    figure, axis = coverage._figure(figsize=(1.4 * len(methods) + 2, 3.4))
+    figure, axis = new_figure(figsize=(1.4 * len(methods) + 2, 3.4))
     width = 0.8 / len(splits)
     for index, split in enumerate(splits):
         positions = [column + (index - (len(splits) - 1) / 2) * width for column in range(len(methods))]

@@ -23,7 +23,8 @@ import copy
 import itertools
 from pathlib import Path
 
-from torchrl_tmpo.experiments import ExperimentCheckpoint, add_device_arguments, save_figure, script_config
+from torchrl_tmpo.experiments import ExperimentCheckpoint, add_device_arguments, new_figure, save_figure
+from torchrl_tmpo.experiments import script_config
 from torchrl_tmpo.experiments import write_json
 from torchrl_tmpo.experiments import strategy_coverage as coverage
 from torchrl_tmpo.tasks import dual_target_task, wall_detour_task
@@ -81,14 +82,14 @@ def main(argv: list[str] | None = None) -> dict:
             setting = copy.copy(args)
             setting.execute, setting.noise_level, setting.flow_steps = execute, noise, steps
             policy = coverage.make_chunk_policy(task, setting, net, args.seed)
-            split = coverage._evaluate(task, setting, policy, coverage.EVALUATION_SEED_OFFSET + args.seed, False)
+            split = coverage.evaluate_split(task, setting, policy, coverage.EVALUATION_SEED_OFFSET + args.seed, False)
             return {"execute": execute, "noise_level": noise, "flow_steps": steps, "id_success": split["success"],
                     "strategy_shares": split[task.names.coverage], "strategy_entropy": split[task.names.entropy]}
 
         source = "from the checkpoint" if f"sweep/{name}" in cached else "evaluated"
         rows.append({"name": name, **checkpoint.cache(f"sweep/{name}", evaluate)})
         print(f"{name:28s} ID success {rows[-1]['id_success']:.2f} ({source})", flush=True)
-    figure, axis = coverage._figure(figsize=(max(4.0, 0.5 * len(rows) + 2), 3.4))
+    figure, axis = new_figure(figsize=(max(4.0, 0.5 * len(rows) + 2), 3.4))
     axis.bar(range(len(rows)), [row["id_success"] for row in rows])
     axis.set_xticks(range(len(rows)), [row["name"] for row in rows], rotation=60, fontsize=6, ha="right")
     axis.set(ylabel="ID success (SFT policy)", ylim=(0, 1), title=f"{args.sim}, seed {args.seed}")

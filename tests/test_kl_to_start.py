@@ -23,7 +23,7 @@ def test_the_kl_to_itself_is_zero_and_to_another_policy_is_the_mean_path_log_rat
     policy = make_chunk_policy(2, 2)
     batches = _batches(policy)
     # Rescoring a batch of another composition than at sampling time rounds differently (float32).
-    assert abs(strategy_coverage._kl_to_start(batches, copy.deepcopy(policy))) < 1e-5
+    assert abs(strategy_coverage.path_kl_to_start(batches, copy.deepcopy(policy))) < 1e-5
     start = copy.deepcopy(policy)
     with torch.no_grad():
         for parameter in start.parameters():
@@ -44,5 +44,5 @@ def test_the_kl_to_itself_is_zero_and_to_another_policy_is_the_mean_path_log_rat
                             gap += w * (recorded[group, u] - start_log_prob[group, u]).item()
                     gaps.append(gap)
     expected = sum(gaps) / len(gaps)
-    measured = strategy_coverage._kl_to_start(batches, start)
+    measured = strategy_coverage.path_kl_to_start(batches, start)
     assert abs(measured - expected) <= 1e-4 * max(1.0, abs(expected)) and measured > 0

@@ -16,7 +16,8 @@ from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS,
 from torchrl_tmpo.experiments.experiment_logger import LOGGER_KINDS, add_logger_argument, make_logger
 from torchrl_tmpo.experiments.method_grid import run_method_grid
 from torchrl_tmpo.experiments.method_loss import method_loss, method_replay_buffer
-from torchrl_tmpo.experiments.script import add_script_arguments, save_figure, script_config, seed_statistics, write_json
+from torchrl_tmpo.experiments.script import add_script_arguments, new_figure, save_figure, script_config, seed_statistics
+from torchrl_tmpo.experiments.script import write_json
 from torchrl_tmpo.experiments.selection_rule import SELECTION_RULE, reward_floor, select_setting
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "make_logger",
     "method_loss",
     "method_replay_buffer",
+    "new_figure",
     "ratio_goal",
     "reward_floor",
     "run_child_script",

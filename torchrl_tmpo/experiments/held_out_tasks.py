@@ -31,7 +31,7 @@ from torchrl_tmpo.experiments import strategy_coverage as coverage
 from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 from torchrl_tmpo.experiments.experiment_logger import make_logger
 from torchrl_tmpo.experiments.method_grid import run_method_grid
-from torchrl_tmpo.experiments.script import save_figure, script_config, seed_statistics, write_json
+from torchrl_tmpo.experiments.script import new_figure, save_figure, script_config, seed_statistics, write_json
 from torchrl_tmpo.tasks.metaworld_ood import HeldOutTasks
 from torchrl_tmpo.trainers.saved_policy import save_policy
 
@@ -50,7 +50,7 @@ def _postfix(row: dict, seconds: float) -> dict:
 
 
 @torch.no_grad()
-def _evaluate(task: HeldOutTasks, args: argparse.Namespace, policy, seed: int, held_out: bool, start_policy=None) -> dict:
+def evaluate_task_split(task: HeldOutTasks, args: argparse.Namespace, policy, seed: int, held_out: bool, start_policy=None) -> dict:
     """Success per task type (over ``eval_batches`` batches of ``eval_groups`` groups per type)."""
     tasks = task.tasks(held_out)
     groups = args.eval_groups * len(tasks)
@@ -64,7 +64,7 @@ def _evaluate(task: HeldOutTasks, args: argparse.Namespace, policy, seed: int, h
     success = torch.cat([task.success(batch).float() for batch in batches])  # [batches * G, K]
     names = [name for batch in batches for name in task.group_tasks(batch, held_out=held_out)]
     per_task = {name: success[[i for i, group in enumerate(names) if group == name]].mean().item() for name in tasks}
-    kl = {} if start_policy is None else {"kl_to_start": coverage._kl_to_start(batches, start_policy)}
+    kl = {} if start_policy is None else {"kl_to_start": coverage.path_kl_to_start(batches, start_policy)}
     return {"success": success.mean().item(), "success_per_task": per_task, **kl,
             "mean_reward": torch.cat([b["trajectories", "episode_reward"].reshape(-1) for b in batches]).mean().item()}
 
@@ -79,7 +79,7 @@ def evaluate_task_splits(task: HeldOutTasks, args: argparse.Namespace, policy, s
         ``start_policy``: the evaluated policy's path KL to it, nats per episode).
     """
     seed = coverage.EVALUATION_SEED_OFFSET + seed
-    return {split: _evaluate(task, args, policy, seed, split == "held_out", start_policy) for split in SPLITS}
+    return {split: evaluate_task_split(task, args, policy, seed, split == "held_out", start_policy) for split in SPLITS}
 
 
 def _summarize(task, runs: list[dict]) -> dict:
@@ -103,7 +103,7 @@ def _save(task, args, policy, config: dict, name: str, seed: int, setting: Mappi
 def _plot(task, out: Path, methods: Mapping[str, Mapping[str, Any]]) -> None:
     """``held_out_success.png``: success on each held-out type and overall, per method (mean and seed std)."""
     names = [*task.held_out_tasks, "all held-out", "training types"]
-    figure, axis = coverage._figure(figsize=(1.3 * len(names) + 2, 3.6))
+    figure, axis = new_figure(figsize=(1.3 * len(names) + 2, 3.6))
     width = 0.8 / max(len(methods), 1)
     for index, (method, summary) in enumerate(methods.items()):
         statistics = [*(summary["held_out_success_per_task"][name] for name in task.held_out_tasks),
@@ -154,14 +154,14 @@ def run_held_out_tasks(task: HeldOutTasks, args: argparse.Namespace, *, experime
     def start_results(seed: int, net) -> dict:
         policy = coverage.make_chunk_policy(task, args, net, seed)
         result = evaluate_task_splits(task, args, policy, seed)
-        _save(task, args, policy, coverage._policy_config(task, args, net, seed, "flow_sde"), coverage.START_NAME,
+        _save(task, args, policy, coverage.chunk_policy_config(task, args, net, seed, "flow_sde"), coverage.START_NAME,
               seed, start_setting, result)
         return result
 
     def method_results(name: str, seed: int, net) -> dict:
         train_started = time.perf_counter()
         setting = args.method_settings[name]
-        policy, curve, start_policy, config = coverage._train(
+        policy, curve, start_policy, config = coverage.train_method(
             task, args, name, setting, net, seed, logger, checkpoint,
             batch_metrics=lambda batch, losses: _batch_metrics(task, batch, losses), postfix=_postfix)
         seconds_per_update = (time.perf_counter() - train_started) / args.iterations

@@ -14,7 +14,7 @@ import torch
 from torchrl_tmpo.checks import atomic_file
 from torchrl_tmpo.experiments.experiment_checkpoint import CHECKPOINT_ARGUMENTS
 
-__all__ = ["add_script_arguments", "save_figure", "script_config", "seed_statistics", "write_json"]
+__all__ = ["add_script_arguments", "new_figure", "save_figure", "script_config", "seed_statistics", "write_json"]
 
 # What script_config leaves out: how a run is executed and where it logs, not what it computes.
 EXECUTION_ARGUMENTS = (*CHECKPOINT_ARGUMENTS, "logger")
@@ -108,6 +108,21 @@ def seed_statistics(values: Sequence[float | None]) -> dict[str, Any]:
         return {"mean": None, "std": None, "per_seed": list(values)}
     tensor = torch.tensor(values, dtype=torch.float64)
     return {"mean": tensor.mean().item(), "std": tensor.std(unbiased=False).item(), "per_seed": tensor.tolist()}
+
+
+def new_figure(*grid: int, figsize: tuple[float, float], squeeze: bool = True):
+    """A figure and its axes (``Figure.subplots(*grid)``) without pyplot's global state: a library does not
+    choose the user's matplotlib backend. Save it with :func:`save_figure`.
+
+    Examples:
+        >>> figure, axes = new_figure(1, 2, figsize=(4, 2))
+        >>> len(axes), type(figure).__name__
+        (2, 'Figure')
+    """
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=figsize)
+    return figure, figure.subplots(*grid, squeeze=squeeze)
 
 
 def save_figure(figure, path: str | os.PathLike, *, dpi: int = 120) -> Path:

@@ -51,7 +51,7 @@ from torchrl_tmpo.experiments.experiment_checkpoint import ExperimentCheckpoint
 from torchrl_tmpo.experiments.experiment_logger import add_logger_argument, make_logger
 from torchrl_tmpo.experiments.method_grid import run_method_grid
 from torchrl_tmpo.experiments.method_loss import method_loss, method_replay_buffer
-from torchrl_tmpo.experiments.script import save_figure, script_config, seed_statistics, write_json
+from torchrl_tmpo.experiments.script import new_figure, save_figure, script_config, seed_statistics, write_json
 from torchrl_tmpo.metrics import route_coverage
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, chunk_flow_policy
 from torchrl_tmpo.objectives import fit_flow_matching
@@ -64,11 +64,15 @@ __all__ = [
     "REWARD_MAX_KL_EPOCHS",
     "SCRIPT_SETTING_KEYS",
     "add_coverage_arguments",
+    "chunk_policy_config",
+    "evaluate_split",
     "evaluate_splits",
     "fit_sft_velocity",
     "make_chunk_policy",
+    "path_kl_to_start",
     "resolve_coverage_arguments",
     "run_strategy_coverage",
+    "train_method",
 ]
 
 # Reward-max with a KL anchor as examples/frontier.py chose it on WallDetour's tuning seeds 100-102: Flow-GRPO's
@@ -164,7 +168,7 @@ def fit_sft_velocity(task: StrategyTask, args: argparse.Namespace, seed: int,
     return net
 
 
-def _policy_config(task: StrategyTask, args: argparse.Namespace, net: ChunkVelocity, seed: int,
+def chunk_policy_config(task: StrategyTask, args: argparse.Namespace, net: ChunkVelocity, seed: int,
                    kernel: str) -> dict[str, Any]:
     """The keyword arguments of :func:`~torchrl_tmpo.modules.chunk_flow_policy` (JSON data) of a run's policy."""
     key = task.observation_key
@@ -184,7 +188,7 @@ def make_chunk_policy(task: StrategyTask, args: argparse.Namespace, net: ChunkVe
     CPU) the policy, its noise generator (seeded alike) included, lives on that device and acts on
     the simulator's CPU data (:func:`~torchrl_tmpo.experiments.device.act_on_device`).
     """
-    policy = chunk_flow_policy(**_policy_config(task, args, net, seed, kernel), velocity_net=copy.deepcopy(net))
+    policy = chunk_flow_policy(**chunk_policy_config(task, args, net, seed, kernel), velocity_net=copy.deepcopy(net))
     device = _device(args)
     if not same_device(device, "cpu"):
         policy.to(device)
@@ -251,7 +255,7 @@ def _training_collector(task: StrategyTask, args: argparse.Namespace, policy, se
                                      seed=seed, **settings)
 
 
-def _kl_to_start(batches: list, start_policy) -> float:
+def path_kl_to_start(batches: list, start_policy) -> float:
     """Mean ``s_policy - s_start`` over the evaluated trajectories: KL(pi || pi_start) per episode, in nats.
 
     The recorded log-densities are the evaluated policy's own (the batches were sampled from it), so the
@@ -272,8 +276,14 @@ def _kl_to_start(batches: list, start_policy) -> float:
 
 
 @torch.no_grad()
-def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, block_left: bool,
-              start_policy=None, *, shifted: bool = False) -> dict:
+def evaluate_split(task: StrategyTask, args: argparse.Namespace, policy, seed: int, block_left: bool,
+                   start_policy=None, *, shifted: bool = False) -> dict:
+    """One evaluation of ``policy``: ``args.eval_batches`` batches of G x K episodes from reset seeds ``seed + ...``.
+
+    ``block_left`` / ``shifted`` choose the split (LEFT blocked; the task's shifted scene). Returns
+    ``success``, the strategy shares and entropy, ``mean_reward``, the drawn paths and, with
+    ``start_policy``, ``kl_to_start`` (:func:`path_kl_to_start`).
+    """
     names = task.names
     env = _make_env(task, args, block_left, shifted)
     settings = _collector_arguments(task, args, None)
@@ -283,7 +293,7 @@ def _evaluate(task: StrategyTask, args: argparse.Namespace, policy, seed: int, b
     labelled = [task.strategies_and_success(batch) for batch in batches]
     coverage = route_coverage(torch.cat([label for label, _ in labelled]), torch.cat([s for _, s in labelled]))
     paths, valid = task.drawn_paths(batches[0])
-    kl = {} if start_policy is None else {"kl_to_start": _kl_to_start(batches, start_policy)}
+    kl = {} if start_policy is None else {"kl_to_start": path_kl_to_start(batches, start_policy)}
     return {**kl, "success": coverage["success"], names.coverage: coverage["route_mass"],
             names.entropy: coverage["route_entropy"],
             "mean_reward": torch.cat([b["trajectories", "episode_reward"].reshape(-1) for b in batches]).mean().item(),
@@ -303,14 +313,14 @@ def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: 
         shares and entropy, ``mean_reward``, drawn paths (and ``kl_to_start``).
     """
     seed = EVALUATION_SEED_OFFSET + seed
-    splits = {"id": _evaluate(task, args, policy, seed, False, start_policy),
-              "block_left": _evaluate(task, args, policy, seed, True, start_policy)}
+    splits = {"id": evaluate_split(task, args, policy, seed, False, start_policy),
+              "block_left": evaluate_split(task, args, policy, seed, True, start_policy)}
     if getattr(task, "scene_shift", None) is not None:
-        splits["shifted"] = _evaluate(task, args, policy, seed, False, start_policy, shifted=True)
+        splits["shifted"] = evaluate_split(task, args, policy, seed, False, start_policy, shifted=True)
     return splits
 
 
-def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
+def train_method(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
            logger: Logger, checkpoint: ExperimentCheckpoint, *, batch_metrics=None, postfix=None) -> tuple:
     """One method's run from the SFT ``net``: ``(policy, curve, start_policy, policy config)``.
 
@@ -343,7 +353,7 @@ def _train(task: StrategyTask, args: argparse.Namespace, name: str, setting: dic
                                    replay_buffer=method_replay_buffer(setting, seed, device=_device(args)),
                                    device=_device(args))
     data.shutdown()
-    return policy, curve, start_policy, _policy_config(task, args, net, seed, kernel)
+    return policy, curve, start_policy, chunk_policy_config(task, args, net, seed, kernel)
 
 
 def _diverged(task: StrategyTask, error: str) -> dict:
@@ -381,20 +391,12 @@ def _shifted_summary(task: StrategyTask, runs: list[dict]) -> dict:
             f"shifted_{names.entropy}": seed_statistics([r.get("shifted", {}).get(names.entropy) for r in runs])}
 
 
-def _figure(*grid: int, figsize: tuple[float, float], squeeze: bool = True):
-    """A figure and its axes without pyplot's global state (a library does not choose the backend)."""
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=figsize)
-    return figure, figure.subplots(*grid, squeeze=squeeze)
-
-
 def _plot(task: StrategyTask, out: Path, results: dict) -> None:
 
     names, methods = task.names, list(results)
     colors = {0: "0.6", 1: "tab:blue", 2: "tab:orange"}  # none, LEFT, RIGHT
     splits = [split for split in SPLITS if all(split in results[m]["runs"][0] for m in methods)]
-    fig, axes = _figure(len(splits), len(methods), figsize=(3.1 * len(methods), 3.0 * len(splits)), squeeze=False)
+    fig, axes = new_figure(len(splits), len(methods), figsize=(3.1 * len(methods), 3.0 * len(splits)), squeeze=False)
     titles = {"block_left": ("Block-Left", "block_left_success"), "shifted": ("shifted scene", "shifted_success")}
     for column, method in enumerate(methods):
         first_seed = results[method]["runs"][0]
@@ -417,7 +419,7 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
     fig.suptitle(f"paths ({task.name}; blue LEFT, orange RIGHT, grey failed)", fontsize=9)
     save_figure(fig, out / names.paths_figure, dpi=120)
 
-    fig, axis = _figure(figsize=(1.6 * len(methods) + 2, 3.2))
+    fig, axis = new_figure(figsize=(1.6 * len(methods) + 2, 3.2))
     left = [results[m]["summary"][names.left]["mean"] for m in methods]
     right = [results[m]["summary"][names.right]["mean"] for m in methods]
     spread = [results[m]["summary"][names.left]["std"] for m in methods]
@@ -427,7 +429,7 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
     axis.legend(), axis.tick_params(axis="x", labelsize=7)
     save_figure(fig, out / names.share_figure, dpi=120)
 
-    fig, axes = _figure(1, 2, figsize=(9, 3.2))
+    fig, axes = new_figure(1, 2, figsize=(9, 3.2))
     for method in (m for m in methods if results[m]["runs"][0]["curve"]):  # the start has no training curve
         shares = torch.tensor([[row[names.left] for row in run["curve"]] for run in results[method]["runs"]])
         rewards = torch.tensor([[row["reward"] for row in run["curve"]] for run in results[method]["runs"]])
@@ -436,7 +438,7 @@ def _plot(task: StrategyTask, out: Path, results: dict) -> None:
     axes[0].set_xlabel("update"), axes[1].set_xlabel("update"), axes[1].legend(fontsize=7)
     save_figure(fig, out / "training_curves.png", dpi=120)
 
-    fig, axis = _figure(figsize=(6, 4.2))
+    fig, axis = new_figure(figsize=(6, 4.2))
     for method in methods:
         stats = results[method]["summary"]
         kl, success = stats["kl_to_start"], stats["id_success"]
@@ -474,14 +476,14 @@ def run_strategy_coverage(task: StrategyTask, args: argparse.Namespace, *, exper
     def start_results(seed: int, net: ChunkVelocity) -> dict:
         policy = make_chunk_policy(task, args, net, seed)
         result = {**evaluate_splits(task, args, policy, seed), "curve": []}
-        _save_run_policy(task, args, policy, _policy_config(task, args, net, seed, "flow_sde"), START_NAME, seed,
+        _save_run_policy(task, args, policy, chunk_policy_config(task, args, net, seed, "flow_sde"), START_NAME, seed,
                          start_setting, result)
         return result
 
     def method_results(name: str, seed: int, net: ChunkVelocity) -> dict:
         train_started = time.perf_counter()
         try:
-            policy, curve, start_policy, config = _train(task, args, name, args.method_settings[name], net, seed,
+            policy, curve, start_policy, config = train_method(task, args, name, args.method_settings[name], net, seed,
                                                          logger, checkpoint)
         except ValueError as error:
             if "non-finite" not in str(error):
@@ -537,7 +539,7 @@ def _gather_policies(task: StrategyTask, args: argparse.Namespace, checkpoint: E
             if name == START_NAME:
                 net = fit_sft_velocity(task, args, seed, checkpoint)
                 _save_run_policy(task, args, make_chunk_policy(task, args, net, seed),
-                                 _policy_config(task, args, net, seed, "flow_sde"), name, seed, start_setting, result)
+                                 chunk_policy_config(task, args, net, seed, "flow_sde"), name, seed, start_setting, result)
             else:
                 print(f"no saved policy for {name} seed {seed}: it finished before policies were saved, and no "
                       f"--merge-from folder holds {POLICIES_FOLDER}/{name}_seed{seed}", flush=True)
