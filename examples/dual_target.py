@@ -59,15 +59,8 @@ from pathlib import Path
 from torchrl_tmpo.experiments import strategy_coverage as coverage
 from torchrl_tmpo.tasks import dual_target_task
 
-# reward_max_kl: the KL-anchored baseline as frontier.py tuned it on WallDetour's tuning seeds.
-METHODS = {
-    "reward_max": {"loss": "reward_max"},
-    "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
-    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": coverage.REWARD_MAX_KL_COEFF,
-                      "num_epochs": coverage.REWARD_MAX_KL_EPOCHS},
-    "tmpo": {"loss": "tmpo", "beta": 1.0, "standardize": True},
-    "tmpo_recommended": {"loss": "tmpo_recommended"},
-}
+# The robot comparisons' methods (reward_max_kl: the KL anchor as frontier.py tuned it on WallDetour's tuning seeds).
+METHODS = coverage.ROBOT_METHODS
 DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": None, "groups": None, "group_size": None,
             "demos": None, "eval_batches": 2}
 # Per simulator: (iterations, groups, group size) of the default run.

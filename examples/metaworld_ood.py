@@ -46,14 +46,7 @@ from torchrl_tmpo.experiments import strategy_coverage as coverage
 from torchrl_tmpo.experiments.held_out_tasks import run_held_out_tasks
 from torchrl_tmpo.tasks.metaworld_ood import metaworld_held_out_tasks
 
-METHODS = {
-    "reward_max": {"loss": "reward_max"},
-    "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
-    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": coverage.REWARD_MAX_KL_COEFF,
-                      "num_epochs": coverage.REWARD_MAX_KL_EPOCHS},
-    "tmpo": {"loss": "tmpo", "beta": 1.0, "standardize": True},
-    "tmpo_recommended": {"loss": "tmpo_recommended"},
-}
+METHODS = coverage.ROBOT_METHODS
 DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": 30, "groups": 10, "group_size": 8,
             "demos": 20, "eval_batches": 1}
 

@@ -62,6 +62,7 @@ from torchrl_tmpo.trainers.saved_policy import save_policy
 __all__ = [
     "REWARD_MAX_KL_COEFF",
     "REWARD_MAX_KL_EPOCHS",
+    "ROBOT_METHODS",
     "SCRIPT_SETTING_KEYS",
     "add_coverage_arguments",
     "chunk_policy_config",
@@ -79,6 +80,16 @@ __all__ = [
 # KL term to the SFT policy at coefficient 10, 4 optimizer epochs per batch (not re-tuned for other tasks).
 REWARD_MAX_KL_COEFF = 10.0
 REWARD_MAX_KL_EPOCHS = 4
+ROBOT_METHODS = {
+    "reward_max": {"loss": "reward_max"},
+    "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
+    "reward_max_kl": {"loss": "reward_max", "kl_to_ref_coeff": REWARD_MAX_KL_COEFF, "num_epochs": REWARD_MAX_KL_EPOCHS},
+    "tmpo": {"loss": "tmpo", "beta": 1.0, "standardize": True},
+    "tmpo_recommended": {"loss": "tmpo_recommended"},
+}
+"""The methods the robot comparisons run (``examples/dual_target.py``, ``examples/metaworld_ood.py``): reward
+maximization with the Flow-SDE and the Flow-Noise kernels, the same with the KL anchor above, the paper's
+Uni-TMPO (beta 1, standardized rewards) and ``TrajectoryMatchingLoss.recommended``."""
 # The setting keys the experiment reads itself; method_loss reads (and checks) the others.
 SCRIPT_SETTING_KEYS = ("kernel", "num_epochs", "group_size", "replay")
 EVALUATION_SEED_OFFSET = 10_000  # evaluation episodes never reuse a training seed
