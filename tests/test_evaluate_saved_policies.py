@@ -5,9 +5,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # a quick run of an example (~20 s): make test-slow
 def test_saved_policies_of_a_quick_run_are_evaluated_per_split_and_method_and_the_resume_reuses_them(tmp_path):
     train = [sys.executable, str(ROOT / "examples" / "wall_detour.py"), "--quick", "--methods", "tmpo_recommended",
              "reward_max_flow_sde", "--out", str(tmp_path / "run")]

@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "sft_execution_sweep.py"
 
@@ -15,6 +17,7 @@ def run(out: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
 
 
+@pytest.mark.slow  # a quick run of an example (~20 s): make test-slow
 def test_quick_sweep_evaluates_each_setting_of_the_product_once_and_resumes_without_refitting(tmp_path):
     first = run(tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
