@@ -56,8 +56,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.quick:
         args.demos, args.sft_updates, args.groups, args.group_size, args.eval_batches = 2, 20, 1, 2, 1
         args.max_steps = min(args.max_steps, 20)
-    # What the harness's policy and evaluation read besides the swept values.
-    args.execute_values, args.noise_values, args.flow_step_values = args.execute, args.noise_level, args.flow_steps
+    # What the harness's policy and evaluation read besides the swept values (set per setting on a copy).
     args.workers, args.lr, args.logger = 1, 3e-4, "csv"
     return args
 
@@ -75,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
     net = coverage.fit_sft_velocity(task, args, args.seed, checkpoint)
     print(f"SFT policy: {'from the checkpoint' if f'sft/seed{args.seed}' in cached else 'fitted'}", flush=True)
     rows = []
-    for execute, noise, steps in itertools.product(args.execute_values, args.noise_values, args.flow_step_values):
+    for execute, noise, steps in itertools.product(args.execute, args.noise_level, args.flow_steps):
         name = f"execute{execute}_noise{noise:g}_steps{steps}"
 
         def evaluate(execute=execute, noise=noise, steps=steps) -> dict:

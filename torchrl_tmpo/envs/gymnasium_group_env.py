@@ -177,8 +177,7 @@ class GymnasiumGroupEnv(EnvBase):
         first = envs[0]
         for slot, env in enumerate(envs[1:], start=1):
             for name in ("observation_space", "action_space"):
-                if getattr(env, name) != getattr(first, name) and _space_shapes(getattr(env, name)) != \
-                        _space_shapes(getattr(first, name)):
+                if _space_shapes(getattr(env, name)) != _space_shapes(getattr(first, name)):  # bounds may differ
                     for other in envs:
                         other.close()
                     raise ValueError(f"the env of slot {slot} has {name} {getattr(env, name)}, but slot 0's is "

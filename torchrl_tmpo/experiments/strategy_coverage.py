@@ -4,8 +4,9 @@ One experiment for every :class:`~torchrl_tmpo.tasks.StrategyTask` (WallDetour's
 dual-target placement's goals): an action-chunk flow policy is SFT-trained by flow-matching BC on
 scripted demonstrations of both strategies, post-trained under each method with the
 ``GroupedCollector`` (same budget, same seeds, no strategy labels), then evaluated in distribution,
-with LEFT blocked and, for a task with a ``scene_shift`` (dual-target Fetch), in its shifted scene. ``examples/wall_detour.py`` and ``examples/dual_target.py`` are this module
-with their task's command-line defaults.
+with LEFT blocked and, for a task with a ``scene_shift`` (dual-target Fetch), in its shifted scene.
+``examples/wall_detour.py`` and ``examples/dual_target.py`` are this module with their task's
+command-line defaults.
 
 Every finished run's policy is saved with :func:`torchrl_tmpo.trainers.save_policy` to
 ``<out>/policies/<method>_seed<seed>/`` (the SFT policy of each seed as ``sft_seed<seed>``), built
@@ -98,6 +99,11 @@ VELOCITY_HIDDEN = 128  # the ChunkVelocity's width
 POLICIES_FOLDER = "policies"  # <out>/policies/<method>_seed<seed>: the saved final policies
 START_NAME = "sft"
 SPLITS = ("id", "block_left", "shifted")  # the evaluations, in order ("shifted": tasks with a scene_shift only)
+
+
+def _task_splits(task: StrategyTask) -> tuple[str, ...]:
+    """The :data:`SPLITS` a task is evaluated on: ``"shifted"`` only where it has a ``scene_shift``."""
+    return SPLITS if getattr(task, "scene_shift", None) is not None else SPLITS[:2]
 
 
 def add_coverage_arguments(parser: argparse.ArgumentParser, *, methods: Sequence[str], defaults: Mapping[str, Any],
@@ -324,11 +330,8 @@ def evaluate_splits(task: StrategyTask, args: argparse.Namespace, policy, seed: 
         shares and entropy, ``mean_reward``, drawn paths (and ``kl_to_start``).
     """
     seed = EVALUATION_SEED_OFFSET + seed
-    splits = {"id": evaluate_split(task, args, policy, seed, False, start_policy),
-              "block_left": evaluate_split(task, args, policy, seed, True, start_policy)}
-    if getattr(task, "scene_shift", None) is not None:
-        splits["shifted"] = evaluate_split(task, args, policy, seed, False, start_policy, shifted=True)
-    return splits
+    return {split: evaluate_split(task, args, policy, seed, split == "block_left", start_policy,
+                                  shifted=split == "shifted") for split in _task_splits(task)}
 
 
 def train_method(task: StrategyTask, args: argparse.Namespace, name: str, setting: dict, net: ChunkVelocity, seed: int,
@@ -372,8 +375,7 @@ def _diverged(task: StrategyTask, error: str) -> dict:
     names = task.names
     split = {"success": 0.0, names.coverage: [0.0, 0.0], names.entropy: 0.0, "mean_reward": None,
              "kl_to_start": None, "paths": [], "path_valid": [], "path_strategy": []}
-    splits = ("id", "block_left", "shifted") if getattr(task, "scene_shift", None) is not None else ("id", "block_left")
-    return {**{name: dict(split) for name in splits}, "curve": [], "diverged": error}
+    return {**{name: dict(split) for name in _task_splits(task)}, "curve": [], "diverged": error}
 
 
 def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
@@ -395,7 +397,7 @@ def _summarize(task: StrategyTask, runs: list[dict]) -> dict:
 def _shifted_summary(task: StrategyTask, runs: list[dict]) -> dict:
     """``shifted_success`` and the shifted scene's strategy entropy, for a task with a ``scene_shift``
     (None for a run recorded before the shifted split existed)."""
-    if getattr(task, "scene_shift", None) is None:
+    if "shifted" not in _task_splits(task):
         return {}
     names = task.names
     return {"shifted_success": seed_statistics([r.get("shifted", {}).get("success") for r in runs]),
