@@ -221,6 +221,25 @@ def test_robosuite_scripted_controller_succeeds_in_at_least_90_percent_of_20_see
 
 
 @needs_robosuite
+def test_robosuite_observation_is_cube_effector_fingers_and_their_offset_read_off_the_simulator():
+    from torchrl_tmpo.tasks import make_dual_target_robosuite
+
+    env = make_dual_target_robosuite(max_episode_steps=5)
+    lift = env._env.env.env  # the robosuite MujocoEnv under the wrappers
+    td = env.reset(seed=1)
+    for _ in range(2):  # at the reset and after a step that moves the arm
+        observation = td["observation"].double().numpy()
+        assert observation.shape == (dual_target_task("robosuite").observation_dim,) == (11,)
+        cube = lift.sim.data.body_xpos[lift.cube_body_id]
+        effector = lift.sim.data.site_xpos[lift.robots[0].eef_site_id["right"]]
+        np.testing.assert_allclose(observation[0:3], cube, atol=1e-6)
+        np.testing.assert_allclose(observation[3:6], effector, atol=1e-6)
+        np.testing.assert_allclose(observation[8:11], cube - effector, atol=1e-6)
+        td = env.step(td.set("action", torch.tensor([0.5, -0.5, 0.3, 0, 0, 0, -1.0])))["next"]
+    env.close()
+
+
+@needs_robosuite
 def test_robosuite_block_left_prevents_the_left_placement_and_the_task_labels_and_scores_it():
     task = dual_target_task("robosuite")
     blocked = _robosuite_controller_successes(TARGET_LEFT, seeds=1, block_left=True)

@@ -16,8 +16,12 @@ fixed 10 x 10 x 6 cm box on the LEFT region so that the cube cannot be placed th
 reached region is recomputed for evaluation from the recorded cube position
 (:func:`~torchrl_tmpo.tasks.dual_target.fetch.reached_target` with :func:`robosuite_goal_positions`).
 
-Observation (16 values): cube position ``[0:3]``, end-effector position ``[3:6]``, finger
-positions ``[6:8]``, cube and end-effector quaternions. Action: robosuite's ``[-1, 1]^7``
+Observation (11 values): cube position ``[0:3]``, end-effector position ``[3:6]``, finger
+positions ``[6:8]`` and the cube relative to the end-effector ``[8:11]``. No quaternion: the
+cube's yaw is drawn at random in every reset and the controller ignores it, so in a few dozen
+demonstrations it names the episode (and so the region the demonstration chose), a feature a
+BC policy latches onto; dropping the quaternions doubled the SFT policy's ID success (0.25 to
+0.47 with one executed action per chunk on tuning seed 100). Action: robosuite's ``[-1, 1]^7``
 (OSC_POSE deltas of up to 5 cm / 0.5 rad, then the gripper: -1 open, +1 close). Resets: the
 cube's start is uniform within ``start_range`` (2 cm) of the table centre; built with one
 construction seed, the same reset seed gives the same state (shared resets,
@@ -58,7 +62,7 @@ __all__ = [
 DUAL_TARGET_LIFT = "DualTargetLift"
 ROBOSUITE_BLOCK_START = (0.0, 0.0)
 ROBOSUITE_GOAL_OFFSETS = {TARGET_LEFT: (0.0, 0.15), TARGET_RIGHT: (0.0, -0.25)}
-ROBOSUITE_OBSERVATION_KEYS = ["cube_pos", "robot0_eef_pos", "robot0_gripper_qpos", "cube_quat", "robot0_eef_quat"]
+ROBOSUITE_OBSERVATION_KEYS = ["cube_pos", "robot0_eef_pos", "robot0_gripper_qpos", "gripper_to_cube_pos"]
 ROBOSUITE_ACTION_DIM = 7
 _OBSTACLE_HALF_SIZE = (0.05, 0.05, 0.03)
 _TABLE_TOP_Z = 0.8
@@ -140,7 +144,7 @@ def make_dual_target_robosuite(block_left: bool = False, max_episode_steps: int 
         >>> env = make_dual_target_robosuite(max_episode_steps=5)
         >>> td = env.reset(seed=1)
         >>> td["observation"].shape, env.action_spec.shape, td["success"].item()
-        (torch.Size([16]), torch.Size([7]), False)
+        (torch.Size([11]), torch.Size([7]), False)
         >>> env.close()
     """
     register_dual_target_lift()
@@ -214,7 +218,7 @@ def scripted_robosuite_episode(env, target: int, *, seed: int, rng: np.random.Ge
         goal_jitter: half-width of a uniform jitter of the placement point (per episode).
 
     Returns:
-        ``{"observations": [T, 16] (before each step), "actions": [T, 7], "next_observations": [T, 16]
+        ``{"observations": [T, 11] (before each step), "actions": [T, 7], "next_observations": [T, 11]
         (after each step), "step_success": [T] bool, "success": bool, "target": int (TARGET_NONE if
         none), "steps": T}``.
     """

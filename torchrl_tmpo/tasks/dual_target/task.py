@@ -174,7 +174,8 @@ class DualTargetTask(TaskBudget):
 DUAL_TARGET_TASKS = {
     "fetch": DualTargetTask("fetch", max_steps=24, horizon=8, execute=4, action_dim=4, observation_dim=25,
                             scene_shift="the block starts within 5 cm of its nominal start (2 cm in training)"),
-    "robosuite": DualTargetTask("robosuite", max_steps=70, horizon=8, execute=4, action_dim=7, observation_dim=16),
+    "robosuite": DualTargetTask("robosuite", max_steps=70, horizon=8, execute=4, action_dim=7, observation_dim=11,
+                                block_position=(0, 3), effector_position=(3, 6)),
 }
 
 
