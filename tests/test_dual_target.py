@@ -169,6 +169,26 @@ def test_unknown_task_and_bad_controller_target_are_refused_with_the_known_value
     env.close()
 
 
+@pytest.mark.parametrize("sim", ["fetch", "robosuite"])
+def test_the_examples_take_each_tasks_execute_and_noise_level_unless_given(sim):
+    import argparse
+
+    from torchrl_tmpo.experiments import strategy_coverage as coverage
+
+    def parse(*argv):
+        parser = argparse.ArgumentParser()
+        defaults = {"methods": [], "seeds": 1, "iterations": 1, "groups": 1, "group_size": 2, "demos": 1,
+                    "eval_batches": 1}
+        coverage.add_coverage_arguments(parser, methods=[], defaults=defaults, checkpoint_every=1)
+        return coverage.resolve_coverage_arguments(parser, parser.parse_args(list(argv)), task, {})
+
+    task = dual_target_task(sim)
+    args = parse()
+    assert (args.execute, args.noise_level, args.horizon) == (task.execute, task.noise_level, task.horizon)
+    args = parse("--noise-level", "0.25", "--execute", "3")
+    assert (args.execute, args.noise_level) == (3, 0.25)
+
+
 def test_fetch_demonstrations_hold_both_goals_in_equal_numbers_of_episodes():
     data = dual_target_task("fetch").demonstrations(3, horizon=8, seed=0)
     assert data["x"].shape[1:] == (8, 4) and data["cond", "observation"].shape[1:] == (25,)
@@ -331,7 +351,7 @@ def test_workers_that_do_not_divide_the_groups_are_refused_by_name(tmp_path):
 
 
 @needs_robosuite
-@pytest.mark.slow  # ~60 s; the robosuite SFT policy does not succeed yet (make test-slow)
+@pytest.mark.slow  # 1-4 min on 2 cores (make test-slow)
 def test_robosuite_quick_run_writes_valid_metrics_and_plots(tmp_path):
     result = _run_example(tmp_path, "--sim", "robosuite", "--quick", "--methods", "reward_max", "tmpo")
     assert result.returncode == 0, result.stderr[-3000:]

@@ -130,7 +130,7 @@ def add_coverage_arguments(parser: argparse.ArgumentParser, *, methods: Sequence
     parser.add_argument("--execute", type=int, default=None, help="H', executed actions (default: the task's)")
     parser.add_argument("--max-steps", type=int, default=None, help="L, the step budget (default: the task's)")
     parser.add_argument("--flow-steps", type=int, default=4, help="denoising steps per chunk (all stochastic)")
-    parser.add_argument("--noise-level", type=float, default=0.5, help="Flow-SDE a")
+    parser.add_argument("--noise-level", type=float, default=None, help="Flow-SDE a (default: the task's)")
     parser.add_argument("--lr", type=float, default=3e-4)
     parser.add_argument("--demos", type=int, default=defaults["demos"], help="scripted episodes per strategy")
     parser.add_argument("--sft-updates", type=int, default=1500)
@@ -149,7 +149,7 @@ def resolve_coverage_arguments(parser: argparse.ArgumentParser, args: argparse.N
     unknown = [name for name in args.methods if name not in args.method_settings]
     if unknown:
         parser.error(f"unknown methods {unknown}; known: {list(args.method_settings)}")
-    for name in ("max_steps", "horizon", "execute"):
+    for name in ("max_steps", "horizon", "execute", "noise_level"):
         if getattr(args, name) is None:
             setattr(args, name, getattr(task, name))
     return args

@@ -14,16 +14,20 @@ Strategy labels are ``STRATEGY_NONE`` (0: failed, or neither), ``STRATEGY_LEFT``
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
-__all__ = ["STRATEGY_LEFT", "STRATEGY_NONE", "STRATEGY_RIGHT", "StrategyNames", "StrategyTask", "TaskBudget"]
+__all__ = ["DEFAULT_NOISE_LEVEL", "STRATEGY_LEFT", "STRATEGY_NONE", "STRATEGY_RIGHT", "StrategyNames", "StrategyTask",
+           "TaskBudget"]
 
 STRATEGY_NONE, STRATEGY_LEFT, STRATEGY_RIGHT = 0, 1, 2
+# The Flow-SDE noise level a of a task that sets none: RL needs a > 0, and 0.5 keeps the SFT
+# policies of WallDetour and Fetch at their deterministic success.
+DEFAULT_NOISE_LEVEL = 0.5
 
 
 @dataclass(frozen=True)
@@ -63,12 +67,19 @@ class TaskBudget:
         max_steps: the default step budget L of an episode.
         horizon: the default chunk length H (actions per policy query).
         execute: the default executed prefix H' of a chunk.
+        noise_level: the default Flow-SDE noise level a of the policy's transitions (keyword only;
+            :data:`DEFAULT_NOISE_LEVEL` unless the task's SFT policy needs less noise to succeed).
+
+    Examples:
+        >>> TaskBudget("demo", max_steps=40, horizon=8, execute=4).noise_level == DEFAULT_NOISE_LEVEL
+        True
     """
 
     name: str
     max_steps: int
     horizon: int
     execute: int
+    noise_level: float = field(default=DEFAULT_NOISE_LEVEL, kw_only=True)
 
 
 @runtime_checkable
@@ -78,6 +89,7 @@ class StrategyTask(Protocol):
     Attributes:
         name: the variant (``"torch"``, ``"pointmaze"``, ``"fetch"``, ``"robosuite"``).
         max_steps, horizon, execute: default step budget L, chunk length H and executed prefix H'.
+        noise_level: the default Flow-SDE noise level a.
         action_dim: the size of one action.
         observation_key: the entry the policy reads.
         record_keys: entries the collector records per step.
@@ -90,6 +102,7 @@ class StrategyTask(Protocol):
     max_steps: int
     horizon: int
     execute: int
+    noise_level: float
     action_dim: int
     observation_key: NestedKey
     record_keys: tuple

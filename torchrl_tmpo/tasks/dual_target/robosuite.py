@@ -20,8 +20,9 @@ Observation (11 values): cube position ``[0:3]``, end-effector position ``[3:6]`
 positions ``[6:8]`` and the cube relative to the end-effector ``[8:11]``. No quaternion: the
 cube's yaw is drawn at random in every reset and the controller ignores it, so in a few dozen
 demonstrations it names the episode (and so the region the demonstration chose), a feature a
-BC policy latches onto; dropping the quaternions doubled the SFT policy's ID success (0.25 to
-0.47 with one executed action per chunk on tuning seed 100). Action: robosuite's ``[-1, 1]^7``
+BC policy latches onto. With the quaternions the SFT policy placed the cube in 0.27 of its
+episodes (one executed action per chunk, noise 0.1, tuning seed 100), with these 11 values in
+0.69 (0.86 executing two actions per chunk). Action: robosuite's ``[-1, 1]^7``
 (OSC_POSE deltas of up to 5 cm / 0.5 rad, then the gripper: -1 open, +1 close). Resets: the
 cube's start is uniform within ``start_range`` (2 cm) of the table centre; built with one
 construction seed, the same reset seed gives the same state (shared resets,

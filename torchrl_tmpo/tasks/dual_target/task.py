@@ -174,8 +174,10 @@ class DualTargetTask(TaskBudget):
 DUAL_TARGET_TASKS = {
     "fetch": DualTargetTask("fetch", max_steps=24, horizon=8, execute=4, action_dim=4, observation_dim=25,
                             scene_shift="the block starts within 5 cm of its nominal start (2 cm in training)"),
-    "robosuite": DualTargetTask("robosuite", max_steps=70, horizon=8, execute=4, action_dim=7, observation_dim=11,
-                                block_position=(0, 3), effector_position=(3, 6)),
+    # H' and a chosen on tuning seed 100 by examples/sft_execution_sweep.py (H' 1 2 4 x a 0.1 0.3 0.5): the
+    # largest noise whose SFT policy succeeds in >= 70 % of ID episodes (0.3), then its best H' (2: 0.75).
+    "robosuite": DualTargetTask("robosuite", max_steps=70, horizon=8, execute=2, action_dim=7, observation_dim=11,
+                                block_position=(0, 3), effector_position=(3, 6), noise_level=0.3),
 }
 
 
