@@ -25,8 +25,8 @@ __all__ = ["DEFAULT_NOISE_LEVEL", "STRATEGY_LEFT", "STRATEGY_NONE", "STRATEGY_RI
            "TaskBudget"]
 
 STRATEGY_NONE, STRATEGY_LEFT, STRATEGY_RIGHT = 0, 1, 2
-# The Flow-SDE noise level a of a task that sets none: RL needs a > 0, and 0.5 keeps the SFT
-# policies of WallDetour and Fetch at their deterministic success.
+# The Flow-SDE noise level a of a task that sets none (RL needs a > 0): the level every task ran at
+# before robosuite's was chosen on its tuning seed.
 DEFAULT_NOISE_LEVEL = 0.5
 
 

@@ -63,10 +63,11 @@ class DualTargetTask(TaskBudget):
 
     action_dim: int
     observation_dim: int
+    # No default layout: each simulator orders its observation differently (Fetch: effector first).
+    block_position: tuple[int, int]
+    effector_position: tuple[int, int]
     observation_key: NestedKey = "observation"
     record_keys: tuple = ("observation", "success")
-    block_position: tuple[int, int] = (3, 6)
-    effector_position: tuple[int, int] = (0, 3)
     normalize_observations: bool = True
     names: StrategyNames = StrategyNames("target", "share", "paths.png", "target_choice.png")
     scene_shift: str | None = None
@@ -173,6 +174,7 @@ class DualTargetTask(TaskBudget):
 
 DUAL_TARGET_TASKS = {
     "fetch": DualTargetTask("fetch", max_steps=24, horizon=8, execute=4, action_dim=4, observation_dim=25,
+                            block_position=(3, 6), effector_position=(0, 3),
                             scene_shift="the block starts within 5 cm of its nominal start (2 cm in training)"),
     # H' and a chosen on tuning seed 100 by examples/sft_execution_sweep.py (H' 1 2 4 x a 0.1 0.3 0.5): the
     # largest noise whose SFT policy succeeds in >= 70 % of ID episodes (0.3), then its best H' (2: 0.75).
