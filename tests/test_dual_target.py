@@ -54,6 +54,30 @@ def test_fetch_slots_with_the_same_group_seed_start_bitwise_identical_and_match_
     env.close(), single.close()
 
 
+def test_fetch_env_on_a_copy_of_the_cached_model_steps_bitwise_like_one_that_parses_its_xml(monkeypatch):
+    import mujoco
+
+    from torchrl_tmpo.tasks.dual_target import fetch as fetch_module
+
+    def episode(env):
+        observations = [env.reset(seed=7)[0]]
+        actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(12, 4))
+        observations += [env.step(action)[0] for action in actions]
+        env.close()
+        return np.stack(observations)
+
+    cached_env, other_cached_env = make_dual_target_fetch(), make_dual_target_fetch()
+    # Each env owns its model: a change to one copy reaches neither the other nor the cache.
+    cached_env.unwrapped.model.opt.timestep *= 2.0
+    assert other_cached_env.unwrapped.model.opt.timestep != cached_env.unwrapped.model.opt.timestep
+    other_cached_env.close()
+    cached_env.unwrapped.model.opt.timestep /= 2.0
+    cached = episode(cached_env)
+    monkeypatch.setattr(fetch_module, "_compiled_model", lambda path: mujoco.MjModel.from_xml_path(path))
+    parsed = episode(make_dual_target_fetch())
+    assert np.array_equal(cached, parsed) and not np.array_equal(cached[0], cached[-1])
+
+
 @pytest.mark.parametrize("target", [TARGET_LEFT, TARGET_RIGHT])
 def test_fetch_scripted_controller_places_the_block_on_each_goal_in_at_least_90_percent_of_20_seeds(target):
     env = make_dual_target_fetch(False, dual_target_task("fetch").max_steps)

@@ -49,8 +49,9 @@ def _run(script: str, out: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
 
 
-# The longest kill-and-resume runs are in `make test-slow` (make test keeps five_peaks and t2i_digits).
-SLOW_RESUME = {"wall_detour.py", "torchrl_agent.py", "tree_toy.py", "five_modes_flow.py"}
+# The longest kill-and-resume runs are in `make test-slow` (make test keeps five_peaks: the checkpoint
+# mechanics every example shares).
+SLOW_RESUME = {"wall_detour.py", "torchrl_agent.py", "tree_toy.py", "five_modes_flow.py", "t2i_digits.py"}
 
 
 @pytest.mark.parametrize("script", [pytest.param(name, marks=pytest.mark.slow) if name in SLOW_RESUME else name

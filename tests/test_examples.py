@@ -387,6 +387,7 @@ def test_t2i_digits_refuses_a_setting_key_the_loss_does_not_know(tmp_path):
     assert not (tmp_path / "metrics.json").exists()
 
 
+@pytest.mark.slow  # ~40 s; the peft save format itself is checked in tests/test_t2i_policy_builder.py
 def test_t2i_digits_with_lora_saves_the_peft_adapters(tmp_path):
     rows = ["base", "tmpo_recommended"]
     command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--lora", "2",

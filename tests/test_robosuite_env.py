@@ -140,6 +140,7 @@ def test_grouped_collector_groups_share_resets(env):
     assert torch.equal(td["trajectories", "env_steps"], torch.full((groups, size), 4))
 
 
+@pytest.mark.slow  # two robosuite worker processes (~30 s); make test-slow
 def test_parallel_workers_reset_like_the_serial_env(env):
     batched = robosuite_group_env(1, 2, backend="parallel", horizon=HORIZON)
     try:

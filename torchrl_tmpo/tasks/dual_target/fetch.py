@@ -32,6 +32,7 @@ resets for groups). The shifted scene (scene OOD, for evaluation only) draws it 
 
 from __future__ import annotations
 
+import copy
 import functools
 import hashlib
 import os
@@ -149,6 +150,15 @@ def _model_path(block_left: bool) -> str:
     return path
 
 
+@functools.lru_cache(maxsize=None)
+def _compiled_model(path: str):
+    """The scene compiled once per process: parsing the XML takes ~0.2 s, and a grouped env builds one
+    simulator per slot. Each env gets its own copy (``mj_copyModel``: the same numbers, bit for bit)."""
+    import mujoco
+
+    return mujoco.MjModel.from_xml_path(path)
+
+
 def _make_fetch_core(block_left: bool = False, start_range: float = FETCH_START_RANGE, action_repeat: int = 1,
                      episode_steps: int = 24):
     """The gymnasium env (built by ``gymnasium.make(DUAL_TARGET_FETCH_ID, ...)``)."""
@@ -164,6 +174,17 @@ def _make_fetch_core(block_left: bool = False, start_range: float = FETCH_START_
                              n_substeps=20, gripper_extra_height=0.2, target_in_the_air=False, target_offset=0.0,
                              obj_range=start_range, target_range=0.0, distance_threshold=0.05,
                              initial_qpos=initial_qpos, reward_type="sparse")
+
+        def _initialize_simulation(self) -> None:  # MujocoRobotEnv's, with the model copied from the cache
+            self.model = copy.copy(_compiled_model(self.fullpath))
+            self.data = self._mujoco.MjData(self.model)
+            self._model_names = self._utils.MujocoModelNames(self.model)
+            self.model.vis.global_.offwidth = self.width
+            self.model.vis.global_.offheight = self.height
+            self._env_setup(initial_qpos=self.initial_qpos)
+            self.initial_time = self.data.time
+            self.initial_qpos = np.copy(self.data.qpos)
+            self.initial_qvel = np.copy(self.data.qvel)
 
         def _reset_sim(self) -> bool:
             self._mujoco.mj_resetData(self.model, self.data)
