@@ -4,8 +4,11 @@
 K = 8 slots, step budget L = 24). ``--task metaworld``: MetaWorld ML10's training types as
 ``examples/metaworld_ood.py`` collects them (each group one of the 10 types, its slots sharing a
 cloned reset; L = 150), with G = 20 groups x K = 4 slots (80 episodes, the example's G x K): two
-workers of 10 groups each, one group of every type per worker. Both with an ``ActionChunkPolicy``
-with H = 8, H' = 4, 4 Flow-SDE steps at noise 0.5 over a ``ChunkVelocity`` of width 128,
+workers of 10 groups each, one group of every type per worker. ``--task robosuite``: the robosuite
+configuration of ``examples/dual_target.py`` (G = 4 x K = 8, L = 70, H' = 2, noise 0.3: the task's
+defaults; two workers of 2 groups each). All with an ``ActionChunkPolicy``
+with H = 8, H' = the task's, 4 Flow-SDE steps at the task's noise (0.5 on Fetch and MetaWorld) over a
+``ChunkVelocity`` of width 128,
 ``TrajectoryMatchingLoss.recommended``, one optimizer step per batch; everything built before
 timing, three candidates interleaved in the same rounds (benchmarks/timing.py):
 
@@ -31,7 +34,7 @@ other (as in the example's loop); it is computed within each round from that rou
 ``(collect_one_process + update_only) / (collect_2_workers + update_only)``, like every
 per-round ratio of the harness.
 
-    python benchmarks/bench_collector_workers.py [--task fetch|metaworld] [--device cuda] [--rounds 7] [--threads 1]
+    python benchmarks/bench_collector_workers.py [--task fetch|metaworld|robosuite] [--device cuda] [--rounds 7] [--threads 1]
                                                  [--out results.json] [--smoke]
 
 ``--device`` (default: cuda when there is one, else cpu) is where the trained policy, its
@@ -44,8 +47,8 @@ device-to-host copy is timed with the batch; on the CPU the workers read the tra
 themselves, as before). On CUDA the clock synchronizes the device (benchmarks/timing.py).
 
 ``--threads`` pins torch's intra-op threads of this process and of each worker (default 1;
-the example trains with one). ``--smoke`` runs K = 2, L = 8 (Fetch: G = 2; MetaWorld: G = 20, one group of each type per
-worker) and one round unless ``--rounds`` is given: it checks that the script runs, its numbers
+the example trains with one). ``--smoke`` runs K = 2, L = 8 (Fetch and robosuite: G = 2; MetaWorld: G = 20, one
+group of each type per worker) and one round unless ``--rounds`` is given: it checks that the script runs, its numbers
 mean nothing.
 
 Target / verdict: workers speed up post-training when the median end-to-end update speedup
@@ -66,10 +69,11 @@ from tensordict import TensorDictBase
 
 from torchrl_tmpo import TrajectoryMatchingLoss
 from torchrl_tmpo.collectors import GroupedCollector, MultiSyncGroupedCollector
-from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, HAS_METAWORLD
+from torchrl_tmpo.envs import HAS_GYMNASIUM_ROBOTICS, HAS_METAWORLD, HAS_ROBOSUITE
 from torchrl_tmpo.experiments.device import act_on_device, add_device_arguments
 from torchrl_tmpo.tasks import dual_target_task, metaworld_held_out_tasks
 from torchrl_tmpo.tasks.dual_target.fetch import dual_target_fetch_env
+from torchrl_tmpo.tasks.dual_target.robosuite import dual_target_robosuite_env
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
 from torchrl_tmpo.trainers import train_step
 from timing import (  # ./timing.py
@@ -85,13 +89,16 @@ from timing import (  # ./timing.py
 )
 
 
-# The examples' policy defaults (--flow-steps, --noise-level, --lr, hidden=128) and, per task, G, K and L:
-# examples/dual_target.py's Fetch budget; examples/metaworld_ood.py's 80 episodes as 2 workers x 10 types x K = 4.
-POLICY = {"flow_steps": 4, "noise_level": 0.5, "hidden": 128, "lr": 3e-4}
+# The examples' policy defaults (--flow-steps, --noise-level: the task's, --lr, hidden=128) and, per task, G, K
+# and L: examples/dual_target.py's Fetch and robosuite budgets; examples/metaworld_ood.py's 80 episodes as
+# 2 workers x 10 types x K = 4.
+POLICY = {"flow_steps": 4, "hidden": 128, "lr": 3e-4}
 TASKS = {"fetch": {"groups": 8, "group_size": 8, "max_steps": 24},
-         "metaworld": {"groups": 20, "group_size": 4, "max_steps": 150}}
+         "metaworld": {"groups": 20, "group_size": 4, "max_steps": 150},
+         "robosuite": {"groups": 4, "group_size": 8, "max_steps": 70}}
 SMOKE = {"fetch": {"groups": 2, "group_size": 2, "max_steps": 8},
-         "metaworld": {"groups": 20, "group_size": 2, "max_steps": 8}}
+         "metaworld": {"groups": 20, "group_size": 2, "max_steps": 8},
+         "robosuite": {"groups": 2, "group_size": 2, "max_steps": 8}}
 WORKERS = 2
 POLICY_SEED, COLLECTOR_SEED = 0, 17  # the example's collector seed for seed 0: 1000 * seed + 17
 SPEEDUP_TARGET, IQR_FLOOR = 1.1, 1.0
@@ -99,7 +106,7 @@ SPEEDUP_TARGET, IQR_FLOOR = 1.1, 1.0
 
 def get_task(name: str):
     """The task object ``--task`` names (it builds the envs and knows the policy's sizes)."""
-    return dual_target_task("fetch") if name == "fetch" else metaworld_held_out_tasks("ml10")
+    return metaworld_held_out_tasks("ml10") if name == "metaworld" else dual_target_task(name)
 
 
 def make_policy(settings: dict) -> ActionChunkPolicy:
@@ -110,7 +117,7 @@ def make_policy(settings: dict) -> ActionChunkPolicy:
     task = get_task(settings["task"])
     torch.manual_seed(POLICY_SEED)
     net = ChunkVelocity(task.horizon, task.action_dim, observation_dim=task.observation_dim, hidden=settings["hidden"])
-    sampler = FlowSampler(net, FlowSDE(settings["noise_level"]), event_shape=(task.horizon, task.action_dim),
+    sampler = FlowSampler(net, FlowSDE(task.noise_level), event_shape=(task.horizon, task.action_dim),
                           num_steps=settings["flow_steps"])
     return ActionChunkPolicy(sampler, execute_horizon=task.execute, observation_key=task.observation_key,
                              generator=None)
@@ -129,6 +136,9 @@ def env_factory(task: str, num_envs: int, max_steps: int, group_size: int) -> fu
     """
     if task == "fetch":
         return functools.partial(dual_target_fetch_env, num_envs, max_episode_steps=max_steps)
+    if task == "robosuite":
+        return functools.partial(dual_target_robosuite_env, num_envs, max_episode_steps=max_steps,
+                                 group_size=group_size)
     return functools.partial(metaworld_env, num_envs, max_steps, group_size)
 
 
@@ -262,7 +272,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_arguments(parser)
     parser.add_argument("--task", choices=list(TASKS), default="fetch",
-                        help="dual-target Fetch, or MetaWorld ML10's training types")
+                        help="dual-target Fetch or robosuite, or MetaWorld ML10's training types")
     add_device_arguments(parser)
     parser.set_defaults(rounds=None)  # resolved below: --smoke means one round unless --rounds is given
     return parser
@@ -272,12 +282,15 @@ def main() -> None:
     args = make_parser().parse_args()
     args.rounds = args.rounds if args.rounds is not None else (1 if args.smoke else MIN_ROUNDS)
     pin_threads(args.threads)
-    if not (HAS_GYMNASIUM_ROBOTICS if args.task == "fetch" else HAS_METAWORLD):
-        raise SystemExit(f"bench_collector_workers --task {args.task} needs "
-                         f"{'gymnasium-robotics' if args.task == 'fetch' else 'metaworld'} "
+    simulators = {"fetch": (HAS_GYMNASIUM_ROBOTICS, "gymnasium-robotics"), "metaworld": (HAS_METAWORLD, "metaworld"),
+                  "robosuite": (HAS_ROBOSUITE, "robosuite")}
+    installed, package = simulators[args.task]
+    if not installed:
+        raise SystemExit(f"bench_collector_workers --task {args.task} needs {package} "
                          "(pip install 'torchrl-tmpo[robotics]').")
-    settings = {**POLICY, **TASKS[args.task], **(SMOKE[args.task] if args.smoke else {}), "task": args.task}
     task = get_task(args.task)
+    settings = {**POLICY, "noise_level": task.noise_level, **TASKS[args.task], **(SMOKE[args.task] if args.smoke else {}),
+                "task": args.task}
     report = {"benchmark": "bench_collector_workers", "machine": machine(args),
               "settings": {**settings, "horizon": task.horizon, "execute": task.execute,
                            "workers": WORKERS, "groups_per_worker": settings["groups"] // WORKERS,

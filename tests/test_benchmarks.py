@@ -93,14 +93,19 @@ def test_targets_judge_the_median_and_say_whether_the_iqr_is_clear():
     ("bench_grouped.py", ("worker_scaling", "ratios", "collector_scaling_over_raw_gym_scaling")),
     ("bench_collector_workers.py", ("ratios", "end_to_end_update_speedup")),
     ("bench_collector_workers.py --task metaworld", ("ratios", "end_to_end_update_speedup")),
+    ("bench_collector_workers.py --task robosuite", ("ratios", "end_to_end_update_speedup")),
 ])
 def test_benchmark_prints_one_json_document_with_its_ratios(script, ratio_path, tmp_path):
     script, *options = script.split()
     if script in ("bench_grouped.py", "bench_collector_workers.py"):
-        pytest.importorskip("metaworld" if "metaworld" in options else "gymnasium_robotics")
+        simulator = {"metaworld": "metaworld", "robosuite": "robosuite"}.get(options[-1] if options else "fetch",
+                                                                               "gymnasium_robotics")
+        pytest.importorskip(simulator)
     report = _smoke(script, tmp_path, "--rounds", "2", "--threads", "1", *options)
-    if options:
+    if options == ["--task", "metaworld"]:
         assert report["settings"]["task"] == "metaworld" and report["settings"]["groups_per_worker"] == 10
+    if options == ["--task", "robosuite"]:  # the smoke run's G = 2: one group per worker, at the task's noise
+        assert report["settings"]["groups_per_worker"] == 1 and report["settings"]["noise_level"] == 0.3
     assert report["machine"]["torch_threads"] == 1 and report["machine"]["rounds"] == 2
     ratio = report
     for key in ratio_path:
