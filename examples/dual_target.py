@@ -73,9 +73,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=None, help="output folder (default runs/dual_target_<sim>)")
     parser.add_argument("--workers", type=int, default=None,
                         help="MultiSyncCollector worker processes that collect the training batches (each G / "
-                             "workers groups); 1 collects in this process. Default 2 for fetch (1.89x faster "
-                             "updates on 2 cores: benchmarks/bench_collector_workers.py), 1 for robosuite, "
-                             "--quick and a --device other than cpu (the workers collect on the CPU)")
+                             "workers groups); 1 collects in this process. Default 2 (updates 1.89x faster on "
+                             "Fetch and 1.76x on robosuite with 2 cores: benchmarks/bench_collector_workers.py), "
+                             "1 for --quick and a --device other than cpu (the workers collect on the CPU)")
     coverage.add_coverage_arguments(parser, methods=METHODS, defaults=DEFAULTS, checkpoint_every=10)
     args = parser.parse_args(argv)
     coverage.resolve_coverage_arguments(parser, args, dual_target_task(args.sim), METHODS)
@@ -92,7 +92,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if args.sim == "robosuite":
             args.max_steps = min(args.max_steps, 20)
     if args.workers is None:
-        args.workers = 2 if args.sim == "fetch" and not args.quick and args.device.type == "cpu" else 1
+        args.workers = 2 if not args.quick and args.device.type == "cpu" else 1
     if args.workers > 1 and args.device.type != "cpu":
         parser.error(f"--workers {args.workers} collects in CPU worker processes: with --device {args.device} "
                      "use --workers 1")

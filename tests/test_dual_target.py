@@ -213,6 +213,18 @@ def test_the_examples_take_each_tasks_execute_and_noise_level_unless_given(sim):
     assert (args.execute, args.noise_level) == (3, 0.25)
 
 
+@pytest.mark.parametrize("sim", ["fetch", "robosuite"])
+def test_dual_target_collects_with_two_workers_by_default_and_in_process_for_quick_runs(sim):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("dual_target_example", ROOT / "examples" / "dual_target.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    assert example.parse_args(["--sim", sim, "--device", "cpu"]).workers == 2
+    assert example.parse_args(["--sim", sim, "--device", "cpu", "--quick"]).workers == 1
+    assert example.parse_args(["--sim", sim, "--device", "cpu", "--workers", "1"]).workers == 1
+
+
 def test_fetch_demonstrations_hold_both_goals_in_equal_numbers_of_episodes():
     data = dual_target_task("fetch").demonstrations(3, horizon=8, seed=0)
     assert data["x"].shape[1:] == (8, 4) and data["cond", "observation"].shape[1:] == (25,)
