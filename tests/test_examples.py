@@ -33,6 +33,7 @@ def test_readme_quickstart_runs_and_keeps_the_modes_it_claims():
     assert len(masses) == 5 and min(masses) >= 0.08, result.stdout
 
 
+@pytest.mark.slow  # ~40 s; five_modes_flow.py's settings runs stay in make test, here and in the benchmark's quick run
 def test_five_modes_flow_example_writes_metrics_and_plots(tmp_path):
     command = [sys.executable, str(ROOT / "examples" / "five_modes_flow.py"), "--out", str(tmp_path),
                "--updates", "6", "--pretrain-updates", "20", "--eval-samples", "200", "--eval-every", "3",
@@ -398,6 +399,7 @@ def test_t2i_digits_with_lora_saves_the_peft_adapters(tmp_path):
     assert metrics["rows"]["tmpo_recommended"]["kl_to_start"]["per_seed"][0] > -1.0
 
 
+@pytest.mark.slow  # ~35 s; torchrl_agent.py's --quick runs in make test through the benchmark's quick run and tests/test_torchrl_agent.py
 def test_torchrl_agent_quick_run_writes_valid_metrics_curves_and_logs(tmp_path):
     command = [sys.executable, str(ROOT / "examples" / "torchrl_agent.py"), "--quick", "--seeds", "2",
                "--out", str(tmp_path)]

@@ -60,18 +60,17 @@ def test_batches_are_collected_by_the_weights_of_the_latest_update():
 
 
 def test_a_run_resumed_from_its_state_dict_continues_with_the_same_batches():
+    # The uninterrupted run saves its state after the first batch and goes on; a fresh collector
+    # loaded with that state must yield the batches the uninterrupted run yielded next.
     uninterrupted = _collector(make_chunk_policy(3), total_groups=6)
     try:
-        expected = [batch["trajectories", "episode_reward"].clone() for batch in uninterrupted]
+        iterator = iter(uninterrupted)
+        next(iterator)
+        state = uninterrupted.state_dict()
+        expected = [batch["trajectories", "episode_reward"].clone() for batch in iterator]
     finally:
         uninterrupted.shutdown()
-    first = _collector(make_chunk_policy(3), total_groups=6)
-    try:
-        iterator = iter(first)
-        next(iterator)
-        state = first.state_dict()
-    finally:
-        first.shutdown()
+    assert len(expected) == 2
     resumed = _collector(make_chunk_policy(3), total_groups=6)
     try:
         resumed.load_state_dict(state)
@@ -79,7 +78,7 @@ def test_a_run_resumed_from_its_state_dict_continues_with_the_same_batches():
     finally:
         resumed.shutdown()
     assert len(rest) == 2
-    for actual, wanted in zip(rest, expected[1:]):
+    for actual, wanted in zip(rest, expected):
         torch.testing.assert_close(actual, wanted)
 
 
