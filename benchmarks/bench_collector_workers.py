@@ -117,7 +117,7 @@ def make_policy(settings: dict) -> ActionChunkPolicy:
     task = get_task(settings["task"])
     torch.manual_seed(POLICY_SEED)
     net = ChunkVelocity(task.horizon, task.action_dim, observation_dim=task.observation_dim, hidden=settings["hidden"])
-    sampler = FlowSampler(net, FlowSDE(task.noise_level), event_shape=(task.horizon, task.action_dim),
+    sampler = FlowSampler(net, FlowSDE(settings["noise_level"]), event_shape=(task.horizon, task.action_dim),
                           num_steps=settings["flow_steps"])
     return ActionChunkPolicy(sampler, execute_horizon=task.execute, observation_key=task.observation_key,
                              generator=None)

@@ -1,4 +1,8 @@
-"""Shared test helpers: one small action-chunk flow policy for every collector and env test."""
+"""Shared test helpers: one small action-chunk flow policy for every collector and env test, and the
+example scripts as importable modules."""
+
+import importlib.util
+from pathlib import Path
 
 import torch
 
@@ -71,3 +75,12 @@ class NaNBelow(torch.nn.Module):
     def forward(self, x, t, cond=None):
         out = self.net(x, t, cond)
         return torch.where((t < self.threshold).unsqueeze(-1), torch.full_like(out, float("nan")), out)
+
+
+def load_example(script: str):
+    """``examples/<script>`` imported as a module (its functions, without running ``main``)."""
+    path = Path(__file__).resolve().parents[1] / "examples" / script
+    spec = importlib.util.spec_from_file_location(f"{path.stem}_example", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

@@ -1,6 +1,5 @@
 """examples/benchmark.py --quick over the five tasks: valid files, exact record counts, loadable policies."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -10,15 +9,14 @@ import pytest
 
 from torchrl_tmpo.trainers import load_policy
 
+from conftest import load_example
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "benchmark.py"
 
 
 def benchmark_module():
-    spec = importlib.util.spec_from_file_location("benchmark_example", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example(SCRIPT.name)
 
 
 def run(*arguments: str) -> subprocess.CompletedProcess:

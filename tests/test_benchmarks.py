@@ -98,9 +98,8 @@ def test_targets_judge_the_median_and_say_whether_the_iqr_is_clear():
 def test_benchmark_prints_one_json_document_with_its_ratios(script, ratio_path, tmp_path):
     script, *options = script.split()
     if script in ("bench_grouped.py", "bench_collector_workers.py"):
-        simulator = {"metaworld": "metaworld", "robosuite": "robosuite"}.get(options[-1] if options else "fetch",
-                                                                               "gymnasium_robotics")
-        pytest.importorskip(simulator)
+        task = options[-1] if options else "fetch"  # bench_grouped runs gymnasium-robotics too
+        pytest.importorskip("gymnasium_robotics" if task == "fetch" else task)
     report = _smoke(script, tmp_path, "--rounds", "2", "--threads", "1", *options)
     if options == ["--task", "metaworld"]:
         assert report["settings"]["task"] == "metaworld" and report["settings"]["groups_per_worker"] == 10

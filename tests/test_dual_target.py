@@ -25,6 +25,8 @@ from torchrl_tmpo.tasks import (  # noqa: E402
 )
 from torchrl_tmpo.tasks.dual_target.fetch import FETCH_BLOCK_START, FETCH_GOAL_OFFSETS  # noqa: E402
 
+from conftest import load_example  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 KILLED_EXIT_CODE = 17  # ExperimentCheckpoint's simulated kill
 HAS_ROBOSUITE = all(__import__("importlib").util.find_spec(name) for name in ("robosuite", "h5py"))
@@ -215,11 +217,7 @@ def test_the_examples_take_each_tasks_execute_and_noise_level_unless_given(sim):
 
 @pytest.mark.parametrize("sim", ["fetch", "robosuite"])
 def test_dual_target_collects_with_two_workers_by_default_and_in_process_for_quick_runs(sim):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("dual_target_example", ROOT / "examples" / "dual_target.py")
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
+    example = load_example("dual_target.py")
     assert example.parse_args(["--sim", sim, "--device", "cpu"]).workers == 2
     assert example.parse_args(["--sim", sim, "--device", "cpu", "--quick"]).workers == 1
     assert example.parse_args(["--sim", sim, "--device", "cpu", "--workers", "1"]).workers == 1

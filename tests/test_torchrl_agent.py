@@ -9,7 +9,6 @@ the env's ObservationNorm), and the refusal of bad settings.
 import argparse
 import copy
 import functools
-import importlib.util
 import json
 import math
 import os
@@ -34,6 +33,8 @@ from torchrl_tmpo.collectors import GroupedCollector
 from torchrl_tmpo.data import LOG_PROB_REDUCTION_CODES, independent_groups
 from torchrl_tmpo.envs import GymnasiumGroupEnv
 from torchrl_tmpo.modules import DistributionActor
+
+from conftest import load_example
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 QUICKSTART_HEADING = "## Quickstart: an existing TorchRL agent"
@@ -364,10 +365,7 @@ def test_an_unknown_setting_key_is_refused_naming_it_before_anything_runs(tmp_pa
 
 
 def _example_module():
-    spec = importlib.util.spec_from_file_location("torchrl_agent_example", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_example(EXAMPLE.name)
 
 
 @pytest.mark.parametrize("settings, losses, message", [
