@@ -34,9 +34,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
+# One parallel run: the tests and the library's docstring examples share the workers.
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(JOBS) tests
-	$(PY) -m pytest -q -p no:cacheprovider --doctest-modules torchrl_tmpo
+	$(PY) -m pytest -q -n $(JOBS) --doctest-modules tests torchrl_tmpo
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -n $(JOBS) -m slow tests

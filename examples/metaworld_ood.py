@@ -17,9 +17,9 @@ slots sharing a cloned reset), same budget, same seeds:
 The reward is ``0.9 * success + 0.1 * efficiency``. Every policy is evaluated on the training types
 and on the held-out types, which neither SFT nor RL saw.
 
-    python examples/metaworld_ood.py --out runs/metaworld_ood              # the default run
-    # the same 80 episodes per batch from 2 worker processes (each worker holds one group of every type):
-    python examples/metaworld_ood.py --workers 2 --groups 20 --group-size 4 --out runs/metaworld_ood_2w
+    python examples/metaworld_ood.py --out runs/metaworld_ood              # the default run (2 workers)
+    # the same 80 episodes per batch collected in this process:
+    python examples/metaworld_ood.py --workers 1 --out runs/metaworld_ood_1w
     for s in 0 1 2; do python examples/metaworld_ood.py --first-seed $s --out runs/mw_seed$s; done
     python examples/metaworld_ood.py --seeds 3 --out runs/mw_3seeds --merge-from runs/mw_seed0 runs/mw_seed1 runs/mw_seed2
     python examples/metaworld_ood.py --quick --out runs/metaworld_quick
@@ -47,7 +47,8 @@ from torchrl_tmpo.experiments.held_out_tasks import run_held_out_tasks
 from torchrl_tmpo.tasks.metaworld_ood import metaworld_held_out_tasks
 
 METHODS = coverage.ROBOT_METHODS
-DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": 30, "groups": 10, "group_size": 8,
+# 20 groups of 4 (two of every training type): 80 episodes per batch, split whole between 2 workers.
+DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": 30, "groups": 20, "group_size": 4,
             "demos": 20, "eval_batches": 1}
 
 
@@ -55,19 +56,26 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--split", choices=["ml10"], default="ml10", help="the task split")
     parser.add_argument("--out", type=Path, default=Path("runs/metaworld_ood"))
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--workers", type=int, default=None,
                         help="MultiSyncCollector worker processes that collect the training batches; each must "
-                             "hold a multiple of the 10 training types' groups (--groups 20 with 2 workers)")
+                             "hold a multiple of the 10 training types' groups. Default 2 (updates 1.85x faster "
+                             "with 2 cores: benchmarks/bench_collector_workers.py --task metaworld), 1 for --quick "
+                             "and a --device other than cpu (the workers collect on the CPU)")
     parser.add_argument("--eval-groups", type=int, default=4,
-                        help="evaluation groups of K episodes per task type (4 x 8 = 32 episodes per type)")
+                        help="evaluation groups of K episodes per task type (4 x 4 = 16 episodes per type)")
     coverage.add_coverage_arguments(parser, methods=METHODS, defaults=DEFAULTS, checkpoint_every=5)
     args = parser.parse_args(argv)
     task = metaworld_held_out_tasks(args.split)
     coverage.resolve_coverage_arguments(parser, args, task, METHODS)
+    types = len(task.train_tasks)
     if args.quick:
         args.seeds, args.iterations, args.sft_updates, args.demos = 1, 2, 20, 1
-        args.group_size, args.eval_groups, args.max_steps = 2, 1, min(args.max_steps, 60)
-    types = len(task.train_tasks)
+        args.groups, args.group_size, args.eval_groups, args.max_steps = types, 2, 1, min(args.max_steps, 60)
+    if args.workers is None:
+        args.workers = 2 if not args.quick and args.device.type == "cpu" else 1
+    if args.workers > 1 and args.device.type != "cpu":
+        parser.error(f"--workers {args.workers} collects in CPU worker processes: with --device {args.device} "
+                     "use --workers 1")
     if args.workers < 1 or args.groups % (args.workers * types):
         parser.error(f"--groups ({args.groups}) must be a multiple of --workers ({args.workers}) x the {types} "
                      "training types: each worker collects whole groups of every type")

@@ -15,6 +15,8 @@ pytest.importorskip("metaworld")
 from torchrl_tmpo.envs.metaworld_env import MetaWorldEnvFactory  # noqa: E402
 from torchrl_tmpo.tasks.metaworld_ood import ML10_HELD_OUT_TASKS, ML10_TRAIN_TASKS, metaworld_held_out_tasks  # noqa: E402
 
+from conftest import load_example  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -118,3 +120,19 @@ def test_a_killed_and_resumed_quick_run_ends_with_the_metrics_of_an_uninterrupte
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     expected = json.loads((tmp_path / "whole" / "metrics.json").read_text())["methods"]
     assert json.loads((tmp_path / "killed" / "metrics.json").read_text())["methods"] == expected
+
+
+def test_the_default_run_collects_two_groups_of_every_type_from_two_workers_and_quick_runs_in_process():
+    example = load_example("metaworld_ood.py")
+    args = example.parse_args(["--device", "cpu"])
+    assert (args.workers, args.groups, args.group_size) == (2, 20, 4)
+    quick = example.parse_args(["--device", "cpu", "--quick"])
+    assert (quick.workers, quick.groups, quick.group_size) == (1, len(ML10_TRAIN_TASKS), 2)
+    assert example.parse_args(["--device", "cpu", "--workers", "1"]).workers == 1
+
+
+def test_workers_that_do_not_split_every_type_evenly_are_refused_by_name(capsys):
+    example = load_example("metaworld_ood.py")
+    with pytest.raises(SystemExit):
+        example.parse_args(["--device", "cpu", "--workers", "3"])
+    assert "--workers (3)" in capsys.readouterr().err
