@@ -64,7 +64,7 @@ METHODS = coverage.ROBOT_METHODS
 DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": None, "groups": None, "group_size": None,
             "demos": None, "eval_batches": 2}
 # Per simulator: (iterations, groups, group size) of the default run.
-DEFAULT_BUDGET = {"fetch": (100, 8, 8), "robosuite": (40, 4, 8)}
+DEFAULT_BUDGET = {"fetch": (100, 8, 8), "robosuite": (12, 4, 8)}  # robosuite: about 1 hour per seed on 2 cores
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -215,6 +215,16 @@ def test_the_examples_take_each_tasks_execute_and_noise_level_unless_given(sim):
     assert (args.execute, args.noise_level) == (3, 0.25)
 
 
+def test_the_default_budgets_are_the_documented_ones_and_an_explicit_budget_wins():
+    example = load_example("dual_target.py")
+    fetch = example.parse_args(["--sim", "fetch", "--device", "cpu"])
+    assert (fetch.iterations, fetch.groups, fetch.group_size) == (100, 8, 8)
+    robosuite = example.parse_args(["--sim", "robosuite", "--device", "cpu"])  # sized to about 1 hour per seed
+    assert (robosuite.iterations, robosuite.groups, robosuite.group_size) == (12, 4, 8)
+    explicit = example.parse_args(["--sim", "robosuite", "--device", "cpu", "--iterations", "40"])
+    assert explicit.iterations == 40
+
+
 @pytest.mark.parametrize("sim", ["fetch", "robosuite"])
 def test_dual_target_collects_with_two_workers_by_default_and_in_process_for_quick_runs(sim):
     example = load_example("dual_target.py")
