@@ -26,7 +26,7 @@ for evaluation and the training curves only.
     for s in 0 1 2; do python examples/dual_target.py --first-seed $s --workers 1 --out runs/fetch_seed$s & done; wait
     python examples/dual_target.py --seeds 3 --workers 1 --out runs/fetch_3seeds \
         --merge-from runs/fetch_seed0 runs/fetch_seed1 runs/fetch_seed2
-    python examples/dual_target.py --sim robosuite --out runs/dual_target_robosuite
+    python examples/dual_target.py --sim robosuite --out runs/dual_target_robosuite   # 12 updates per method, ~1 h
     python examples/dual_target.py --sim fetch --quick --out runs/dual_target_quick
 
 Writes ``metrics.json`` (per method: ``id_success``, ``left_share`` / ``right_share`` of the
