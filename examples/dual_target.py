@@ -91,11 +91,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.groups, args.group_size, args.demos = (2, 4, 2) if args.sim == "fetch" else (1, 2, 1)
         if args.sim == "robosuite":
             args.max_steps = min(args.max_steps, 20)
-    if args.workers is None:
-        args.workers = 2 if not args.quick and args.device.type == "cpu" else 1
-    if args.workers > 1 and args.device.type != "cpu":
-        parser.error(f"--workers {args.workers} collects in CPU worker processes: with --device {args.device} "
-                     "use --workers 1")
+    coverage.resolve_collector_workers(parser, args)
     if args.workers < 1 or args.groups % args.workers:
         parser.error(f"--workers ({args.workers}) must divide --groups ({args.groups}): each worker collects whole groups")
     return args

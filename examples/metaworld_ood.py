@@ -71,11 +71,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.quick:
         args.seeds, args.iterations, args.sft_updates, args.demos = 1, 2, 20, 1
         args.groups, args.group_size, args.eval_groups, args.max_steps = types, 2, 1, min(args.max_steps, 60)
-    if args.workers is None:
-        args.workers = 2 if not args.quick and args.device.type == "cpu" else 1
-    if args.workers > 1 and args.device.type != "cpu":
-        parser.error(f"--workers {args.workers} collects in CPU worker processes: with --device {args.device} "
-                     "use --workers 1")
+    coverage.resolve_collector_workers(parser, args)
     if args.workers < 1 or args.groups % (args.workers * types):
         parser.error(f"--groups ({args.groups}) must be a multiple of --workers ({args.workers}) x the {types} "
                      "training types: each worker collects whole groups of every type")

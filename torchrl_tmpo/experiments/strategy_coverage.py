@@ -155,6 +155,30 @@ def resolve_coverage_arguments(parser: argparse.ArgumentParser, args: argparse.N
     return args
 
 
+def resolve_collector_workers(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
+    """Fills ``args.workers`` when not given: 2 collector worker processes on the CPU, 1 (this process) for
+    ``--quick`` and for a ``--device`` other than cpu; refuses more than 1 worker off the CPU.
+
+    Call it after ``--quick`` has set its budget (the checks on how workers split the groups are the caller's).
+
+    Examples:
+        >>> parser = argparse.ArgumentParser()
+        >>> _ = parser.add_argument("--workers", type=int, default=None)
+        >>> _ = parser.add_argument("--quick", action="store_true")
+        >>> add_device_arguments(parser)
+        >>> resolve_collector_workers(parser, parser.parse_args(["--device", "cpu"])).workers
+        2
+        >>> resolve_collector_workers(parser, parser.parse_args(["--device", "cpu", "--quick"])).workers
+        1
+    """
+    if args.workers is None:
+        args.workers = 2 if not args.quick and args.device.type == "cpu" else 1
+    if args.workers > 1 and args.device.type != "cpu":
+        parser.error(f"--workers {args.workers} collects in CPU worker processes: with --device {args.device} "
+                     "use --workers 1")
+    return args
+
+
 def fit_sft_velocity(task: StrategyTask, args: argparse.Namespace, seed: int,
                      checkpoint: ExperimentCheckpoint) -> ChunkVelocity:
     """Flow-matching BC on scripted LEFT and RIGHT demonstrations (once per seed, then from the checkpoint)."""
