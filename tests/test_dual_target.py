@@ -267,8 +267,10 @@ def _check_robosuite_placements(episodes: list[dict], target: int) -> None:
 
 
 @needs_robosuite
-# The right region takes ~35 s on 2 cores: in make test-slow.
-@pytest.mark.parametrize("target", [TARGET_LEFT, pytest.param(TARGET_RIGHT, marks=pytest.mark.slow)])
+# Each region takes ~40 s on 2 cores: in make test-slow (make test builds and steps the robosuite env in
+# tests/test_robosuite_env.py).
+@pytest.mark.slow
+@pytest.mark.parametrize("target", [TARGET_LEFT, TARGET_RIGHT])
 def test_robosuite_scripted_controller_places_the_cube_on_each_region_fast_check(target):
     episodes = _robosuite_controller_successes(target, seeds=2)
     assert [e["success"] for e in episodes] == [True, True]

@@ -321,6 +321,7 @@ def _check_t2i_policies(out: Path, metrics: dict, seeds: int):
             assert json.loads((adapter / "adapter_config.json").read_text())["r"] == metrics["config"]["lora"]
 
 
+@pytest.mark.slow  # ~65 s; make test runs t2i_digits.py --quick (flux-tiny) through the benchmark's quick run
 def test_t2i_digits_quick_run_writes_every_row_and_valid_files(tmp_path):
     rows, _ = _t2i_rows()
     command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--out", str(tmp_path)]

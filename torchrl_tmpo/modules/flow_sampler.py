@@ -12,6 +12,7 @@ from torch import Tensor, nn
 
 from torchrl_tmpo.checks import check_choice, check_integer
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
+from torchrl_tmpo.modules.shared_step_grouping import memoized_step_grouping
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
 __all__ = [
@@ -594,6 +595,29 @@ class FlowSampler(nn.Module):
         if step is None or rows == 0:
             mean, std = self.step_moments(x, t, t_next, cond)
             return None, [(x_next, mean, std)]
+        order, step_groups = memoized_step_grouping(
+            (x, x_next, t, t_next, step, cond), lambda: self._group_steps(x, x_next, t, t_next, step, cond),
+            self.num_steps,
+        )
+        groups = []
+        for k, times, sub_x, sub_next, sub_t, sub_t_next, sub_cond in step_groups:
+            if times is not None:  # a step of this grid whose rows share their times
+                scalar_times = times[2] if self.kernel.scalar_times else None
+                mean, std = self._shared_time_moments(self.kernel, sub_x, times[0], times[1], scalar_times, sub_cond)
+            else:
+                mean, std = self.step_moments(sub_x, sub_t, sub_t_next, sub_cond)
+            groups.append((sub_next, mean, std))
+        return order, groups
+
+    def _group_steps(self, x: Tensor, x_next: Tensor, t: Tensor, t_next: Tensor, step: Tensor, cond) -> tuple:
+        """The rows of :meth:`_rescored_steps` grouped by recorded step: ``(order, groups)``, each group
+        ``(k, times, x, x_next, t, t_next, cond)`` with ``times`` the shared times (0-dim tensors and
+        Python floats) when the group is a step of this grid whose rows share them, else None.
+
+        Depends on the transitions only (not on the network): the scorings of the same transitions
+        inside :func:`~torchrl_tmpo.modules.shared_step_grouping.shared_step_grouping` share it.
+        """
+        rows = x.shape[0]
         num_buckets = self.num_steps + 1  # the last: rows whose step is not one of this grid
         step = step.reshape(-1).long()
         bucket = torch.where((step >= 0) & (step < self.num_steps), step, self.num_steps)
@@ -616,15 +640,11 @@ class FlowSampler(nn.Module):
                 sub_x, sub_next, sub_t, sub_t_next = (value.index_select(0, picked) for value in (x, x_next, t, t_next))
                 sub_cond = None if cond is None else cond[picked]
             start += count
+            shared = None
             if k < self.num_steps and lo_t == hi_t and lo_next == hi_next:
-                shared = sub_t.new_full((), lo_t), sub_t_next.new_full((), lo_next)
-                scalar_times = (lo_t, lo_next) if self.kernel.scalar_times else None
-                mean, std = self._shared_time_moments(
-                    self.kernel, sub_x.contiguous(), *shared, scalar_times, sub_cond
-                )
-            else:
-                mean, std = self.step_moments(sub_x, sub_t, sub_t_next, sub_cond)
-            groups.append((sub_next, mean, std))
+                shared = (sub_t.new_full((), lo_t), sub_t_next.new_full((), lo_next), (lo_t, lo_next))
+                sub_x = sub_x.contiguous()
+            groups.append((k, shared, sub_x, sub_next, sub_t, sub_t_next, sub_cond))
         return order, groups
 
     def _unsort(self, order: Tensor | None, pieces: list[Tensor]) -> Tensor:

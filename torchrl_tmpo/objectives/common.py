@@ -45,6 +45,7 @@ from torchrl_tmpo.objectives.functional import (
     path_scores,
     used_transitions,
 )
+from torchrl_tmpo.modules.shared_step_grouping import shared_step_grouping
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_two_pass_loss
 
 __all__ = ["VALIDATION_MODES", "GroupBatch", "TrajectoryGroupLoss", "batch_constant"]
@@ -720,6 +721,13 @@ class TrajectoryGroupLoss(LossModule):
             A TensorDict of scalars with the keys :attr:`out_keys`: ``loss_*`` entries are
             differentiable, the others detached.
         """
+        if self.micro_batch is not None:  # chunks are gathered per call: nothing to share, memory to keep low
+            return self._forward(tensordict)
+        # The actor's and the reference's scorings of the batch share one grouping of its recorded steps.
+        with shared_step_grouping():
+            return self._forward(tensordict)
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDict:
         batch, record = self._forward_batch(tensordict)
         batch = self._prepare_batch(batch)
         trust_kl, frozen = self._trust_region_mask(batch)
