@@ -1,9 +1,12 @@
 """Shared test helpers: one small action-chunk flow policy for every collector and env test, and the
-example scripts as importable modules."""
+example scripts as importable modules, and a counter of host reads."""
 
+import collections
+import contextlib
 import importlib.util
 from pathlib import Path
 
+import pytest
 import torch
 
 from torchrl_tmpo.modules import ActionChunkPolicy, ChunkVelocity, FlowSampler, FlowSDE
@@ -84,3 +87,26 @@ def load_example(script: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+# Every torch.Tensor method that brings a value back to the host: on an accelerator each is a synchronization.
+HOST_READS = ("item", "tolist", "__bool__", "cpu", "numpy", "nonzero", "__int__", "__float__", "__index__")
+
+
+@contextlib.contextmanager
+def counting_host_reads():
+    """Counts the host reads of the code run inside, by name."""
+    counts = collections.Counter()
+
+    def counting(name, original):
+        def wrapper(*args, **kwargs):
+            counts[name] += 1
+            return original(*args, **kwargs)
+
+        return wrapper
+
+    with pytest.MonkeyPatch.context() as patch:
+        for name in HOST_READS:
+            patch.setattr(torch.Tensor, name, counting(name, getattr(torch.Tensor, name)))
+        patch.setattr(torch, "nonzero", counting("torch.nonzero", torch.nonzero))
+        yield counts

@@ -7,8 +7,6 @@ synchronization. The test actor (``GaussianStepActor``) reads nothing back itsel
 are the losses' own.
 """
 
-import collections
-import contextlib
 import copy
 import pickle
 import warnings
@@ -22,32 +20,10 @@ from torchrl_tmpo.data import group_by_id
 from torchrl_tmpo.objectives import VALIDATION_MODES
 from torchrl_tmpo.objectives.common import _RECORDS_ATTRIBUTE
 from torchrl_tmpo.trainers import total_loss
-from conftest import gaussian_groups, make_gaussian_actor, parameter_grads, perturbed_copy
+from conftest import counting_host_reads, gaussian_groups, make_gaussian_actor, parameter_grads, perturbed_copy
 
 REWARD = ("trajectories", "episode_reward")
 WEIGHT = ("trajectories", "path_weight")
-HOST_READS = ("item", "tolist", "__bool__", "cpu", "numpy", "nonzero", "__int__", "__float__", "__index__")
-
-
-@contextlib.contextmanager
-def counting_host_reads():
-    """Counts the host reads of the code run inside, by name."""
-    counts = collections.Counter()
-
-    def counting(name, original):
-        def wrapper(*args, **kwargs):
-            counts[name] += 1
-            return original(*args, **kwargs)
-
-        return wrapper
-
-    with pytest.MonkeyPatch.context() as patch:
-        for name in HOST_READS:
-            patch.setattr(torch.Tensor, name, counting(name, getattr(torch.Tensor, name)))
-        patch.setattr(torch, "nonzero", counting("torch.nonzero", torch.nonzero))
-        yield counts
-
-
 # name -> loss(actor, reference, validate): the three losses, with what reads more than the batch's core entries.
 LOSSES = {
     "matching": lambda actor, reference, validate: TrajectoryMatchingLoss(actor, validate=validate),

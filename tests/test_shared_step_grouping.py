@@ -10,6 +10,8 @@ from torchrl_tmpo.data import independent_groups
 from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity
 from torchrl_tmpo.modules.shared_step_grouping import memoized_step_grouping, shared_step_grouping
 
+from conftest import counting_host_reads
+
 GROUPS, K, STEPS = 3, 4, 5
 
 
@@ -127,3 +129,24 @@ def test_only_one_pass_forwards_share_a_grouping(problem, monkeypatch):
     TrajectoryMatchingLoss(actor, beta=1.0)(batch.clone(False))["loss_tm"].backward()
     assert inside_a_block == [True]
     assert module._MEMO.get() is None  # the block ended with the forward
+
+
+@pytest.mark.parametrize("make_loss", [
+    lambda actor, reference: TrajectoryMatchingLoss.recommended(actor, reference, validate="once_per_batch"),
+    lambda actor, reference: FlowGRPOLoss(actor, kl_to_ref_coeff=0.1, reference_actor=reference,
+                                          validate="once_per_batch"),
+], ids=["recommended_matching", "flow_grpo_kl"])
+def test_later_epochs_on_a_recorded_batch_rescore_a_flow_sampler_with_no_host_read(problem, make_loss):
+    """The sampler's own step summary included: a recorded batch keeps its grouping."""
+    actor, reference, batch = problem
+    loss = make_loss(actor, reference)
+    loss.cache_batch(batch)
+    first = loss(batch)  # checks the actor's scores once (one read), groups the steps once (one read)
+    with counting_host_reads() as counts:
+        for _ in range(3):
+            out = loss(batch)
+            sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+    assert counts == {}
+    assert all(torch.equal(first[key], out[key]) for key in first.keys())  # no step between: the same forward
+    fresh = make_loss(actor, reference)(batch.clone())  # a copy: read, validated and grouped anew
+    assert all(torch.equal(fresh[key], out[key]) for key in out.keys())

@@ -6,7 +6,9 @@ step and gathers each step's rows. That grouping depends on the transitions only
 network, so when a loss scores the same transitions under the actor and under a reference (the
 anchored target, a KL anchor, the trust region's behaviour moments), the second scoring can reuse
 the first one's grouping: one host sync and one gather per forward instead of two. Inside
-:func:`shared_step_grouping` it does; outside, every call groups its own rows, as before.
+:func:`shared_step_grouping` it does; outside, every call groups its own rows, as before. A batch
+the losses record for later epochs keeps its grouping (:func:`keep_step_grouping`): those epochs
+rescore it with no host read at all.
 
 The reuse is exact: the second scoring reads the very tensors the first one gathered, so its
 log-densities are the ones it would compute by itself, bit for bit.
@@ -22,13 +24,14 @@ from typing import TypeVar
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["memoized_step_grouping", "shared_step_grouping"]
+__all__ = ["keep_step_grouping", "memoized_step_grouping", "shared_step_grouping"]
 
 _Grouping = TypeVar("_Grouping")
 
 # The block's memo: None outside a block, else a list holding at most the last grouping (bounded
 # memory: a micro-batched or subset scoring gathers new rows on every call and never hits).
 _MEMO: ContextVar[list | None] = ContextVar("torchrl_tmpo_step_grouping", default=None)
+_STORE_KEY = "shared_step_grouping"
 
 
 @contextmanager
@@ -47,7 +50,8 @@ def shared_step_grouping() -> Iterator[None]:
         >>> _, transitions = actor.sample(batch_size=5)
         >>> with shared_step_grouping():  # the second call reuses the first one's grouping
         ...     shared = actor.log_prob(transitions), reference.log_prob(transitions)
-        >>> all(torch.equal(a, b) for a, b in zip(shared, (actor.log_prob(transitions), reference.log_prob(transitions))))
+        >>> alone = actor.log_prob(transitions), reference.log_prob(transitions)
+        >>> all(torch.equal(a, b) for a, b in zip(shared, alone))
         True
     """
     if _MEMO.get() is not None:
@@ -58,6 +62,31 @@ def shared_step_grouping() -> Iterator[None]:
         yield
     finally:
         _MEMO.reset(token)
+
+
+def keep_step_grouping(store: dict) -> None:
+    """Inside a block: from now on the block's grouping is kept in ``store`` (a batch's memo) and read from it.
+
+    The losses' fast path records each batch once (``validate`` other than ``"always"``); keeping
+    its grouping there lets every later forward on the batch rescore it without a host read. It
+    costs one gathered copy of the transitions' rows (sorted by step) for as long as the record
+    lives. Outside a block it does nothing.
+
+    Examples:
+        >>> step, calls, store = torch.tensor([0, 1, 0]), [], {}
+        >>> for epoch in range(3):
+        ...     with shared_step_grouping():
+        ...         keep_step_grouping(store)
+        ...         _ = memoized_step_grouping([step], lambda: calls.append(1), 2)
+        >>> len(calls)  # grouped on the first epoch only
+        1
+    """
+    active = _MEMO.get()
+    if active is None:
+        return
+    kept = store.setdefault(_STORE_KEY, active)
+    if kept is not active:
+        _MEMO.set(kept)  # the block's exit still restores what was there before the block
 
 
 def _leaves(inputs: Sequence[torch.Tensor | TensorDictBase | None]) -> list[torch.Tensor | None]:

@@ -45,7 +45,7 @@ from torchrl_tmpo.objectives.functional import (
     path_scores,
     used_transitions,
 )
-from torchrl_tmpo.modules.shared_step_grouping import shared_step_grouping
+from torchrl_tmpo.modules.shared_step_grouping import keep_step_grouping, shared_step_grouping
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_two_pass_loss
 
 __all__ = ["VALIDATION_MODES", "GroupBatch", "TrajectoryGroupLoss", "batch_constant"]
@@ -730,6 +730,8 @@ class TrajectoryGroupLoss(LossModule):
     def _forward(self, tensordict: TensorDictBase) -> TensorDict:
         batch, record = self._forward_batch(tensordict)
         batch = self._prepare_batch(batch)
+        if batch.memo is not None:  # a recorded batch keeps its grouping: later epochs rescore it without a host read
+            keep_step_grouping(batch.memo)
         trust_kl, frozen = self._trust_region_mask(batch)
         if self.micro_batch is None or not torch.is_grad_enabled():
             # Without micro_batch, or without a gradient to build (no_grad, inference_mode):
