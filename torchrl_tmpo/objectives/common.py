@@ -278,7 +278,11 @@ def _check_and_read(checks: Sequence[DeferredCheck], values: Sequence[torch.Tens
     verdicts = [bad.any() for bad, _ in checks]
     scalars = [*verdicts, *(value.reshape(()) for value in values)]
     device = scalars[0].device
-    read = torch.stack([scalar.to(device=device, dtype=torch.long) for scalar in scalars]).tolist()
+    if all(scalar.device == device and not scalar.is_floating_point() and not scalar.is_complex()
+           for scalar in scalars):
+        read = torch.stack(scalars).tolist()  # one op: stack promotes the booleans to the integers' dtype
+    else:  # scalars on several devices (or not integers): each moved and cast first
+        read = torch.stack([scalar.to(device=device, dtype=torch.long) for scalar in scalars]).tolist()
     for failed, (_, message) in zip(read, checks):
         if failed:
             raise ValueError(message())
