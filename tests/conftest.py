@@ -4,6 +4,7 @@ example scripts as importable modules, and a counter of host reads."""
 import collections
 import contextlib
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -87,6 +88,17 @@ def load_example(script: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def argument_refusal(script: str, argv: list[str], monkeypatch, capsys) -> str:
+    """``examples/<script>``'s argument parsing on ``argv`` in this process (no interpreter to start): asserts
+    it exits with argparse's code 2 and returns its error message."""
+    example = load_example(script)
+    monkeypatch.setattr(sys, "argv", [script, *argv])
+    with pytest.raises(SystemExit) as exit_info:
+        example.parse_args()
+    assert exit_info.value.code == 2
+    return capsys.readouterr().err
 
 
 # Every torch.Tensor method that brings a value back to the host: on an accelerator each is a synchronization.

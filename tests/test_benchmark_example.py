@@ -9,7 +9,7 @@ import pytest
 
 from torchrl_tmpo.trainers import load_policy
 
-from conftest import load_example
+from conftest import argument_refusal, load_example
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "benchmark.py"
@@ -80,7 +80,5 @@ def test_merge_from_reuses_finished_children_without_running_them(quick_run, tmp
     assert [(r["row"], r["seed"], r["reward"]) for r in merged] == [(r["row"], r["seed"], r["reward"]) for r in original]
 
 
-def test_the_tuning_seed_cannot_be_reported(tmp_path):
-    result = subprocess.run([sys.executable, str(SCRIPT), "--seeds", "100", "--out", str(tmp_path)],
-                            capture_output=True, text=True)
-    assert result.returncode == 2 and "tuning seed" in result.stderr
+def test_the_tuning_seed_cannot_be_reported(tmp_path, monkeypatch, capsys):
+    assert "tuning seed" in argument_refusal(SCRIPT.name, ["--seeds", "100", "--out", str(tmp_path)], monkeypatch, capsys)

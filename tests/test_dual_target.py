@@ -25,7 +25,7 @@ from torchrl_tmpo.tasks import (  # noqa: E402
 )
 from torchrl_tmpo.tasks.dual_target.fetch import FETCH_BLOCK_START, FETCH_GOAL_OFFSETS  # noqa: E402
 
-from conftest import load_example  # noqa: E402
+from conftest import argument_refusal, load_example  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 KILLED_EXIT_CODE = 17  # ExperimentCheckpoint's simulated kill
@@ -391,9 +391,10 @@ def test_fetch_quick_run_with_two_collector_workers_trains_and_records_them(tmp_
     assert len(json.loads((tmp_path / "metrics.json").read_text())["seconds_per_update"]["tmpo_recommended"]) == 1
 
 
-def test_workers_that_do_not_divide_the_groups_are_refused_by_name(tmp_path):
-    result = _run_example(tmp_path, "--sim", "fetch", "--quick", "--workers", "3")
-    assert result.returncode == 2 and "--workers (3) must divide --groups (2)" in result.stderr
+def test_workers_that_do_not_divide_the_groups_are_refused_by_name(tmp_path, monkeypatch, capsys):
+    error = argument_refusal("dual_target.py", ["--out", str(tmp_path), "--sim", "fetch", "--quick", "--workers", "3"],
+                             monkeypatch, capsys)
+    assert "--workers (3) must divide --groups (2)" in error
 
 
 @needs_robosuite

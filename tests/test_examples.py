@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import argument_refusal
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -103,11 +105,10 @@ def test_five_modes_flow_runs_settings_named_by_a_json_object_and_saves_their_po
     assert policy.sample(batch_size=5)[0].shape == (5, 2)
 
 
-def test_five_modes_flow_refuses_a_settings_name_that_cannot_name_a_folder(tmp_path):
-    command = [sys.executable, str(ROOT / "examples" / "five_modes_flow.py"), "--out", str(tmp_path),
-               "--settings", '{"a/b": {"loss": "reward_max"}}']
-    result = subprocess.run(command, capture_output=True, text=True)
-    assert result.returncode == 2 and "the run name 'a/b'" in result.stderr
+def test_five_modes_flow_refuses_a_settings_name_that_cannot_name_a_folder(tmp_path, monkeypatch, capsys):
+    error = argument_refusal("five_modes_flow.py", ["--out", str(tmp_path), "--settings", '{"a/b": {"loss": "reward_max"}}'],
+                     monkeypatch, capsys)
+    assert "the run name 'a/b'" in error
 
 
 def test_tree_toy_example_writes_metrics_and_branch_plot(tmp_path):
@@ -380,13 +381,12 @@ def test_t2i_digits_runs_settings_rows_and_saves_policies_that_load_and_sample_a
     torch.testing.assert_close(shown, evaluated, rtol=0, atol=1e-5)
 
 
-def test_t2i_digits_refuses_a_setting_key_the_loss_does_not_know(tmp_path):
+def test_t2i_digits_refuses_a_setting_key_the_loss_does_not_know(tmp_path, monkeypatch, capsys):
     bad = {**T2I_CUSTOM, "kl_budjet": 0.1}
-    command = [sys.executable, str(ROOT / "examples" / "t2i_digits.py"), "--quick", "--model", "mlp",
-               "--out", str(tmp_path), "--rows", "custom", "--settings", json.dumps({"custom": bad})]
-    result = subprocess.run(command, capture_output=True, text=True)
-    assert result.returncode == 2 and "kl_budjet" in result.stderr and "'custom'" in result.stderr, result.stderr
-    assert not (tmp_path / "metrics.json").exists()
+    error = argument_refusal("t2i_digits.py", ["--quick", "--model", "mlp", "--out", str(tmp_path), "--rows", "custom",
+                                       "--settings", json.dumps({"custom": bad})], monkeypatch, capsys)
+    assert "kl_budjet" in error and "'custom'" in error, error
+    assert not list(tmp_path.iterdir())  # refused before anything was written
 
 
 @pytest.mark.slow  # ~40 s; the peft save format itself is checked in tests/test_t2i_policy_builder.py

@@ -34,7 +34,7 @@ from torchrl_tmpo.data import LOG_PROB_REDUCTION_CODES, independent_groups
 from torchrl_tmpo.envs import GymnasiumGroupEnv
 from torchrl_tmpo.modules import DistributionActor
 
-from conftest import load_example
+from conftest import argument_refusal, load_example
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 QUICKSTART_HEADING = "## Quickstart: an existing TorchRL agent"
@@ -356,12 +356,12 @@ def test_a_loaded_policy_acts_on_raw_observations_as_the_trained_actor_behind_th
     assert sample.shape == (32, 6) and bool((sample.abs() <= 1).all())
 
 
-def test_an_unknown_setting_key_is_refused_naming_it_before_anything_runs(tmp_path):
+def test_an_unknown_setting_key_is_refused_naming_it_before_anything_runs(tmp_path, monkeypatch, capsys):
     settings = {"typo": {"loss": "reward_max", "kl_to_ref_coef": 1.0}}
-    result = _example(tmp_path, "--quick", "--settings", json.dumps(settings))
-    assert result.returncode == 2, result.stderr[-3000:]
-    assert "setting 'typo': unknown setting key 'kl_to_ref_coef'" in result.stderr, result.stderr[-3000:]
-    assert not (tmp_path / "checkpoint.pt").exists()
+    error = argument_refusal("torchrl_agent.py", ["--out", str(tmp_path), "--quick", "--settings", json.dumps(settings)],
+                             monkeypatch, capsys)
+    assert "setting 'typo': unknown setting key 'kl_to_ref_coef'" in error, error
+    assert not list(tmp_path.iterdir())  # refused before anything was written
 
 
 def _example_module():
