@@ -34,12 +34,16 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
-# One parallel run: the tests and the library's docstring examples share the workers.
+# One parallel run: the tests and the library's docstring examples share the workers. Tests are handed
+# out one at a time, longest modules first (tests/conftest.py), so the workers finish together; tests
+# marked with one xdist_group share a worker (and their module-scoped fixtures).
+XDIST := -n $(JOBS) --dist loadgroup --no-loadscope-reorder
+
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(JOBS) --doctest-modules tests torchrl_tmpo
+	$(PY) -m pytest -q $(XDIST) --doctest-modules tests torchrl_tmpo
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -n $(JOBS) -m slow tests
+	$(PY) -m pytest -q $(XDIST) -m slow tests
 
 demo: $(STAMP)
 	$(PY) examples/wall_detour.py --out $(OUT)/wall_detour

@@ -122,3 +122,19 @@ def counting_host_reads():
             patch.setattr(torch.Tensor, name, counting(name, getattr(torch.Tensor, name)))
         patch.setattr(torch, "nonzero", counting("torch.nonzero", torch.nonzero))
         yield counts
+
+
+# The modules whose tests run the examples end to end (tens of seconds each), longest first. They are
+# collected first, so that the parallel workers start on them and finish on the many short tests:
+# longest-processing-time-first scheduling evens out the workers' loads (a long test dispatched last
+# leaves the other worker idle meanwhile). Whole modules move, so a module-scoped fixture is built once.
+LONG_RUNNING_MODULES = ("test_benchmark_example.py", "test_torchrun.py", "test_metaworld_ood.py",
+                        "test_example_resume.py", "test_examples.py", "test_torchrl_agent.py", "test_ray_collector.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item) -> int:
+        name = item.path.name if item.path is not None else ""
+        return LONG_RUNNING_MODULES.index(name) if name in LONG_RUNNING_MODULES else len(LONG_RUNNING_MODULES)
+
+    items.sort(key=rank)  # stable: the order within each module and among the others is kept

@@ -14,6 +14,9 @@ from conftest import argument_refusal, load_example
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "examples" / "benchmark.py"
 
+# One worker runs every test of this module: its module-scoped fixtures are built once (make test: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("benchmark_quick_run")
+
 
 def benchmark_module():
     return load_example(SCRIPT.name)

@@ -24,6 +24,9 @@ from torchrl_tmpo.rewards import digit_classifier as digit_classifier_module  # 
 
 QUICK = DigitClassifierTraining(epochs=3)
 
+# One worker runs every test of this module: its module-scoped fixtures are built once (make test: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("digit_rewards")
+
 
 @pytest.fixture(scope="module")
 def digits():

@@ -22,6 +22,9 @@ HORIZON = 8
 FLOW_STEPS = 2  # sampler transitions per query
 _chunk_policy = functools.partial(make_chunk_policy, num_steps=FLOW_STEPS)
 
+# One worker runs every test of this module: its module-scoped fixtures are built once (make test: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("robosuite_env")
+
 
 @pytest.fixture(scope="module")
 def env():

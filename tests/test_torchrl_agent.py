@@ -281,6 +281,10 @@ def _example(out, *extra):
     return subprocess.run(command, capture_output=True, text=True, env=environment)
 
 
+# The tests that read this one run are kept on one worker (make test: --dist loadgroup): it runs once.
+EXAMPLE_RUN_GROUP = pytest.mark.xdist_group("torchrl_agent_example_run")
+
+
 @pytest.fixture(scope="module")
 def example_run(tmp_path_factory):
     """One quick run of the example: a built-in loss and a custom setting (KL term, own epochs, replay)."""
@@ -291,6 +295,7 @@ def example_run(tmp_path_factory):
     return out, json.loads((out / "metrics.json").read_text())
 
 
+@EXAMPLE_RUN_GROUP
 def test_a_custom_setting_runs_and_is_reported_per_seed(example_run):
     _, metrics = example_run
     losses = metrics["losses"]
@@ -310,6 +315,7 @@ def test_a_custom_setting_runs_and_is_reported_per_seed(example_run):
     assert metrics["config"]["settings"] == {"custom": CUSTOM}
 
 
+@EXAMPLE_RUN_GROUP
 def test_the_policies_folder_holds_every_loss_and_the_pretrained_policy_per_seed(example_run):
     out, metrics = example_run
     folders = sorted(path.name for path in (out / "policies").iterdir())
@@ -324,6 +330,7 @@ def test_the_policies_folder_holds_every_loss_and_the_pretrained_policy_per_seed
 
 
 @pytest.mark.parametrize("run, record", [("pretrained_seed0", "pretrain/seed0"), ("custom_seed0", "custom/seed0")])
+@EXAMPLE_RUN_GROUP
 def test_a_loaded_policy_acts_on_raw_observations_as_the_trained_actor_behind_the_env(example_run, run, record):
     from safetensors.torch import load_file
     from torchrl.envs import ObservationNorm
