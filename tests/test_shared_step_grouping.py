@@ -8,7 +8,7 @@ import torch
 from torchrl_tmpo import FlowGRPOLoss, TrajectoryMatchingLoss
 from torchrl_tmpo.data import independent_groups
 from torchrl_tmpo.modules import FlowSampler, FlowSDE, MLPVelocity
-from torchrl_tmpo.modules.shared_step_grouping import memoized_step_grouping, shared_step_grouping
+from torchrl_tmpo.data.shared_step_grouping import memoized_step_grouping, shared_step_grouping
 
 from conftest import counting_host_reads
 
@@ -112,7 +112,7 @@ def test_a_loss_forward_groups_the_steps_once_and_gives_the_unshared_loss_and_gr
 
 def test_only_one_pass_forwards_share_a_grouping(problem, monkeypatch):
     """micro_batch scores chunks gathered on every call: its forwards hold no memo (nor the chunks' copies)."""
-    from torchrl_tmpo.modules import shared_step_grouping as module
+    from torchrl_tmpo.data import shared_step_grouping as module
 
     actor, _, batch = problem
     inside_a_block = []

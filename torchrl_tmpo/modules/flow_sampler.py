@@ -12,7 +12,7 @@ from torch import Tensor, nn
 
 from torchrl_tmpo.checks import check_choice, check_integer
 from torchrl_tmpo.data.keys import LOG_PROB_REDUCTION_CODES, TransitionKeys, record_log_prob, replace_keys
-from torchrl_tmpo.modules.shared_step_grouping import memoized_step_grouping
+from torchrl_tmpo.data.shared_step_grouping import memoized_step_grouping
 from torchrl_tmpo.modules.transition_kernels import EulerODE, TransitionKernel, gaussian_log_prob
 
 __all__ = [
@@ -615,7 +615,7 @@ class FlowSampler(nn.Module):
         Python floats) when the group is a step of this grid whose rows share them, else None.
 
         Depends on the transitions only (not on the network): the scorings of the same transitions
-        inside :func:`~torchrl_tmpo.modules.shared_step_grouping.shared_step_grouping` share it.
+        inside :func:`~torchrl_tmpo.data.shared_step_grouping.shared_step_grouping` share it.
         """
         rows = x.shape[0]
         num_buckets = self.num_steps + 1  # the last: rows whose step is not one of this grid

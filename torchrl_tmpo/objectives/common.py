@@ -45,7 +45,7 @@ from torchrl_tmpo.objectives.functional import (
     path_scores,
     used_transitions,
 )
-from torchrl_tmpo.modules.shared_step_grouping import keep_step_grouping, shared_step_grouping
+from torchrl_tmpo.data.shared_step_grouping import keep_step_grouping, shared_step_grouping
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_two_pass_loss
 
 __all__ = ["VALIDATION_MODES", "GroupBatch", "TrajectoryGroupLoss", "batch_constant"]
