@@ -30,6 +30,7 @@ from torchrl_tmpo.checks import (
     raise_first_failure,
 )
 from torchrl_tmpo.data.keys import TORCHRL_SAMPLE_LOG_PROB_KEYS
+from torchrl_tmpo.data.shared_step_grouping import keep_step_grouping, shared_step_grouping
 from torchrl_tmpo.data.trajectory_groups import (
     LOG_PROB_REDUCTION_CODES,
     MissingEntryError,
@@ -45,7 +46,6 @@ from torchrl_tmpo.objectives.functional import (
     path_scores,
     used_transitions,
 )
-from torchrl_tmpo.data.shared_step_grouping import keep_step_grouping, shared_step_grouping
 from torchrl_tmpo.objectives.two_pass import LinearTerm, chunked_apply, linear_two_pass_loss
 
 __all__ = ["VALIDATION_MODES", "GroupBatch", "TrajectoryGroupLoss", "batch_constant"]
