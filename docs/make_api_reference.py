@@ -27,6 +27,7 @@ PACKAGES = [
     "torchrl_tmpo.rewards",
     "torchrl_tmpo.tasks",
     "torchrl_tmpo.data",
+    "torchrl_tmpo.data.shared_step_grouping",
     "torchrl_tmpo.metrics",
     "torchrl_tmpo.trainers",
     "torchrl_tmpo.experiments",
