@@ -225,6 +225,18 @@ def test_the_default_budgets_are_the_documented_ones_and_an_explicit_budget_wins
     assert explicit.iterations == 40
 
 
+def test_the_demonstration_counts_are_the_tasks_own_and_an_explicit_count_wins():
+    # robosuite: 60 per region, chosen on tuning seeds 101-103 (SFT ID success 0.80 on average, 0.71 with 30).
+    assert (dual_target_task("fetch").demonstrations_per_target,
+            dual_target_task("robosuite").demonstrations_per_target) == (100, 60)
+    for name in ("dual_target.py", "sft_execution_sweep.py"):
+        example = load_example(name)
+        for sim in ("fetch", "robosuite"):
+            args = example.parse_args(["--sim", sim, "--device", "cpu"])
+            assert args.demos == dual_target_task(sim).demonstrations_per_target
+        assert example.parse_args(["--sim", "robosuite", "--device", "cpu", "--demos", "7"]).demos == 7
+
+
 @pytest.mark.parametrize("sim", ["fetch", "robosuite"])
 def test_dual_target_collects_with_two_workers_by_default_and_in_process_for_quick_runs(sim):
     example = load_example("dual_target.py")
