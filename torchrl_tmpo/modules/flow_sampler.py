@@ -587,11 +587,13 @@ class FlowSampler(nn.Module):
             the flat rows ``order[start:end]`` of consecutive groups (``order`` None: one group of
             all rows, in order); ``std`` as the kernel returned it (broadcastable to ``mean``).
         """
-        flat, keys = transitions.reshape(-1), self.keys
-        rows = flat.batch_size[0]
-        x, x_next, t, t_next = (flat.get(key) for key in (keys.x, keys.x_next, keys.t, keys.t_next))
-        cond = flat.get(keys.cond, None)
-        step = flat.get(keys.step, None)
+        keys, rows = self.keys, transitions.batch_size.numel()
+        # The entries read, each flattened to [rows, ...] (not the whole TensorDict: a loss forward scores a batch
+        # twice, and reshaping every entry of it, the cached ones included, costs more than the few read here).
+        x, x_next, t, t_next = (_flat_rows(transitions.get(key), transitions.batch_dims)
+                                for key in (keys.x, keys.x_next, keys.t, keys.t_next))
+        cond = _flat_rows(transitions.get(keys.cond, None), transitions.batch_dims)
+        step = _flat_rows(transitions.get(keys.step, None), transitions.batch_dims)
         if step is None or rows == 0:
             mean, std = self.step_moments(x, t, t_next, cond)
             return None, [(x_next, mean, std)]
@@ -690,3 +692,12 @@ class FlowSampler(nn.Module):
         event_ndim = len(self.event_shape)
         pieces = [gaussian_log_prob(x_next, mean, std, event_ndim, reduction) for x_next, mean, std in groups]
         return self._unsort(order, pieces).reshape(transitions.batch_size)
+
+
+def _flat_rows(value, batch_dims: int):
+    """``value`` (a tensor or a TensorDict of batch ``[*batch]``, or None) as ``[rows, ...]``, as ``reshape(-1)``
+    of the TensorDict that holds it gives it."""
+    if value is None:
+        return None
+    shape = value.batch_size if isinstance(value, TensorDictBase) else value.shape
+    return value.reshape(-1, *shape[batch_dims:])
