@@ -84,7 +84,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.iterations = args.iterations or iterations
     args.groups = args.groups or groups
     args.group_size = args.group_size or group_size
-    args.demos = args.demos or dual_target_task(args.sim).demonstrations_per_target
     args.out = args.out or Path(f"runs/dual_target_{args.sim}")
     if args.quick:  # robosuite: 2 slots and short episodes (an env takes ~1 s to build, a step ~8 ms)
         args.seeds, args.sft_updates, args.eval_batches = 1, 30, 1

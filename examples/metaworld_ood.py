@@ -49,7 +49,7 @@ from torchrl_tmpo.tasks.metaworld_ood import metaworld_held_out_tasks
 METHODS = coverage.ROBOT_METHODS
 # 20 groups of 4 (two of every training type): 80 episodes per batch, split whole between 2 workers.
 DEFAULTS = {"methods": list(METHODS), "seeds": 1, "iterations": 30, "groups": 20, "group_size": 4,
-            "demos": 20, "eval_batches": 1}
+            "demos": None, "eval_batches": 1}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -51,7 +51,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ExperimentCheckpoint.add_arguments(parser, every=1)
     args = parser.parse_args(argv)
     task = sweep_task(args.sim)
-    args.demos = args.demos or getattr(task, "demonstrations_per_target", 100)  # WallDetour: 100
+    args.demos = task.demonstrations_per_strategy if args.demos is None else args.demos
     args.max_steps, args.horizon = args.max_steps or task.max_steps, args.horizon or task.horizon
     if args.quick:
         args.demos, args.sft_updates, args.groups, args.group_size, args.eval_batches = 2, 20, 1, 2, 1

@@ -73,7 +73,7 @@ METHODS = {
     "reward_max_flow_noise": {"loss": "reward_max", "kernel": "flow_noise"},
 }
 DEFAULTS = {"methods": ["tmpo", "tmpo_recommended", "reward_max_kl", "reward_max_flow_sde", "reward_max_flow_noise"],
-            "seeds": 3, "iterations": 300, "groups": 8, "group_size": 8, "demos": 100, "eval_batches": 4}
+            "seeds": 3, "iterations": 300, "groups": 8, "group_size": 8, "demos": None, "eval_batches": 4}
 
 
 def parse_args() -> argparse.Namespace:

@@ -227,13 +227,13 @@ def test_the_default_budgets_are_the_documented_ones_and_an_explicit_budget_wins
 
 def test_the_demonstration_counts_are_the_tasks_own_and_an_explicit_count_wins():
     # robosuite: 60 per region, chosen on tuning seeds 101-103 (SFT ID success 0.80 on average, 0.71 with 30).
-    assert (dual_target_task("fetch").demonstrations_per_target,
-            dual_target_task("robosuite").demonstrations_per_target) == (100, 60)
+    assert (dual_target_task("fetch").demonstrations_per_strategy,
+            dual_target_task("robosuite").demonstrations_per_strategy) == (100, 60)
     for name in ("dual_target.py", "sft_execution_sweep.py"):
         example = load_example(name)
         for sim in ("fetch", "robosuite"):
             args = example.parse_args(["--sim", sim, "--device", "cpu"])
-            assert args.demos == dual_target_task(sim).demonstrations_per_target
+            assert args.demos == dual_target_task(sim).demonstrations_per_strategy
         assert example.parse_args(["--sim", "robosuite", "--device", "cpu", "--demos", "7"]).demos == 7
 
 

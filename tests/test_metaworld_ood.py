@@ -136,3 +136,11 @@ def test_workers_that_do_not_split_every_type_evenly_are_refused_by_name(capsys)
     with pytest.raises(SystemExit):
         example.parse_args(["--device", "cpu", "--workers", "3"])
     assert "--workers (3)" in capsys.readouterr().err
+
+
+def test_the_default_demonstration_count_is_the_tasks_and_an_explicit_count_wins():
+    # 20 scripted episodes per training type: the count the reported ML10 runs used.
+    example = load_example("metaworld_ood.py")
+    assert metaworld_held_out_tasks("ml10").demonstrations_per_strategy == 20
+    assert example.parse_args(["--device", "cpu"]).demos == 20
+    assert example.parse_args(["--device", "cpu", "--demos", "5"]).demos == 5

@@ -50,3 +50,14 @@ def test_task_draws_more_walls_when_left_is_blocked(name):
     task.draw(axes[0]), task.draw(axes[1], block_left=True)
     assert len(axes[1].patches) == len(axes[0].patches) + 1
     plt.close(figure)
+
+
+def test_the_example_fits_sft_on_the_tasks_demonstration_count_unless_given(monkeypatch):
+    from conftest import load_example
+
+    example = load_example("wall_detour.py")
+    for env in ("torch", "pointmaze"):
+        monkeypatch.setattr("sys.argv", ["wall_detour.py", "--env", env, "--device", "cpu"])
+        assert example.parse_args().demos == wall_detour_task(env).demonstrations_per_strategy == 100
+    monkeypatch.setattr("sys.argv", ["wall_detour.py", "--demos", "7", "--device", "cpu"])
+    assert example.parse_args().demos == 7

@@ -132,7 +132,8 @@ def add_coverage_arguments(parser: argparse.ArgumentParser, *, methods: Sequence
     parser.add_argument("--flow-steps", type=int, default=4, help="denoising steps per chunk (all stochastic)")
     parser.add_argument("--noise-level", type=float, default=None, help="Flow-SDE a (default: the task's)")
     parser.add_argument("--lr", type=float, default=3e-4)
-    parser.add_argument("--demos", type=int, default=defaults["demos"], help="scripted episodes per strategy")
+    parser.add_argument("--demos", type=int, default=defaults["demos"],
+                        help="scripted episodes per strategy (default: the task's demonstrations_per_strategy)")
     parser.add_argument("--sft-updates", type=int, default=1500)
     parser.add_argument("--eval-batches", type=int, default=defaults["eval_batches"],
                         help="evaluation batches of G x K episodes")
@@ -152,6 +153,8 @@ def resolve_coverage_arguments(parser: argparse.ArgumentParser, args: argparse.N
     for name in ("max_steps", "horizon", "execute", "noise_level"):
         if getattr(args, name) is None:
             setattr(args, name, getattr(task, name))
+    if args.demos is None:
+        args.demos = task.demonstrations_per_strategy
     return args
 
 

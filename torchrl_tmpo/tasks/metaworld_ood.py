@@ -177,7 +177,7 @@ class HeldOutTasks(TaskBudget):
 
 
 HELD_OUT_TASK_SPLITS = {
-    "ml10": HeldOutTasks("ml10", max_steps=200, horizon=8, execute=4),
+    "ml10": HeldOutTasks("ml10", max_steps=200, horizon=8, execute=4, demonstrations_per_strategy=20),
 }
 
 

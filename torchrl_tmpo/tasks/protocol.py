@@ -69,6 +69,8 @@ class TaskBudget:
         execute: the default executed prefix H' of a chunk.
         noise_level: the default Flow-SDE noise level a of the policy's transitions (keyword only;
             :data:`DEFAULT_NOISE_LEVEL` unless the task's SFT policy needs less noise to succeed).
+        demonstrations_per_strategy: the default number of scripted episodes per strategy (route, target or
+            training task type) the examples' SFT policy is fit on (keyword only; ``--demos`` overrides it).
 
     Examples:
         >>> TaskBudget("demo", max_steps=40, horizon=8, execute=4).noise_level == DEFAULT_NOISE_LEVEL
@@ -80,6 +82,7 @@ class TaskBudget:
     horizon: int
     execute: int
     noise_level: float = field(default=DEFAULT_NOISE_LEVEL, kw_only=True)
+    demonstrations_per_strategy: int = field(default=100, kw_only=True)
 
 
 @runtime_checkable
@@ -90,6 +93,7 @@ class StrategyTask(Protocol):
         name: the variant (``"torch"``, ``"pointmaze"``, ``"fetch"``, ``"robosuite"``).
         max_steps, horizon, execute: default step budget L, chunk length H and executed prefix H'.
         noise_level: the default Flow-SDE noise level a.
+        demonstrations_per_strategy: the default number of scripted episodes per strategy.
         action_dim: the size of one action.
         observation_key: the entry the policy reads.
         record_keys: entries the collector records per step.
@@ -103,6 +107,7 @@ class StrategyTask(Protocol):
     horizon: int
     execute: int
     noise_level: float
+    demonstrations_per_strategy: int
     action_dim: int
     observation_key: NestedKey
     record_keys: tuple

@@ -59,8 +59,6 @@ class DualTargetTask(TaskBudget):
         names: targets, their share; figures ``paths.png`` and ``target_choice.png``.
         scene_shift: what the shifted scene changes (scene OOD: ``make_env(shifted=True)``), in words;
             None where the simulator has none.
-        demonstrations_per_target: scripted episodes per target the examples' SFT policy is fit on
-            (``examples/dual_target.py --demos``).
     """
 
     action_dim: int
@@ -73,7 +71,6 @@ class DualTargetTask(TaskBudget):
     normalize_observations: bool = True
     names: StrategyNames = StrategyNames("target", "share", "paths.png", "target_choice.png")
     scene_shift: str | None = None
-    demonstrations_per_target: int = 100
 
     def make_env(self, num_envs: int, *, block_left: bool = False, max_steps: int | None = None,
                  group_size: int = 8, shifted: bool = False) -> EnvBase:
@@ -183,7 +180,7 @@ DUAL_TARGET_TASKS = {
     # largest noise whose SFT policy succeeds in >= 70 % of ID episodes (0.3), then its best H' (2: 0.75).
     "robosuite": DualTargetTask("robosuite", max_steps=70, horizon=8, execute=2, action_dim=7, observation_dim=11,
                                 block_position=(0, 3), effector_position=(3, 6), noise_level=0.3,
-                                demonstrations_per_target=60),
+                                demonstrations_per_strategy=60),
 }
 
 
