@@ -30,6 +30,8 @@ children other ``--out`` folders finished (seeds run as separate processes, then
     for s in 1 2 3 4; do python examples/benchmark.py --tasks wall_detour --seeds $s --workers 1 \\
         --out runs/benchmark_seed$s --merge-from runs/benchmark_seed0 & done; wait
     python examples/benchmark.py --tasks wall_detour --out runs/benchmark --merge-from runs/benchmark_seed*
+    # the table and figure over what finished so far, running nothing (missing seeds are named)
+    python examples/benchmark.py --out runs/benchmark_all --merge-only --merge-from runs/benchmark_seed*
     python examples/benchmark.py --quick --out runs/benchmark_quick                    # every task, a smoke run
     python examples/benchmark.py --tasks t2i_digits --device cuda --dtype bfloat16 --logger tensorboard
 
@@ -126,6 +128,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--resume", action="store_true", help="continue unfinished children from their checkpoints")
     parser.add_argument("--merge-from", nargs="+", type=Path, default=[], metavar="DIR",
                         help="first copy the children these --out folders finished (seeds run as separate processes)")
+    parser.add_argument("--merge-only", action="store_true",
+                        help="with --merge-from: run no child; report each task over the seeds the folders "
+                             "finished and name the missing ones (a task without its tuning child is left out)")
     parser.add_argument("--quick", action="store_true",
                         help="a smoke run: seed 0, two swept coefficients at the first swept epoch count, each "
                              "example's --quick budget")
@@ -135,6 +140,8 @@ def parse_args() -> argparse.Namespace:
     args.seeds = args.seeds if args.seeds is not None else ([0] if args.quick else list(REPORT_SEEDS))
     if TUNING_SEED in args.seeds:
         parser.error(f"seed {TUNING_SEED} is the tuning seed: it cannot be reported.")
+    if args.merge_only and not args.merge_from:
+        parser.error("--merge-only aggregates what --merge-from folders finished: give --merge-from DIR [DIR ...].")
     return args
 
 
@@ -293,6 +300,8 @@ def merge_children(args, children: list[tuple[str, int, dict, Path]]) -> None:
 
 def run_children(args, pool: ThreadPoolExecutor, children: list[tuple[str, int, dict, Path]]) -> None:
     merge_children(args, children)
+    if args.merge_only:  # aggregate only: whatever is still unfinished is reported as missing
+        return
     pending = [child for child in children if not child_finished(child[0], child[3], list(child[2]), child[1])]
     jobs = [pool.submit(run_child_script, child_command(task, seed, settings, out, args), out.with_suffix(".log"))
             for task, seed, settings, out in pending]
@@ -311,6 +320,8 @@ def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
         sweep = halfcheetah_sweep(sweep)
     tuning_out = folder / f"tuning_seed{TUNING_SEED}"
     run_children(args, pool, [(task, TUNING_SEED, sweep, tuning_out)])
+    if not child_finished(task, tuning_out, list(sweep), TUNING_SEED):  # --merge-only, and no folder tuned it
+        return None
     tuning = read_child(task, tuning_out, list(sweep), TUNING_SEED)
     floor = reward_floor(tuning["reward_max"]["reward"], spec["tolerance"])
     candidates = {name: tuning[name] for name in sweep if name != "reward_max"}
@@ -319,6 +330,10 @@ def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
     settings = report_settings(task, sweep[chosen_name])
     children = [(task, seed, settings, folder / f"seed{seed}") for seed in args.seeds]
     run_children(args, pool, children)
+    missing = [seed for _, seed, _, out in children if not child_finished(task, out, list(settings), seed)]
+    children = [child for child in children if child[1] not in missing]  # empty only under --merge-only
+    if not children:
+        return None
     records = [{"task": task, "split": "tuning", "seed": TUNING_SEED, "row": name, "setting": sweep.get(name),
                 **record} for name, record in tuning.items()]
     for _, seed, _, out in children:
@@ -345,7 +360,8 @@ def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
                 summaries[row]["reward"]["mean"], summaries["reward_max"]["reward"]["mean"], ratio)
             diversity, base = summaries[row]["diversity"]["mean"], summaries["start"]["diversity"]["mean"]
             goals[row]["feature_diversity_at_least_base"] = None if None in (diversity, base) else diversity >= base
-    return {"tuning": {"floor": floor, "chosen": chosen_name, "chosen_setting": sweep[chosen_name],
+    return {"seeds": [child[1] for child in children], "missing_seeds": missing,
+            "tuning": {"floor": floor, "chosen": chosen_name, "chosen_setting": sweep[chosen_name],
                        "sweep": {name: {k: tuning[name].get(k) for k in ("reward", "diversity")} for name in sweep}},
             "records": records, "summaries": summaries, "goals": goals}
 
@@ -386,8 +402,11 @@ def write_table(results: dict, path: Path) -> None:
     for task, result in results.items():
         spec = TASKS[task]
         digits = 1 if task == "halfcheetah" else 3
+        seeds = ", ".join(map(str, result["seeds"]))
+        if result["missing_seeds"]:
+            seeds += f" (missing: {', '.join(map(str, result['missing_seeds']))})"
         lines += [f"## {task}", "", f"Tuned baseline: `{result['tuning']['chosen']}` (reward floor "
-                  f"{result['tuning']['floor']:.3g}).", "",
+                  f"{result['tuning']['floor']:.3g}). Reported seeds: {seeds}.", "",
                   f"| row | {spec['reward']} | {spec['diversity']} | Block-Left | KL to start | s / update |",
                   "|---|---|---|---|---|---|"]
         for row in ROWS:
@@ -443,9 +462,16 @@ def main() -> None:
     with ThreadPoolExecutor(max_workers=args.workers) as pool, ThreadPoolExecutor(len(args.tasks)) as pipelines:
         futures = {task: pipelines.submit(run_task, args, task, pool) for task in args.tasks}
         results = {task: futures[task].result() for task in args.tasks}
+    left_out = [task for task, result in results.items() if result is None]
+    results = {task: result for task, result in results.items() if result is not None}
+    if left_out:
+        print(f"left out (no finished tuning child or reported seed in the --merge-from folders): "
+              f"{', '.join(left_out)}")
+    if not results:
+        raise SystemExit("nothing to report: no task has a finished tuning child and a finished reported seed.")
     metrics = {"config": script_config(args), "tuning_seed": TUNING_SEED, "report_seeds": args.seeds,
                "selection_rule": SELECTION_RULE, "one_default": {row: ROW_SETTINGS[row] for row in ONE_DEFAULT_ROWS},
-               "seconds": time.perf_counter() - started,
+               "seconds": time.perf_counter() - started, "left_out_tasks": left_out,
                "records": [record for result in results.values() for record in result["records"]],
                "tasks": {task: {k: v for k, v in result.items() if k != "records"} for task, result in results.items()}}
     write_json(args.out / "metrics.json", metrics, indent=1)
@@ -454,7 +480,8 @@ def main() -> None:
     print(f"benchmark: {', '.join(args.tasks)}; seeds {args.seeds}, tuned on seed {TUNING_SEED}; "
           f"{metrics['seconds']:.0f} s")
     for task, result in results.items():
-        print(f"{task}: tuned baseline {result['tuning']['chosen']}")
+        missing = f"; seeds {result['missing_seeds']} missing" if result["missing_seeds"] else ""
+        print(f"{task}: tuned baseline {result['tuning']['chosen']}{missing}")
         for row in ROWS:
             summary = result["summaries"][row]
             print(f"  {row:34s} {cell(summary, 'reward', 3):>16s}  {cell(summary, 'diversity', 2):>12s}")

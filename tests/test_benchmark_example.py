@@ -1,6 +1,7 @@
 """examples/benchmark.py --quick over the five tasks: valid files, exact record counts, loadable policies."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -85,3 +86,36 @@ def test_merge_from_reuses_finished_children_without_running_them(quick_run, tmp
 
 def test_the_tuning_seed_cannot_be_reported(tmp_path, monkeypatch, capsys):
     assert "tuning seed" in argument_refusal(SCRIPT.name, ["--seeds", "100", "--out", str(tmp_path)], monkeypatch, capsys)
+
+
+def test_merge_only_reports_the_finished_seeds_and_names_the_missing_ones(quick_run, tmp_path):
+    source, _ = quick_run
+    bench = benchmark_module()
+    result = run("--quick", "--tasks", "five_modes", "wall_detour", "--seeds", "0", "1", "--merge-only",
+                 "--out", str(tmp_path), "--merge-from", str(source))
+    assert not list(tmp_path.rglob("*.log"))  # no child ran
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for task in ("five_modes", "wall_detour"):
+        assert metrics["tasks"][task]["seeds"] == [0] and metrics["tasks"][task]["missing_seeds"] == [1]
+        report = [r for r in metrics["records"] if r["task"] == task and r["split"] == "report"]
+        assert sorted(r["row"] for r in report) == sorted(bench.ROWS)  # seed 0's rows, once each
+    assert (tmp_path / "table.md").read_text().count("Reported seeds: 0 (missing: 1).") == 2
+    assert "seeds [1] missing" in result.stdout
+
+
+def test_merge_only_leaves_out_a_task_no_folder_tuned(quick_run, tmp_path):
+    source, _ = quick_run
+    partial = tmp_path / "partial"
+    (partial / "wall_detour").mkdir(parents=True)
+    for child in ("tuning_seed100", "seed0"):
+        shutil.copytree(source / "wall_detour" / child, partial / "wall_detour" / child)
+    result = run("--quick", "--tasks", "five_modes", "wall_detour", "--merge-only",
+                 "--out", str(tmp_path / "merged"), "--merge-from", str(partial))
+    metrics = json.loads((tmp_path / "merged" / "metrics.json").read_text())
+    assert list(metrics["tasks"]) == ["wall_detour"] and metrics["left_out_tasks"] == ["five_modes"]
+    assert "left out" in result.stdout and "five_modes" in result.stdout
+
+
+def test_merge_only_needs_a_folder_to_merge(tmp_path, monkeypatch, capsys):
+    message = argument_refusal(SCRIPT.name, ["--merge-only", "--out", str(tmp_path)], monkeypatch, capsys)
+    assert "--merge-from" in message
