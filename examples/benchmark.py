@@ -298,16 +298,19 @@ def merge_children(args, children: list[tuple[str, int, dict, Path]]) -> None:
                 break
 
 
-def run_children(args, pool: ThreadPoolExecutor, children: list[tuple[str, int, dict, Path]]) -> None:
+def run_children(args, pool: ThreadPoolExecutor, children: list[tuple[str, int, dict, Path]]) -> list[int]:
+    """Merges, then runs the children still unfinished; returns the seeds left unfinished (only under
+    --merge-only, which runs none: a child that fails raises)."""
     merge_children(args, children)
-    if args.merge_only:  # aggregate only: whatever is still unfinished is reported as missing
-        return
     pending = [child for child in children if not child_finished(child[0], child[3], list(child[2]), child[1])]
+    if args.merge_only:
+        return [seed for _, seed, _, _ in pending]
     jobs = [pool.submit(run_child_script, child_command(task, seed, settings, out, args), out.with_suffix(".log"))
             for task, seed, settings, out in pending]
     for (task, seed, _, out), job in zip(pending, jobs):
         job.result()
         print(f"finished {task} seed {seed} ({out})", flush=True)
+    return []
 
 
 # ----------------------------------------------------------------------------- per task: tune, report, judge
@@ -319,8 +322,7 @@ def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
     if task == "halfcheetah":
         sweep = halfcheetah_sweep(sweep)
     tuning_out = folder / f"tuning_seed{TUNING_SEED}"
-    run_children(args, pool, [(task, TUNING_SEED, sweep, tuning_out)])
-    if not child_finished(task, tuning_out, list(sweep), TUNING_SEED):  # --merge-only, and no folder tuned it
+    if run_children(args, pool, [(task, TUNING_SEED, sweep, tuning_out)]):  # --merge-only, and no folder tuned it
         return None
     tuning = read_child(task, tuning_out, list(sweep), TUNING_SEED)
     floor = reward_floor(tuning["reward_max"]["reward"], spec["tolerance"])
@@ -329,9 +331,8 @@ def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
 
     settings = report_settings(task, sweep[chosen_name])
     children = [(task, seed, settings, folder / f"seed{seed}") for seed in args.seeds]
-    run_children(args, pool, children)
-    missing = [seed for _, seed, _, out in children if not child_finished(task, out, list(settings), seed)]
-    children = [child for child in children if child[1] not in missing]  # empty only under --merge-only
+    missing = run_children(args, pool, children)
+    children = [child for child in children if child[1] not in missing]
     if not children:
         return None
     records = [{"task": task, "split": "tuning", "seed": TUNING_SEED, "row": name, "setting": sweep.get(name),
