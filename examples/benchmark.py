@@ -44,8 +44,9 @@ the five-mode toy and Fetch about 70 and 110 min (estimated from their examples'
 
 Writes ``metrics.json`` (one record per run: task, row, split, seed, setting, reward, diversity,
 Block-Left success where it applies, KL to the start, seconds per update, the saved policy's
-folder; per task the tuning sweep, the chosen coefficient, mean and spread per row and each goal as
-met or not), ``table.md`` (one table per task, mean ± std over the reported seeds) and
+folder; per task the reported ``seeds`` and ``missing_seeds`` (non-empty only under ``--merge-only``), the
+tuning sweep, the chosen coefficient, mean and spread per row and each goal as met or not; ``left_out_tasks``,
+the tasks ``--merge-only`` found no tuning child or reported seed for), ``table.md`` (one table per task, mean ± std over the reported seeds) and
 ``summary.png`` (per task, reward against diversity: the tuning sweep as the baseline's frontier,
 each row with its seed spread). Each run's final policy is saved by its example under
 ``<out>/<task>/seed<S>/policies/<row>_seed<S>``; load it with one line::
