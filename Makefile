@@ -50,6 +50,7 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_loss.py
+	$(PY) benchmarks/bench_loss_stages.py
 	$(PY) benchmarks/bench_tree.py
 	$(PY) benchmarks/bench_grouped.py
 

@@ -100,6 +100,21 @@ def make_problem(
     return actor.to(device), td.to(device)
 
 
+def scoring_candidates(actor: FlowSampler, reference: FlowSampler, td: TensorDict) -> dict:
+    """The denominators of every ratio: the actor's ``log_prob`` forward+backward on the batch's transitions,
+    and the reference's ``log_prob`` forward (no grad)."""
+
+    def log_prob():
+        actor.zero_grad()
+        actor.log_prob(td["transitions"]).sum().backward()
+
+    def reference_forward():
+        with torch.no_grad():
+            reference.log_prob(td["transitions"])
+
+    return {"log_prob": log_prob, "reference_forward": reference_forward}
+
+
 def bench_actor(name: str, config: dict, args) -> dict:
     actor, td = make_problem(name, config, device=args.device)
     reference = copy.deepcopy(actor).requires_grad_(False)
@@ -118,14 +133,6 @@ def bench_actor(name: str, config: dict, args) -> dict:
                                            validate="first_batch")
     fresh = {}  # the anchored losses write their cache into the batch: each call gets a batch without it
 
-    def log_prob():
-        actor.zero_grad()
-        actor.log_prob(td["transitions"]).sum().backward()
-
-    def reference_forward():
-        with torch.no_grad():
-            reference.log_prob(td["transitions"])
-
     def with_loss(loss, batch=lambda: td):
         def run():
             actor.zero_grad()
@@ -136,7 +143,7 @@ def bench_actor(name: str, config: dict, args) -> dict:
         fresh.update(td=td.clone(False))  # shallow: no tensor copied
 
     result = measure(
-        {"log_prob": log_prob, "reference_forward": reference_forward,
+        {**scoring_candidates(actor, reference, td),
          "one_pass": with_loss(one_pass), "one_pass_fast": with_loss(one_pass_fast, lambda: recorded[one_pass_fast]),
          "micro_batch": with_loss(micro), "micro_batch_fast": with_loss(micro_fast, lambda: recorded[micro_fast]),
          "anchored_first_epoch": with_loss(anchored, lambda: fresh["td"]),

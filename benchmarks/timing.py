@@ -163,6 +163,7 @@ def measure(
     rounds: int,
     *,
     ratios: Mapping[str, tuple[Names, Names]] | None = None,
+    differences: Mapping[str, tuple[str, str]] | None = None,
     setup: Mapping[str, Callable[[], object]] | None = None,
     warmup: int = 1,
     min_seconds: float = 0.05,
@@ -219,6 +220,12 @@ def measure(
         per_round = [sum(times[n][r] for n in top) / sum(times[d][r] for d in bottom) for r in range(rounds)]
         report["ratios"][ratio] = {"of": f"({' + '.join(top)}) / ({' + '.join(bottom)})", **summarize(per_round),
                                    "per_round": [_round(value) for value in per_round]}
+    if differences:
+        report["differences_ms"] = {}
+        for difference, (minuend, subtrahend) in differences.items():
+            per_round = [1e3 * (times[minuend][r] - times[subtrahend][r]) for r in range(rounds)]
+            report["differences_ms"][difference] = {"of": f"{minuend} - {subtrahend}", **summarize(per_round),
+                                                    "per_round": [_round(value) for value in per_round]}
     return report
 
 

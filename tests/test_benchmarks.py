@@ -61,6 +61,19 @@ def test_ratios_are_computed_within_each_round():
     assert report["ratios"]["sum"]["median"] == 3.0 and report["ratios"]["sum"]["of"] == "(a + b) / (a)"
 
 
+def test_differences_are_computed_within_each_round_in_milliseconds():
+    clock = FakeClock()
+    load = iter([1, 1] + [1, 1, 3, 3, 1, 1])  # warm-up, then a round three times as slow
+    full = lambda: clock.advance(0.004 * next(load))
+    part = lambda: clock.advance(0.003 * next(load))
+    report = timing.measure({"full": full, "part": part}, 3, differences={"saved": ("full", "part")},
+                            min_seconds=0.0, clock=clock)
+    saved = report["differences_ms"]["saved"]
+    assert saved["of"] == "full - part"
+    assert saved["per_round"] == pytest.approx([1.0, 3.0, 1.0]) and saved["median"] == pytest.approx(1.0)
+    assert "differences_ms" not in timing.measure({"a": lambda: clock.advance(1.0)}, 1, min_seconds=0.0, clock=clock)
+
+
 def test_short_candidates_are_repeated_per_sample_and_timed_per_call():
     clock = FakeClock()
     report = timing.measure({"fast": lambda: clock.advance(0.0625), "slow": lambda: clock.advance(1.0)}, 2,
@@ -128,6 +141,16 @@ def _smoke(script: str, tmp_path: Path, *options: str) -> dict:
     return report
 
 
+def test_the_stage_benchmark_reports_each_first_epoch_stage_over_its_rounds(tmp_path):
+    # The script itself refuses to time a variant whose loss differs from the full loss's.
+    report = _smoke("bench_loss_stages.py", tmp_path, "--rounds", "2", "--threads", "1")
+    assert set(report["stage_cost_ms"]) == {"read", "target", "record", "all"}
+    assert report["stage_cost_ms"]["target"]["of"] == "full - without_target"
+    assert all(len(cost["per_round"]) == 2 for cost in report["stage_cost_ms"].values())
+    assert set(report["ratios"]) == {f"{name}_over_log_prob_plus_reference" for name in
+                                     ("full", "without_read", "without_target", "without_record", "without_all")}
+
+
 @pytest.mark.slow
 def test_the_flux_size_smoke_runs_the_flux_size_path_under_bf16_autocast(tmp_path):
     pytest.importorskip("diffusers")
@@ -152,7 +175,8 @@ def test_bench_lora_prints_one_json_document_naming_the_device(tmp_path):
         assert {"median", "q1", "q3", "iqr"} <= set(row["seconds_per_update"])
 
 
-# Every script of ours takes --device (bench_loss.py parses its own: it is checked by its smoke run above).
+# Every script of ours takes --device (bench_loss.py and bench_loss_stages.py parse their own: their smoke runs
+# above check it).
 PARSERS = {"bench_tree": None, "bench_grouped": "gymnasium", "bench_collector_workers": "gymnasium",
            "bench_lora": None}
 
