@@ -60,16 +60,17 @@ def make_loss(actor, td, served: tuple[str, ...]) -> TrajectoryMatchingLoss:
     loss = TrajectoryMatchingLoss(actor, beta=1.0, target="anchored", reference_actor=copy.deepcopy(actor),
                                   validate="first_batch")
     loss(td.clone(False))  # the first batch is validated: every timed call is an unvalidated first epoch
-    reference = copy.deepcopy(td)
-    batch = loss._complete_batch(loss._read_batch(reference, validate=False, count=False), reference)
     if "read" in served:
         read = loss._read_batch(td.clone(False), validate=False, count=False)
         transitions_key = loss.tensor_keys.transitions
         loss._read_batch = lambda tensordict, validate=True, count=True: read._replace(
             transitions=tensordict.get(transitions_key))
     if "target" in served:
-        matching = loss._matching_target(batch, torch.float32, batch.reference_scores - loss._target._anchor(batch)[0])
-        loss._target = _PrecomputedTarget(loss._target, batch)
+        scratch = copy.deepcopy(td)  # the reference scores the completed batch caches stay out of td
+        batch = loss._complete_batch(loss._read_batch(scratch, validate=False, count=False), scratch)
+        target = _PrecomputedTarget(loss._target, batch)
+        matching = loss._matching_target(batch, torch.float32, target.prior)
+        loss._target = target
         loss._matching_target = lambda batch, scores_dtype, prior: matching
     if "record" in served:
         loss._new_record = lambda tensordict, batch, validated: None

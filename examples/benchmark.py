@@ -317,7 +317,7 @@ def run_children(args, pool: ThreadPoolExecutor, children: list[tuple[str, int, 
 # ----------------------------------------------------------------------------- per task: tune, report, judge
 
 
-def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict:
+def run_task(args, task: str, pool: ThreadPoolExecutor) -> dict | None:
     folder, spec = args.out / task, TASKS[task]
     sweep = sweep_settings(task, args.quick)
     if task == "halfcheetah":
